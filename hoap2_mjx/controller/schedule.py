@@ -1,0 +1,124 @@
+"""Gain schedule as data (seed Tables 1–2; DESIGN §2, §6.5, §6.12).
+
+Phases (t absolute, t_td the latched, *detected* touchdown time):
+
+  pre-touchdown      K_X = K_X_pre;  (K_oB, K_ωB) = stiff, → swing at t_compliant
+  post-impact I      [t_td, t_td + impact_duration): K_X_impact, K_oB/K_ωB_impact
+  post-impact II     quintic ramp over recovery_duration from the post-impact-I values to
+                     the final values, then final
+  RAA damper window  [t_td + damper_delay, t_td + damper_delay + damper_duration),
+                     raa_gate = damper_gain · window (separate from the gain phases)
+
+  K(t) = (1 − γ_td) K_pre(t) + γ_td · ramp(t, t_td + impact_duration, recovery_duration,
+                                           K_impact, K_final),
+  K_pre(t) = K_stiff + (K_swing − K_stiff) γ_c,   γ_td = gate(t, t_td, τ),
+  γ_c = gate(t, t_compliant, τ).
+
+All boundaries go through ``smooth.gate`` / ``smooth.ramp``: τ = 0 is exact (and the
+default); with τ > 0 every field, phase lengths included, has a non-zero gradient near its
+boundary. Before touchdown pass t_td = NO_TOUCHDOWN (a finite far-future sentinel, so the
+gates are 0 with zero gradient; never inf, which would give inf·0 = NaN in gradients).
+Gains: K_X [1/s], K_oB [1/s²], K_ωB [1/s], D_ω [1/s], D_θ [1/s]; times in seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from hoap2_mjx.controller import smooth
+
+ArrayLike = jax.typing.ArrayLike
+Array = jax.Array
+
+NO_TOUCHDOWN: float = 1e3  # sentinel t_td before touchdown [s]: far beyond any horizon
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class GainSchedule:
+    """Float-only schedule (a pytree: grad / vmap / optax apply). Defaults: Table 2 with damping."""
+
+    K_X_pre: float = 100.0
+    K_oB_stiff: float = 300.0
+    K_wB_stiff: float = 50.0
+    t_compliant: float = 0.65          # absolute time [s] (T_step/2 after the 0.5 s step start)
+    K_oB_swing: float = 4.0
+    K_wB_swing: float = 4.0
+    impact_duration: float = 0.03      # post-impact I length [s], from t_td
+    K_X_impact: float = 1.0
+    K_oB_impact: float = 4.0
+    K_wB_impact: float = 4.0
+    damper_delay: float = 0.0          # RAA window start after t_td [s]
+    damper_duration: float = 0.03      # RAA window length [s]
+    D_omega: float = 100.0
+    damper_gain: float = 1.0           # 0 = damper off (RAA level removed), 1 = on
+    recovery_duration: float = 0.5     # post-impact II ramp length [s]
+    K_X_final: float = 100.0
+    K_oB_final: float = 300.0
+    K_wB_final: float = 50.0
+    D_theta: float = 100.0
+    tau: float = 0.0                   # gate temperature [s]; 0 = exact phase boundaries
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Gains:
+    """Gains at one instant (scalars). raa_gate ∈ [0, 1] is the gate of the RAA task level."""
+
+    K_X: Array
+    K_oB: Array
+    K_wB: Array
+    raa_gate: Array
+    D_omega: Array
+    D_theta: Array
+
+
+def paper_obstacle() -> GainSchedule:
+    """Table 2 (obstacle, RAA damper on for 30 ms after touchdown)."""
+    return GainSchedule()
+
+
+def paper_obstacle_nodamping() -> GainSchedule:
+    """Table 2 gains with the damper off (damper_gain = 0)."""
+    return dataclasses.replace(GainSchedule(), damper_gain=0.0)
+
+
+def paper_flat() -> GainSchedule:
+    """Table 1 (flat floor): K_X = 100 throughout, no post-impact I, no damper,
+    K_oB/K_ωB ramp 4→300 / 4→50 over 0.5 s from touchdown."""
+    return dataclasses.replace(
+        GainSchedule(), impact_duration=0.0, K_X_impact=100.0, damper_gain=0.0)
+
+
+def gains_at(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike) -> Gains:
+    """Evaluate the schedule at absolute time t given the latched touchdown time t_td.
+
+    Args:
+      schedule: a ``GainSchedule``.  t: () [s].  t_td: () detected touchdown [s], or
+      ``NO_TOUCHDOWN`` before touchdown (apply ``jax.lax.stop_gradient`` to a detected t_td,
+      DESIGN §6.5).
+    Returns:
+      ``Gains`` of scalars.
+    """
+    sc = schedule
+    tau = sc.tau
+    g_td = smooth.gate(t, t_td, tau)
+    g_c = smooth.gate(t, sc.t_compliant, tau)
+    t_rec = t_td + sc.impact_duration
+
+    def phase_value(stiff, swing, impact, final):
+        pre = stiff + (swing - stiff) * g_c
+        post = smooth.ramp(t, t_rec, sc.recovery_duration, impact, final)
+        return pre + (post - pre) * g_td
+
+    K_X = phase_value(sc.K_X_pre, sc.K_X_pre, sc.K_X_impact, sc.K_X_final)
+    K_oB = phase_value(sc.K_oB_stiff, sc.K_oB_swing, sc.K_oB_impact, sc.K_oB_final)
+    K_wB = phase_value(sc.K_wB_stiff, sc.K_wB_swing, sc.K_wB_impact, sc.K_wB_final)
+    t_d0 = t_td + sc.damper_delay
+    raa_gate = sc.damper_gain * smooth.window(t, t_d0, t_d0 + sc.damper_duration, tau)
+    one = jnp.ones_like(jnp.asarray(raa_gate))
+    return Gains(K_X=K_X * one, K_oB=K_oB * one, K_wB=K_wB * one, raa_gate=raa_gate,
+                 D_omega=sc.D_omega * one, D_theta=sc.D_theta * one)

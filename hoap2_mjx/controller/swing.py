@@ -1,0 +1,76 @@
+"""Swing-foot reference: quintic interpolation (DESIGN §2, §6.4; REFERENCE §8).
+
+x and y follow ONE quintic over the whole step [t_start, t_start + T_step]; z follows two
+quintics, start → start + apex over the rise time T_rise, then → goal over the descent time
+T_d = T_step − T_rise (seed: 0.21 s / 0.09 s; the lab code splits at T/2). Every segment
+has zero velocity and acceleration at both ends and is clamped: before t_start the
+reference is p_start at rest, after t_start + T_step it is p_goal at rest.
+All vectors are world-frame positions of the swing sole point (m, m/s, m/s²).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from hoap2_mjx.controller import smooth
+
+ArrayLike = jax.typing.ArrayLike
+Array = jax.Array
+
+
+def quintic(s: ArrayLike) -> tuple[Array, Array, Array]:
+    """Clamped quintic  q(s) = 10s³ − 15s⁴ + 6s⁵  and its s-derivatives.
+
+    Returns ``(q, dq/ds, d²q/ds²)``, s clipped to [0, 1]: q = 0 / 1 and both derivatives
+    0 outside the interval (zero end velocity and acceleration).
+    """
+    return smooth.smoothstep5(s), smooth.smoothstep5_d1(s), smooth.smoothstep5_d2(s)
+
+
+def _segment(
+    t: Array, t0: ArrayLike, duration: ArrayLike, x0: ArrayLike, x1: ArrayLike
+) -> tuple[Array, Array, Array]:
+    """x(t) = x0 + (x1 − x0) q((t − t0)/D); ẋ = Δ q'/D; ẍ = Δ q''/D² (0 where D = 0)."""
+    s, inv = smooth.phase(t, t0, duration)
+    q, dq, ddq = quintic(s)
+    delta = jnp.asarray(x1) - x0
+    return x0 + delta * q, delta * dq * inv, delta * ddq * inv * inv
+
+
+def swing_reference(
+    t: ArrayLike,
+    t_start: ArrayLike,
+    T_step: ArrayLike,
+    T_rise: ArrayLike,
+    p_start: ArrayLike,
+    p_goal: ArrayLike,
+    apex: ArrayLike,
+) -> tuple[Array, Array, Array]:
+    """Desired swing-sole position, velocity, acceleration at time t.
+
+    p_xy(t) = p0_xy + (pg_xy − p0_xy) q((t − t_s)/T_step);
+    p_z(t)  = p0_z + apex · q((t − t_s)/T_rise)                      for t < t_s + T_rise,
+              p0_z + apex + (pg_z − p0_z − apex) q((t − t_s − T_rise)/(T_step − T_rise)) after.
+
+    Args:
+      t, t_start, T_step, T_rise, apex: scalars (s, s, s, s, m); apex is relative to p_start.z.
+      p_start, p_goal: (3,) world-frame sole positions.
+    Returns:
+      (p, v, a), each (3,). Segments of zero length give an exact step with zero v, a.
+    """
+    t = jnp.asarray(t)
+    p_start = jnp.asarray(p_start)
+    p_goal = jnp.asarray(p_goal)
+    pxy, vxy, axy = _segment(t, t_start, T_step, p_start[:2], p_goal[:2])
+    z_apex = p_start[2] + apex
+    z1, vz1, az1 = _segment(t, t_start, T_rise, p_start[2], z_apex)
+    z2, vz2, az2 = _segment(t, t_start + T_rise, T_step - jnp.asarray(T_rise), z_apex, p_goal[2])
+    rising = t < t_start + T_rise
+    pz = jnp.where(rising, z1, z2)
+    vz = jnp.where(rising, vz1, vz2)
+    az = jnp.where(rising, az1, az2)
+    p = jnp.concatenate([pxy, pz[None]])
+    v = jnp.concatenate([vxy, vz[None]])
+    a = jnp.concatenate([axy, az[None]])
+    return p, v, a

@@ -1,0 +1,160 @@
+"""Prioritised task-space solve with damped least squares (seed eq. 21; REFERENCE §5.1–5.2).
+
+Levels k = 1 … K in priority order, each J_k x = b_k (J_k: (m_k, n)). Recursion (REFERENCE
+§5.1 with the RAA sign bug fixed: every level subtracts what the higher ones already do):
+
+  x_0 = 0,  N_0 = I,
+  A_k = J_k N_{k−1},
+  x_k = x_{k−1} + A_k⁺ (b_k − J_k x_{k−1}),
+  N_k = N_{k−1} − A_k⁺ A_k,
+  x   = x_K + N_K ξ.
+
+A⁺ is the damped right inverse Aᵀ(AAᵀ + λ²I)⁻¹ (plus one iterated-Tikhonov refinement,
+below), computed by a Cholesky solve (no SVD, no plain (AAᵀ)⁻¹), so x is finite with finite
+``jax.grad`` for rank-deficient or zero J.
+
+Gates g_k ∈ [0, 1] switch a level on/off (DESIGN §6.2: "damper off" removes the RAA rows
+and enlarges the projector of the joint damper):
+* ``gate_mode="rows"`` (default): J_k, b_k are scaled by g_k. g = 0 gives A_k = 0, so x and
+  N pass through *exactly* as if the level were dropped. For 0 < g ≪ 1 the level is still
+  almost fully on once g·σ(A_k) ≫ λ_k: the effective switch is a step near g ≈ λ_k/σ.
+* ``gate_mode="blend"``: x_k = x_{k−1} + g_k A_k⁺(…), N_k = N_{k−1} − g_k A_k⁺A_k, a convex
+  blend of "level on" and "level off", linear in g. Identical to "rows" at g ∈ {0, 1}.
+
+Damping (float32): λ_k² = lam_rel²·‖J_k‖_F² + lam_abs², taken from the *ungated* J_k (a
+purely relative λ of the gated rows would cancel the gate). lam_rel = 1e-3 (λ² = 1e-6 of
+the Frobenius energy ≥ 1e-6‖JJᵀ‖₂) so the Cholesky factorisation of an exactly singular
+JJᵀ cannot fail in float32: it failed (NaN) for ~20 % of random 12×25 duplicate-row stacks
+at lam_rel = 1e-4, never at ≥ 3e-4. Plain DLS at this λ leaves a relative residual of
+~1e-4–3e-3 on feasible levels (λ²/σ² and leakage of lower levels and ξ through the inexact
+projectors), so each level does ``refine`` = 1 iterated-Tikhonov step with the same factor:
+the bias becomes (λ²/σ²)², residuals ≈ 1e-6 (float32 rounding), singular directions stay
+damped. lam_abs = 1e-4 (λ² = 1e-8) only keeps an all-zero J factorisable; it is negligible
+for ‖J‖_F ≥ 0.1 and bounds ∂x/∂J at J = 0 by ~|b|/λ². Near singularities (straight knees)
+λ also bounds the solution: |x_k − x_{k−1}| ≤ 0.79 |b_k − J_k x_{k−1}|/λ_k.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import cho_factor, cho_solve
+
+ArrayLike = jax.typing.ArrayLike
+Array = jax.Array
+
+_HI = jax.lax.Precision.HIGHEST  # no TF32 in the controller's solves (DESIGN §6.9)
+
+LAM_REL: float = 1e-3
+LAM_ABS: float = 1e-4
+REFINE: int = 1
+
+Task = tuple[ArrayLike, ArrayLike, ArrayLike]  # (J (m, n), b (m,), gate ())
+
+
+def _mm(a: Array, b: Array) -> Array:
+    return jnp.matmul(a, b, precision=_HI)
+
+
+def task_damping_sq(J: ArrayLike, lam_rel: float = LAM_REL, lam_abs: float = LAM_ABS) -> Array:
+    """λ² = lam_rel²·‖J‖_F² + lam_abs²  (scale-relative damping, see the module docstring)."""
+    J = jnp.asarray(J)
+    return lam_rel**2 * jnp.sum(J * J) + lam_abs**2
+
+
+def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int) -> Array:
+    """Iterated Tikhonov: y_0 = K R, y_{i+1} = K (R + λ² y_i), K = (AAᵀ + λ²I)⁻¹ (Cholesky).
+
+    Aᵀy_i is the damped solution with filter factors 1 − (λ²/(σ² + λ²))^(i+1) instead of
+    σ²/(σ² + λ²): the bias of a feasible task drops from λ²/σ² to (λ²/σ²)^(i+1), while
+    σ → 0 directions stay damped (filter → 0; gain max_σ f/σ = 0.5/λ plain, 0.79/λ for one
+refinement) and gradients stay finite.
+    """
+    G = _mm(A, A.T) + lam_sq * jnp.eye(A.shape[0], dtype=A.dtype)
+    cf = cho_factor(G, lower=True)
+    y = cho_solve(cf, R)
+    for _ in range(refine):
+        y = cho_solve(cf, R + lam_sq * y)
+    return y
+
+
+def damped_pinv(J: ArrayLike, lam: ArrayLike) -> Array:
+    """Damped right pseudo-inverse  J⁺_λ = Jᵀ(JJᵀ + λ²I)⁻¹  (n, m), by Cholesky.
+
+    λ is absolute (units of J); λ > 0 makes it finite with finite gradients for any J.
+    """
+    J = jnp.asarray(J)
+    return _refined_solve(J, jnp.asarray(lam) ** 2, J, 0).T
+
+
+def prioritized_solve(
+    tasks: Sequence[Task],
+    xi: ArrayLike | None = None,
+    lam_rel: float = LAM_REL,
+    lam_abs: float = LAM_ABS,
+    gate_mode: str = "rows",
+    refine: int = REFINE,
+) -> Array:
+    """Strict-priority solution x (n,) of the stack ``tasks`` (eq. 21, recursion above).
+
+    Args:
+      tasks: sequence of (J_k (m_k, n), b_k (m_k,), g_k ()) in priority order (static length).
+      xi: (n,) null-space input (e.g. −D_θ θ̇, eq. 30); None = 0.
+      lam_rel, lam_abs: damping, λ_k² = lam_rel²‖J_k‖_F² + lam_abs².
+      gate_mode: "rows" or "blend" (static; see the module docstring).
+      refine: iterated-Tikhonov refinements per level (static; see ``_refined_solve``).
+    Returns:
+      x = x_K + N_K ξ, (n,).
+    """
+    if gate_mode not in ("rows", "blend"):
+        raise ValueError(f"gate_mode must be 'rows' or 'blend', got {gate_mode!r}")
+    n = jnp.asarray(tasks[0][0]).shape[1]
+    dtype = jnp.result_type(*[jnp.asarray(t[0]) for t in tasks])
+    x = jnp.zeros((n,), dtype)
+    N = jnp.eye(n, dtype=dtype)
+    for J, b, g in tasks:
+        J = jnp.asarray(J)
+        b = jnp.asarray(b)
+        lam_sq = task_damping_sq(J, lam_rel, lam_abs)
+        r = b - _mm(J, x)
+        A = _mm(J, N)
+        if gate_mode == "rows":
+            A = g * A
+            r = g * r
+            w = 1.0
+        else:
+            w = g
+        # A⁺r and A⁺A share one factorisation of AAᵀ + λ²I (one solve for [r, A]).
+        y = _refined_solve(A, lam_sq, jnp.concatenate([r[:, None], A], axis=1), refine)
+        x = x + w * _mm(A.T, y[:, 0])
+        N = N - w * _mm(A.T, y[:, 1:])
+    if xi is not None:
+        x = x + _mm(N, jnp.asarray(xi))
+    return x
+
+
+def stacked_solve(
+    tasks: Sequence[Task],
+    xi: ArrayLike | None = None,
+    lam_rel: float = LAM_REL,
+    lam_abs: float = LAM_ABS,
+    refine: int = REFINE,
+) -> Array:
+    """Stacked damped min-norm solution  x = S⁺b + (I − S⁺S)ξ,  S = [g_k J_k], b = [g_k b_k]
+    (REFERENCE §5.2, what the lab's walking configs run), same damping and refinement. Equals ``prioritized_solve`` up to
+    the damping when every level is feasible and S has full row rank; no strict priority
+    otherwise. λ² = lam_rel²‖S_ungated‖_F² + lam_abs².
+    """
+    S0 = jnp.concatenate([jnp.asarray(J) for J, _, _ in tasks], axis=0)
+    gs = jnp.concatenate(
+        [jnp.broadcast_to(jnp.asarray(g, S0.dtype), (jnp.asarray(J).shape[0],)) for J, _, g in tasks])
+    S = S0 * gs[:, None]
+    b = jnp.concatenate([jnp.asarray(bk) for _, bk, _ in tasks]) * gs
+    lam_sq = task_damping_sq(S0, lam_rel, lam_abs)
+    if xi is None:
+        return _mm(S.T, _refined_solve(S, lam_sq, b, refine))
+    xi = jnp.asarray(xi)
+    y = _refined_solve(S, lam_sq, jnp.stack([b, _mm(S, xi)], axis=1), refine)
+    return _mm(S.T, y[:, 0]) + xi - _mm(S.T, y[:, 1])

@@ -1,0 +1,147 @@
+"""The HOAP-2 scene: loading, and every name resolved once into index arrays.
+
+Jitted code never looks up a string: it receives a `ModelIndex` of NumPy integer arrays
+(static metadata, resolved here in Python). Joint order in qpos/qvel follows the MJCF tree:
+waist, left leg (hip yaw, pitch, roll, knee, ankle pitch, roll), right leg, left arm
+(shoulder pitch, roll, twist, elbow, wrist), right arm, neck yaw, neck pitch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from importlib import resources
+
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+ASSET = "hoap2.xml"
+N_JOINTS = 25
+LEFT, RIGHT = 0, 1  # foot order everywhere: (left = stance, right = swing)
+
+LEG_JOINTS = (
+    tuple(f"lleg_joint_{i}" for i in (1, 3, 2, 4, 5, 6)),
+    tuple(f"rleg_joint_{i}" for i in (1, 3, 2, 4, 5, 6)),
+)
+# The RAA acts through shoulders and elbows, as in the lab's 20-DoF model (REFERENCE §11).
+ARM_JOINTS = tuple(f"{s}arm_joint_{i}" for s in "lr" for i in (1, 2, 3, 4))
+# Joints the lab's 20-DoF model does not have: held by a top-priority joint PD (DESIGN §6.8).
+HELD_JOINTS = ("body_joint_1", "larm_joint_5", "rarm_joint_5", "head_joint_1", "head_joint_2")
+FALL_SITES = (
+    "fall_torso_fl_lo", "fall_torso_fr_lo", "fall_torso_fl_hi", "fall_torso_fr_hi",
+    "fall_torso_bl_lo", "fall_torso_br_lo", "fall_torso_bl_hi", "fall_torso_br_hi",
+    "fall_l_knee", "fall_r_knee", "fall_l_hand", "fall_r_hand", "fall_head",
+)
+# Clearance radius of each fall site (m): the knee cylinder (0.022) and head sphere (0.038)
+# are sensed at their centres; corners and hand tips are points.
+FALL_SITE_RADIUS = (0.0,) * 8 + (0.022, 0.022, 0.0, 0.0, 0.038)
+
+
+def asset_path() -> str:
+    return str(resources.files("hoap2_mjx") / "assets" / ASSET)
+
+
+def load() -> mujoco.MjModel:
+    """The `mujoco.MjModel` of the default scene (HOAP-2 + floor + obstacle)."""
+    return mujoco.MjModel.from_xml_path(asset_path())
+
+
+def put(mj_model: mujoco.MjModel | None = None) -> mjx.Model:
+    """The MJX model with the JAX implementation (differentiable)."""
+    return mjx.put_model(load() if mj_model is None else mj_model, impl="jax")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelIndex:
+    """Static index arrays into the HOAP-2 model (NumPy, resolved once)."""
+
+    nq: int
+    nv: int
+    nu: int
+    torso_body: int
+    foot_body: np.ndarray  # (2,) left, right foot (ankle-roll) bodies
+    sole_site: np.ndarray  # (2,) sole-centre sites (on the sole plane)
+    sole_geoms: np.ndarray  # (2, 4) sphere geoms of each sole
+    floor_geom: int
+    obstacle_geom: int
+    pair_foot: np.ndarray  # (npair,) which foot each contact pair belongs to
+    pair_obstacle: np.ndarray  # (npair,) bool: the pair is with the obstacle
+    fall_site: np.ndarray  # (k,)
+    fall_radius: np.ndarray  # (k,)
+    joint_qadr: np.ndarray  # (25,) qpos address of each hinge
+    joint_dadr: np.ndarray  # (25,) dof address of each hinge
+    leg_joints: np.ndarray  # (2, 6) joint numbers (0..24) of the legs
+    arm_joints: np.ndarray  # (8,)
+    held_joints: np.ndarray  # (5,)
+    joint_range: np.ndarray  # (25, 2)
+    torque_limit: np.ndarray  # (25,)
+    sole_half_extent: np.ndarray  # (2,) x, y half-size of the sphere-grid rectangle, centred on the sole site
+    stand_qpos: np.ndarray  # (nq,)
+
+
+def index(m: mujoco.MjModel) -> ModelIndex:
+    """Resolve every name the controller and the metrics need."""
+    jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
+    hinge_names = [m.joint(j).name for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
+    assert len(hinge_names) == N_JOINTS, hinge_names
+    jnum = {n: k for k, n in enumerate(hinge_names)}
+    geom = lambda n: m.geom(n).id
+    sole_geoms = np.array([[geom(f"{s}_sole_{c}") for c in ("hl", "hr", "tl", "tr")] for s in "lr"])
+    pair_foot = np.array([0 if g in sole_geoms[0] else 1 for g in m.pair_geom2])
+    pair_obstacle = np.array(m.pair_geom1 == geom("obstacle"))
+    foot_geom_pos = m.geom_pos[sole_geoms[0]]  # in the sole-plate frame, centred on the sole site
+    half = np.abs(foot_geom_pos[:, :2]).max(0)
+    key = m.key("stand").id
+    return ModelIndex(
+        nq=m.nq,
+        nv=m.nv,
+        nu=m.nu,
+        torso_body=m.body("torso").id,
+        foot_body=np.array([m.body("l_foot").id, m.body("r_foot").id]),
+        sole_site=np.array([m.site("l_sole").id, m.site("r_sole").id]),
+        sole_geoms=sole_geoms,
+        floor_geom=geom("floor"),
+        obstacle_geom=geom("obstacle"),
+        pair_foot=pair_foot,
+        pair_obstacle=pair_obstacle,
+        fall_site=np.array([m.site(n).id for n in FALL_SITES]),
+        fall_radius=np.array(FALL_SITE_RADIUS),
+        joint_qadr=np.array([m.jnt_qposadr[jid(n)] for n in hinge_names]),
+        joint_dadr=np.array([m.jnt_dofadr[jid(n)] for n in hinge_names]),
+        leg_joints=np.array([[jnum[n] for n in side] for side in LEG_JOINTS]),
+        arm_joints=np.array([jnum[n] for n in ARM_JOINTS]),
+        held_joints=np.array([jnum[n] for n in HELD_JOINTS]),
+        joint_range=np.array([m.jnt_range[jid(n)] for n in hinge_names]),
+        torque_limit=np.abs(m.actuator_ctrlrange[:, 1]).copy(),
+        sole_half_extent=half,
+        stand_qpos=m.key_qpos[key].copy(),
+    )
+
+
+def summary(m: mujoco.MjModel) -> dict:
+    """Facts printed by `hoap2-mjx model` and written to summary.json."""
+    idx = index(m)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("stand").id)
+    mujoco.mj_forward(m, d)
+    pairs = [
+        f"{mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g1)}-{mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g2)}"
+        for g1, g2 in zip(m.pair_geom1, m.pair_geom2)
+    ]
+    return {
+        "model": "Fujitsu HOAP-2 (Webots skeleton and masses, Choreonoid estimates)",
+        "dof_total": int(m.nv),
+        "actuated_hinges": int(m.nu),
+        "free_base": "torso",
+        "total_mass_kg": float(m.body_mass[1:].sum()),
+        "com_height_stand_m": float(d.subtree_com[idx.torso_body][2]),
+        "sole_support_rectangle_m": [float(2 * h) for h in idx.sole_half_extent],
+        "sole_spheres_per_foot": int(idx.sole_geoms.shape[1]),
+        "timestep_s": float(m.opt.timestep),
+        "solver": {"type": "Newton", "iterations": int(m.opt.iterations),
+                   "ls_iterations": int(m.opt.ls_iterations), "cone": "pyramidal"},
+        "armature_kg_m2": float(m.dof_armature[6]),
+        "torque_limit_Nm": float(idx.torque_limit.max()),
+        "contact_pairs": pairs,
+        "n_contact_pairs": len(pairs),
+    }
