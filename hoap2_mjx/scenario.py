@@ -95,3 +95,23 @@ def apply_scenario(mx: mjx.Model, scenario: Scenario, idx: ModelIndex,
     return mx.replace(geom_pos=geom_pos, geom_size=geom_size, geom_rbound=geom_rbound,
                       pair_friction=pair_friction, pair_solref=pair_solref,
                       body_mass=body_mass, body_inertia=body_inertia)
+
+
+def apply_scenario_mj(m, scenario: Scenario, idx: ModelIndex, landing_heel_x: float):
+    """The same edit on a copy of a CPU `mujoco.MjModel` (rendering, MuJoCo C checks)."""
+    import copy
+
+    import numpy as np
+
+    out = copy.deepcopy(m)
+    center, half = obstacle_box(scenario, landing_heel_x)
+    g = idx.obstacle_geom
+    out.geom_pos[g] = np.asarray(center)
+    out.geom_size[g] = np.asarray(half)
+    out.geom_rbound[g] = float(np.linalg.norm(np.asarray(half)))
+    out.pair_friction[:, :2] = float(scenario.friction)
+    out.pair_solref[:, 0] = float(scenario.contact_timeconst)
+    out.pair_solref[:, 1] = float(scenario.contact_dampratio)
+    out.body_mass[idx.torso_body] *= float(scenario.torso_mass_scale)
+    out.body_inertia[idx.torso_body] *= float(scenario.torso_mass_scale)
+    return out

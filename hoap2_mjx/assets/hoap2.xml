@@ -39,7 +39,7 @@
 
   <default>
     <joint type="hinge" armature="0.0005" damping="0" limited="false"/>
-    <geom contype="0" conaffinity="0" group="1" rgba="0.75 0.75 0.8 1"/>
+    <geom contype="0" conaffinity="0" group="1" material="shell"/>
     <motor gear="1" ctrllimited="true" ctrlrange="-9 9"/>
     <default class="sole">
       <geom type="sphere" size="0.005" group="3" rgba="0.9 0.2 0.2 1"/>
@@ -50,7 +50,10 @@
   </default>
 
   <visual>
-    <global offwidth="1280" offheight="720"/>
+    <!-- offscreen buffer: the largest frame hoap2_mjx.render draws (1280 x 960) -->
+    <global offwidth="1280" offheight="960"/>
+    <headlight ambient="0.25 0.25 0.25" diffuse="0.45 0.45 0.45" specular="0.1 0.1 0.1"/>
+    <quality shadowsize="4096"/>
   </visual>
 
   <asset>
@@ -72,8 +75,8 @@
          1 cm below the floor). This default is the paper's 0.02 m obstacle. -->
     <geom name="obstacle" type="box" size="0.1 0.05 0.05" pos="0.2042 -0.05 -0.03"
           material="obstacle" group="0"/>
-    <camera name="side" pos="0.12 -0.95 0.3" xyaxes="1 0 0 0 0.2 1" fovy="40"/>
-    <camera name="front" pos="1.0 -0.35 0.35" xyaxes="0.33 0.94 0 -0.15 0.05 1" fovy="40"/>
+    <camera name="side" pos="0.07 -1.15 0.36" xyaxes="1 0 0 0 0.104 0.995" fovy="35"/>
+    <camera name="front" pos="1.05 -0.45 0.42" xyaxes="0.387 0.922 0 -0.183 0.077 0.98" fovy="40"/>
 
     <!-- ================================================================ torso (free base) -->
     <body name="torso" pos="0 0 0.268705">

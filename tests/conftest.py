@@ -1,0 +1,38 @@
+"""Shared fixtures: one model, one index, one compiled function per concept (CI has 2 cores)."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+_cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+if _cache:
+    jax.config.update("jax_compilation_cache_dir", _cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+from hoap2_mjx import dynamics, model  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def mj_model():
+    return model.load()
+
+
+@pytest.fixture(scope="session")
+def idx(mj_model):
+    return model.index(mj_model)
+
+
+@pytest.fixture(scope="session")
+def mx(mj_model):
+    return model.put(mj_model)
+
+
+@pytest.fixture(scope="session")
+def tables(mj_model):
+    return dynamics.body_tables(mj_model)

@@ -1,0 +1,194 @@
+"""Centroidal and mixed-coordinate dynamics against MuJoCo C (float64) ground truth.
+
+Tolerances: our quantities are float32 (MJX default); MuJoCo C is float64. Sums over 28 bodies
+of products of O(0.1-1) numbers carry ~1e-7 relative rounding, so absolute tolerances are a
+few 1e-6 on quantities of O(0.01-1) (seen: ~1e-7). Rates (bias terms) are checked against
+central finite differences of MuJoCo C quantities (eps 1e-6 in float64: FD error ~1e-9),
+with velocities of O(1 rad/s), so their magnitude is O(0.1-10): atol 1e-4.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from hoap2_mjx import dynamics as D
+from hoap2_mjx import mixed as X
+
+N_STATES = 20
+POS_TOL = 2e-6  # m
+MOMENTUM_TOL = 2e-6  # kg m^2/s, |l_C| ~ 0.05
+MATRIX_TOL = 2e-6  # entries of A_ang, I_C, H_C, Jacobians
+RATE_TOL = 1e-4  # bias accelerations / momentum rates vs float64 FD
+FD_EPS = 1e-6
+
+
+def _random_states(m, idx, n, seed=0):
+    rng = np.random.default_rng(seed)
+    qpos, qvel, qacc = [], [], []
+    for _ in range(n):
+        q = idx.stand_qpos.copy()
+        q[:3] += rng.normal(0, 0.05, 3)
+        quat = rng.normal(size=4) * [1, 0.2, 0.2, 0.2] + [3, 0, 0, 0]
+        q[3:7] = quat / np.linalg.norm(quat)
+        q[7:] += rng.normal(0, 0.3, 25)
+        qpos.append(q)
+        qvel.append(rng.normal(0, 1.0, m.nv))
+        qacc.append(rng.normal(0, 1.0, m.nv))
+    return np.array(qpos), np.array(qvel), np.array(qacc)
+
+
+@pytest.fixture(scope="module")
+def states(mj_model, idx):
+    return _random_states(mj_model, idx, N_STATES)
+
+
+@pytest.fixture(scope="module")
+def ours(mx, idx, tables, states):
+    qpos, qvel, _ = states
+
+    @jax.jit
+    @jax.vmap
+    def f(qp, qv):
+        d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qp, qvel=qv))
+        c = D.centroidal(mx, d, idx, tables)
+        ft = X.feet(mx, d, idx, tables)
+        return c, ft, X.mixed(mx, d, idx, c, ft), D.omega_dot_bias(c)
+
+    return jax.tree.map(np.asarray, f(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)))
+
+
+def _c_data(m, qpos, qvel):
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    mujoco.mj_forward(m, d)
+    mujoco.mj_subtreeVel(m, d)
+    return d
+
+
+def _c_inertia_about_com(m, d):
+    """Independent float64 I_C = Σ R_i Ī_i R_iᵀ + m_i (|r|² E − r rᵀ) from MuJoCo C data."""
+    com = d.subtree_com[1]
+    I = np.zeros((3, 3))
+    for b in range(1, m.nbody):
+        R = d.ximat[b].reshape(3, 3)
+        r = d.xipos[b] - com
+        I += R @ np.diag(m.body_inertia[b]) @ R.T + m.body_mass[b] * (r @ r * np.eye(3) - np.outer(r, r))
+    return I
+
+
+def test_centroidal_matches_mujoco_c(mj_model, idx, states, ours):
+    c, ft, mm, _ = ours
+    for k, (qp, qv, _) in enumerate(zip(*states)):
+        d = _c_data(mj_model, qp, qv)
+        np.testing.assert_allclose(c.com[k], d.subtree_com[1], atol=POS_TOL)
+        np.testing.assert_allclose(c.com_vel[k], d.subtree_linvel[1], atol=MOMENTUM_TOL)
+        np.testing.assert_allclose(c.l_C[k], d.subtree_angmom[1], atol=MOMENTUM_TOL)
+        A = np.zeros((3, mj_model.nv))
+        mujoco.mj_angmomMat(mj_model, d, A, 1)
+        np.testing.assert_allclose(c.A_ang[k], A, atol=MATRIX_TOL)
+        R = d.xmat[1].reshape(3, 3)
+        # I_C is the base-rotation block of A (ω_B world = R ω_local), H_C its joint block
+        np.testing.assert_allclose(c.I_C[k], A[:, 3:6] @ R.T, atol=MATRIX_TOL)
+        np.testing.assert_allclose(c.I_C[k], _c_inertia_about_com(mj_model, d), atol=MATRIX_TOL)
+        np.testing.assert_allclose(c.H_C[k], A[:, 6:], atol=MATRIX_TOL)
+        np.testing.assert_allclose(c.omega_B[k], R @ qv[3:6], atol=MOMENTUM_TOL)
+        # seed eq. 5: l_C = I_C ω_B + H_C θ̇
+        np.testing.assert_allclose(c.I_C[k] @ c.omega_B[k] + c.H_C[k] @ qv[6:], c.l_C[k],
+                                   atol=MOMENTUM_TOL)
+        # J_ω = I_C⁻¹ H_C; Δω = ω_C − ω_B = J_ω θ̇
+        np.testing.assert_allclose(c.I_C[k] @ c.J_omega[k], c.H_C[k], atol=MATRIX_TOL)
+        for f in range(2):
+            jp, jr = np.zeros((3, mj_model.nv)), np.zeros((3, mj_model.nv))
+            mujoco.mj_jacSite(mj_model, d, jp, jr, idx.sole_site[f])
+            np.testing.assert_allclose(ft.J[k, f], np.vstack([jp, jr]), atol=MATRIX_TOL)
+            np.testing.assert_allclose(ft.pos[k, f], d.site_xpos[idx.sole_site[f]], atol=POS_TOL)
+
+
+def test_bias_terms_match_finite_differences(mj_model, idx, states, ours):
+    """J̇q̇ of the CoM and soles (mj_jacDot), c_m = l̇_C − A q̈, İ_C, J̇_ω θ̇: float64 FD in C."""
+    c, ft, _, jw_dot = ours
+    m = mj_model
+    for k, (qp, qv, qa) in enumerate(zip(*states)):
+        def at(eps):
+            q = qp.copy()
+            mujoco.mj_integratePos(m, q, qv, eps)
+            return _c_data(m, q, qv + eps * qa)
+
+        dp, dm, d0 = at(FD_EPS), at(-FD_EPS), at(0.0)
+        fd = lambda a, b: (a - b) / (2 * FD_EPS)
+        A = np.zeros((3, m.nv))
+        mujoco.mj_angmomMat(m, d0, A, 1)
+        Jc = np.zeros((3, m.nv))
+        mujoco.mj_jacSubtreeCom(m, d0, Jc, 1)
+        np.testing.assert_allclose(c.com_acc_bias[k], fd(dp.subtree_linvel[1], dm.subtree_linvel[1]) - Jc @ qa,
+                                   atol=RATE_TOL)
+        np.testing.assert_allclose(c.c_m[k], fd(dp.subtree_angmom[1], dm.subtree_angmom[1]) - A @ qa,
+                                   atol=RATE_TOL)
+        np.testing.assert_allclose(c.I_C_dot[k], fd(_c_inertia_about_com(m, dp), _c_inertia_about_com(m, dm)),
+                                   atol=RATE_TOL)
+        for f in range(2):
+            jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+            mujoco.mj_jacDot(m, d0, jp, jr, d0.site_xpos[idx.sole_site[f]], idx.foot_body[f])
+            np.testing.assert_allclose(ft.bias[k, f], np.concatenate([jp @ qv, jr @ qv]), atol=RATE_TOL)
+
+        # J̇_ω θ̇ from Δω = I_C⁻¹ l_C − ω_B (all float64 C quantities)
+        def dw(d):
+            R = d.xmat[1].reshape(3, 3)
+            return np.linalg.solve(_c_inertia_about_com(m, d), d.subtree_angmom[1]) - R @ d.qvel[3:6]
+        Jw = np.linalg.solve(_c_inertia_about_com(m, d0), A[:, 6:])
+        R = d0.xmat[1].reshape(3, 3)
+        # d/dt Δω = J_ω θ̈ + J̇_ω θ̇
+        np.testing.assert_allclose(jw_dot[k], fd(dw(dp), dw(dm)) - Jw @ qa[6:], atol=RATE_TOL)
+        del R
+
+
+def test_mixed_coordinates_identities(mj_model, idx, states, ours):
+    c, ft, mm, _ = ours
+    M = float(mj_model.body_mass.sum())
+    for k in range(N_STATES):
+        # M_M = TᵀMT = [[M E3, 0, 0], [0, I_C, H_C], [0, H_Cᵀ, M_θC]]
+        np.testing.assert_allclose(mm.M_M[k][:3, :3], M * np.eye(3), rtol=1e-5)
+        np.testing.assert_allclose(mm.M_M[k][:3, 3:], 0.0, atol=1e-5)
+        np.testing.assert_allclose(mm.M_M[k][3:6, 3:6], c.I_C[k], atol=1e-5)
+        np.testing.assert_allclose(mm.M_M[k][3:6, 6:], c.H_C[k], atol=1e-5)
+        # qvel = T q̇_M
+        np.testing.assert_allclose(mm.T[k] @ mm.qvel_M[k], states[1][k], atol=1e-5)
+        # base columns of J_k T = T_C2k = [[E, −[(r_k − r_C)×]], [0, E]]
+        r = ft.pos[k] - c.com[k]
+        for f in range(2):
+            S = np.array([[0, -r[f, 2], r[f, 1]], [r[f, 2], 0, -r[f, 0]], [-r[f, 1], r[f, 0], 0]])
+            expect = np.block([[np.eye(3), -S], [np.zeros((3, 3)), np.eye(3)]])
+            np.testing.assert_allclose(mm.C_T[k, f], expect, atol=1e-5)
+
+
+def test_gravity_cancels_in_mixed_joint_rows(mj_model, mx, idx, tables, states):
+    """At rest qfrc_bias is pure gravity; its mixed joint rows Tᵀg vanish (REFERENCE §1)."""
+    qpos = jnp.asarray(states[0][:4], jnp.float32)
+
+    @jax.jit
+    @jax.vmap
+    def joint_rows(qp):
+        d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qp))
+        c = D.centroidal(mx, d, idx, tables)
+        mm = X.mixed(mx, d, idx, c, X.feet(mx, d, idx, tables))
+        return mm.c_thetaC, d.qfrc_bias[6:]
+
+    rows, raw = joint_rows(qpos)
+    assert np.abs(raw).max() > 0.1  # gravity loads the joints in MuJoCo coordinates ...
+    np.testing.assert_allclose(rows, 0.0, atol=1e-5)  # ... but not in mixed coordinates
+
+
+def test_angular_momentum_gradient_finite(mx, idx, tables, states):
+    qp, qv = jnp.asarray(states[0][0], jnp.float32), jnp.asarray(states[1][0], jnp.float32)
+
+    def l_norm(qpos):
+        d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos, qvel=qv))
+        return jnp.sum(D.centroidal(mx, d, idx, tables).l_C ** 2)
+
+    g = jax.jit(jax.grad(l_norm))(qp)
+    assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
