@@ -35,6 +35,11 @@ CROSS_V_TOL = 1e-2
 # (λ²/σ²)² ≈ 1e-8; what is left is float32 rounding amplified by cond(JJᵀ) ~ 10–50
 # (measured ≤ 6e-6 relative on the Gaussian stacks used here).
 TASK_RTOL = 5e-5
+# x itself in the conflicting case: the conflicting directions of J_2 N_1 have rounding-level
+# singular values σ ~ 1e-6, which DLS still serves with gain σ/λ² (λ² ≈ 7e-5 here), moving x
+# by ~2e-3 relative inside the null space of both tasks (objectives unaffected, checked
+# separately at TASK_RTOL); the float64 reference drops those directions (rcond cut).
+CONFLICT_X_RTOL = 1e-2
 # g = 0 makes the level's A exactly 0: the result must match dropping it to rounding.
 GATE_DROP_ATOL = 1e-6
 # DCM-GI: REL_REG = 1e-6 of the mean diagonal plus float32 rounding of a 6×6 Cholesky
@@ -46,9 +51,6 @@ LIP_ATOL = 2e-5
 # Finite-difference check of schedule gradients (τ = 5 ms, h = 1e-4 s): float32 rounding of
 # O(1) gates ≈ eps/h ≈ 1e-3 /s against derivatives of O(50 /s); truncation h²σ'''/τ³ ≈ 1e-3.
 SCHED_FD_RTOL = 1e-2
-
-KEY = jax.random.PRNGKey(0)
-
 
 def _finite(tree) -> bool:
     return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(tree))
@@ -185,7 +187,7 @@ def test_plan_matches_eq14_and_dcm_continuity():
             + r_eos / (1 - np.exp(TSTEP / T_X)))
     np.testing.assert_allclose(plan.r_vrp_init, vrp0, atol=POS_ATOL)
 
-    ref = lambda t: dcm.dcm_reference(plan, t, T_STEP_START)
+    ref = jax.jit(lambda t: dcm.dcm_reference(plan, t, T_STEP_START))
     # At t' = 0 the DCM equals r_C0 (eq. 14 identity), continuous with the pre-step hold.
     x0, _ = ref(T_STEP_START)
     np.testing.assert_allclose(x0, R_C0, atol=POS_ATOL)
@@ -206,7 +208,7 @@ def test_plan_matches_eq14_and_dcm_continuity():
 
 def test_pre_shift_dcm_is_consistent():
     plan = _plan()
-    ref = lambda t: dcm.dcm_reference(plan, t, T_STEP_START, shift=SHIFT, t_shift_start=0.1)
+    ref = jax.jit(lambda t: dcm.dcm_reference(plan, t, T_STEP_START, shift=SHIFT, t_shift_start=0.1))
     x_init, dx_init = ref(0.05)
     np.testing.assert_allclose(x_init, R_C0 - SHIFT, atol=F32_TIGHT)
     np.testing.assert_allclose(dx_init, 0.0, atol=F32_TIGHT)
@@ -221,9 +223,9 @@ def test_pre_shift_dcm_is_consistent():
 
 def test_eq24_equals_eq26():
     plan = _plan()
-    k1, k2 = jax.random.split(KEY)
-    r_C = R_C0 + 0.01 * jax.random.normal(k1, (3,))
-    v_C = 0.1 * jax.random.normal(k2, (3,))
+    rng = np.random.default_rng(0)
+    r_C = R_C0 + jnp.asarray(0.01 * rng.standard_normal(3), jnp.float32)
+    v_C = jnp.asarray(0.1 * rng.standard_normal(3), jnp.float32)
     x_des, dx_des = dcm.dcm_reference(plan, 0.6, T_STEP_START)
     M, K_X = 7.0, 10.0
     r_X, dx_ref, a_ref = dcm.dcm_feedback(x_des, dx_des, r_C, v_C, K_X, plan.T_X)
@@ -276,8 +278,9 @@ def test_dcm_gradients_finite():
         x, dx = dcm.dcm_reference(plan, t, T_STEP_START, shift=SHIFT, t_shift_start=0.1)
         return jnp.sum(x) + jnp.sum(dx)
 
+    df = jax.jit(jax.grad(f, argnums=(0, 1, 2)))
     for t in (0.0, 0.1, 0.3, 0.5, 0.65, 0.8, 1.2):
-        assert _finite(jax.grad(f, argnums=(0, 1, 2))(Z_BAR, TSTEP, t))
+        assert _finite(df(Z_BAR, TSTEP, t))
 
 
 # ======================================================================================
@@ -328,6 +331,16 @@ def test_distribute_double_and_single_support():
     np.testing.assert_array_equal(F, 0.0)
 
 
+def test_distribute_jit_vmap_over_shares():
+    C = wrench.contact_map(R_FEET, R_COM)
+    ss = jnp.linspace(0.0, 1.0, 5)
+    F = jax.jit(jax.vmap(lambda s: wrench.distribute(C, wrench.double_support_weights(s), WRENCH)))(ss)
+    np.testing.assert_allclose(F @ C.T, jnp.broadcast_to(WRENCH, (5, 6)),
+                               atol=WRENCH_RTOL * float(jnp.linalg.norm(WRENCH)))
+    np.testing.assert_array_equal(F[0, :6], 0.0)
+    np.testing.assert_array_equal(F[-1, 6:], 0.0)
+
+
 def test_gravity_wrench_sign():
     G = wrench.gravity_wrench(7.0)
     np.testing.assert_allclose(G, [0, 0, 7.0 * 9.81, 0, 0, 0], rtol=F32_TIGHT)
@@ -365,14 +378,15 @@ def test_distribution_gradient_wrt_index_point_at_share_boundaries(sharpness):
         s = wrench.support_share(r_I, r1, r2, sharpness=sharpness)
         return wrench.distribute(C, wrench.double_support_weights(s), WRENCH)
 
+    jac_fn = jax.jit(jax.jacrev(F_of))
     for r_I in (r1, r2, 0.5 * (r1 + r2)):
-        jac = jax.jacrev(F_of)(r_I)
+        jac = jac_fn(r_I)
         assert _finite(jac)
         if sharpness is not None:  # the smooth clip keeps a non-zero gradient at the ends
             assert float(jnp.max(jnp.abs(jac))) > 0.0
     # Gradient w.r.t. the feet and the CoM too (single support).
-    g = jax.grad(lambda rf, rc: jnp.sum(wrench.distribute(
-        wrench.contact_map(rf, rc), jnp.array([1.0, 0.0]), WRENCH) ** 2), argnums=(0, 1))
+    g = jax.jit(jax.grad(lambda rf, rc: jnp.sum(wrench.distribute(
+        wrench.contact_map(rf, rc), jnp.array([1.0, 0.0]), WRENCH) ** 2), argnums=(0, 1)))
     assert _finite(g(R_FEET, R_COM))
 
 
@@ -384,12 +398,29 @@ N_DOF = 25
 ROWS = (12, 6, 3)
 
 
-def _random_stack(key, n=N_DOF, rows=ROWS):
-    keys = jax.random.split(key, 2 * len(rows) + 1)
-    Js = [jax.random.normal(keys[2 * i], (m, n)) for i, m in enumerate(rows)]
-    bs = [jax.random.normal(keys[2 * i + 1], (m,)) for i, m in enumerate(rows)]
-    xi = jax.random.normal(keys[-1], (n,))
-    return Js, bs, xi
+def _random_stack(seed, n=N_DOF, rows=ROWS, batch=()):
+    """Gaussian task stack (NumPy RNG: eager jax.random would dominate the test time)."""
+    rng = np.random.default_rng(seed)
+    f32 = lambda *shape: jnp.asarray(rng.standard_normal(batch + shape), jnp.float32)
+    Js = [f32(m, n) for m in rows]
+    bs = [f32(m) for m in rows]
+    return Js, bs, f32(n)
+
+
+_solve = jax.jit(tasks.prioritized_solve, static_argnames=("gate_mode", "refine"))
+_stacked = jax.jit(tasks.stacked_solve, static_argnames=("refine",))
+
+
+def _stack_loss(Js, bs, xi):
+    x = tasks.prioritized_solve([(J, b, 1.0) for J, b in zip(Js, bs)], xi)
+    return jnp.sum(x ** 2), x
+
+
+_stack_value_and_grad = jax.jit(jax.value_and_grad(_stack_loss, argnums=(0, 1), has_aux=True))
+_stacked_grad = jax.jit(jax.grad(lambda Js, bs, xi: jnp.sum(tasks.stacked_solve(
+    [(J, b, 1.0) for J, b in zip(Js, bs)], xi) ** 2)))
+_pinv_grad = jax.jit(jax.grad(
+    lambda J: jnp.sum(tasks.damped_pinv(J, jnp.sqrt(tasks.task_damping_sq(J))))))
 
 
 def _np_pinv(A):
@@ -397,8 +428,8 @@ def _np_pinv(A):
 
 
 def test_feasible_stack_equals_stacked_min_norm():
-    Js, bs, xi = _random_stack(KEY)
-    x = tasks.prioritized_solve([(J, b, 1.0) for J, b in zip(Js, bs)], xi)
+    Js, bs, xi = _random_stack(0)
+    x = _solve([(J, b, 1.0) for J, b in zip(Js, bs)], xi)
     for J, b in zip(Js, bs):
         np.testing.assert_allclose(J @ x, b, atol=TASK_RTOL * float(jnp.linalg.norm(b)))
     S = np.concatenate([np.asarray(J, np.float64) for J in Js])
@@ -406,17 +437,17 @@ def test_feasible_stack_equals_stacked_min_norm():
     Sp = _np_pinv(S)
     x_ref = Sp @ b + (np.eye(N_DOF) - Sp @ S) @ np.asarray(xi, np.float64)
     np.testing.assert_allclose(x, x_ref, atol=TASK_RTOL * np.linalg.norm(x_ref))
-    x_st = tasks.stacked_solve([(J, b_, 1.0) for J, b_ in zip(Js, bs)], xi)
+    x_st = _stacked([(J, b_, 1.0) for J, b_ in zip(Js, bs)], xi)
     np.testing.assert_allclose(x_st, x_ref, atol=TASK_RTOL * np.linalg.norm(x_ref))
 
 
 def test_conflicting_lower_task_keeps_priority():
-    Js, bs, xi = _random_stack(jax.random.PRNGKey(1), rows=(12, 6))
+    Js, bs, xi = _random_stack(1, rows=(12, 6))
     J1, b1 = Js[0], bs[0]
     # Level 2 repeats 3 rows of level 1 with different targets (infeasible together).
     J2 = jnp.concatenate([J1[:3], Js[1][:3]])
     b2 = jnp.concatenate([b1[:3] + 1.0, bs[1][:3]])
-    x = tasks.prioritized_solve([(J1, b1, 1.0), (J2, b2, 1.0)], xi)
+    x = _solve([(J1, b1, 1.0), (J2, b2, 1.0)], xi)
     np.testing.assert_allclose(J1 @ x, b1, atol=TASK_RTOL * float(jnp.linalg.norm(b1)))
     # Level 2 in least squares over the solution set of level 1 (float64 reference).
     A1, A2 = np.asarray(J1, np.float64), np.asarray(J2, np.float64)
@@ -427,30 +458,45 @@ def test_conflicting_lower_task_keeps_priority():
     P2 = np.linalg.pinv(A2N, rcond=1e-6)  # the 3 repeated rows vanish after projection
     x2 = x1 + P2 @ (np.asarray(b2, np.float64) - A2 @ x1)
     x_ref = x2 + (N1 - P2 @ A2N) @ np.asarray(xi, np.float64)
-    np.testing.assert_allclose(x, x_ref, atol=TASK_RTOL * np.linalg.norm(x_ref))
-    # Optimality: the level-2 residual is orthogonal to the freedom left by level 1.
     res2 = A2 @ np.asarray(x, np.float64) - np.asarray(b2, np.float64)
+    res2_ref = A2 @ x_ref - np.asarray(b2, np.float64)
+    # The least-squares objective of level 2 is attained ...
+    assert np.linalg.norm(res2) == pytest.approx(np.linalg.norm(res2_ref), rel=TASK_RTOL)
+    # ... and its residual is orthogonal to the freedom left by level 1 (optimality).
     assert np.linalg.norm(N1 @ A2.T @ res2) <= TASK_RTOL * np.linalg.norm(A2) * np.linalg.norm(res2)
     assert np.linalg.norm(res2[:3]) > 0.1  # the conflict is real
+    np.testing.assert_allclose(x, x_ref, atol=CONFLICT_X_RTOL * np.linalg.norm(x_ref))
 
 
 @pytest.mark.parametrize("mode", ["rows", "blend"])
 def test_zero_gate_equals_dropping_the_level(mode):
-    Js, bs, xi = _random_stack(jax.random.PRNGKey(2))
+    Js, bs, xi = _random_stack(2)
     full = [(J, b, 1.0) for J, b in zip(Js, bs)]
-    x_gated = tasks.prioritized_solve(full[:2] + [(Js[2], bs[2], 0.0)], xi, gate_mode=mode)
-    x_drop = tasks.prioritized_solve(full[:2], xi, gate_mode=mode)
+    x_gated = _solve(full[:2] + [(Js[2], bs[2], 0.0)], xi, gate_mode=mode)
+    x_drop = _solve(full[:2], xi, gate_mode=mode)
     np.testing.assert_allclose(x_gated, x_drop, atol=GATE_DROP_ATOL)
     # g = 1 in both modes is the same solve.
-    x_on = tasks.prioritized_solve(full, xi, gate_mode=mode)
-    x_rows = tasks.prioritized_solve(full, xi, gate_mode="rows")
+    x_on = _solve(full, xi, gate_mode=mode)
+    x_rows = _solve(full, xi, gate_mode="rows")
     np.testing.assert_allclose(x_on, x_rows, atol=GATE_DROP_ATOL)
     assert float(jnp.linalg.norm(x_on - x_drop)) > 1e-2  # the level does something
 
 
+def test_gate_modes_for_intermediate_gates():
+    """"blend" is affine in the gate of the last level; "rows" is already ~fully on at small g
+    (the switch sits near g ≈ λ/σ, i.e. ~6τ before a logistic gate's nominal boundary)."""
+    Js, bs, xi = _random_stack(5)
+    sol = lambda g, mode: _solve([(Js[0], bs[0], 1.0), (Js[1], bs[1], 1.0), (Js[2], bs[2], g)],
+                                 xi, gate_mode=mode)
+    x0, x1 = sol(0.0, "blend"), sol(1.0, "blend")
+    np.testing.assert_allclose(sol(0.3, "blend"), x0 + 0.3 * (x1 - x0), atol=GATE_DROP_ATOL * 10)
+    frac = float(jnp.linalg.norm(sol(0.02, "rows") - x0) / jnp.linalg.norm(x1 - x0))
+    assert frac > 0.9
+
+
 @pytest.mark.parametrize("case", ["duplicate_rows", "zero_row", "zero_matrix"])
 def test_rank_deficient_finite_value_and_gradient(case):
-    Js, bs, xi = _random_stack(jax.random.PRNGKey(3))
+    Js, bs, xi = _random_stack(3)
     J1 = Js[0]
     if case == "duplicate_rows":
         J1 = jnp.concatenate([J1[:6], J1[:6]])
@@ -461,21 +507,14 @@ def test_rank_deficient_finite_value_and_gradient(case):
     Js = [J1] + Js[1:]
     Js[2] = Js[2].at[1].set(Js[2][0])  # another duplicate at the last level
 
-    def loss(Js, bs):
-        x = tasks.prioritized_solve([(J, b, 1.0) for J, b in zip(Js, bs)], xi)
-        return jnp.sum(x ** 2), x
-
-    (val, x), grads = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(Js, bs)
+    (val, x), grads = _stack_value_and_grad(Js, bs, xi)
     assert _finite(x) and _finite(val) and _finite(grads)
-    g_st = jax.grad(lambda Js: jnp.sum(tasks.stacked_solve(
-        [(J, b, 1.0) for J, b in zip(Js, bs)], xi) ** 2))(Js)
-    assert _finite(g_st)
-    assert _finite(jax.grad(lambda J: jnp.sum(tasks.damped_pinv(J, 1e-3)))(J1))
+    assert _finite(_stacked_grad(Js, bs, xi))
+    assert _finite(_pinv_grad(J1))
 
 
 def test_jit_vmap_batch():
-    keys = jax.random.split(jax.random.PRNGKey(4), 8)
-    Js, bs, xi = jax.vmap(_random_stack)(keys)
+    Js, bs, xi = _random_stack(4, batch=(8,))
     gates = jnp.stack([jnp.ones(8), jnp.ones(8), jnp.linspace(0.0, 1.0, 8)], axis=1)
 
     @jax.jit

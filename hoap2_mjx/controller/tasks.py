@@ -5,9 +5,17 @@ Levels k = 1 … K in priority order, each J_k x = b_k (J_k: (m_k, n)). Recursio
 
   x_0 = 0,  N_0 = I,
   A_k = J_k N_{k−1},
-  x_k = x_{k−1} + A_k⁺ (b_k − J_k x_{k−1}),
-  N_k = N_{k−1} − A_k⁺ A_k,
+  x_k = x_{k−1} + N_{k−1} A_k⁺ (b_k − J_k x_{k−1}),
+  N_k = N_{k−1} − N_{k−1} A_k⁺ A_k,
   x   = x_K + N_K ξ.
+
+The extra left factor N_{k−1} is a no-op in exact arithmetic (A_k⁺ = N_{k−1}J_kᵀ(…) and
+N² = N), but in float32 it is what keeps strict priority: when a lower level conflicts
+with a higher one, A_k has singular values at the rounding level (~1e-6) in the conflicting
+directions, (AAᵀ + λ²)⁻¹r is then O(r/λ²) there, and Aᵀ of it is rounding noise of that size
+with a component in the range of the higher J's. Measured on random 25-DoF stacks with two
+conflicting levels: the higher task's relative residual was 0.7–2.8 with plain DLS,
+1e-2 with the refinement below, ~1e-6 with refinement and re-projection.
 
 A⁺ is the damped right inverse Aᵀ(AAᵀ + λ²I)⁻¹ (plus one iterated-Tikhonov refinement,
 below), computed by a Cholesky solve (no SVD, no plain (AAᵀ)⁻¹), so x is finite with finite
@@ -17,14 +25,19 @@ Gates g_k ∈ [0, 1] switch a level on/off (DESIGN §6.2: "damper off" removes t
 and enlarges the projector of the joint damper):
 * ``gate_mode="rows"`` (default): J_k, b_k are scaled by g_k. g = 0 gives A_k = 0, so x and
   N pass through *exactly* as if the level were dropped. For 0 < g ≪ 1 the level is still
-  almost fully on once g·σ(A_k) ≫ λ_k: the effective switch is a step near g ≈ λ_k/σ.
-* ``gate_mode="blend"``: x_k = x_{k−1} + g_k A_k⁺(…), N_k = N_{k−1} − g_k A_k⁺A_k, a convex
-  blend of "level on" and "level off", linear in g. Identical to "rows" at g ∈ {0, 1}.
+  almost fully on once g·σ(A_k) ≫ λ_k: the effective switch is a step near g ≈ λ_k/σ
+  (measured: half effect at g ≈ 2e-3 for a 3-row level of a random 25-DoF stack). Fed by a
+  logistic gate σ((t − t_b)/τ) this moves the boundary by ≈ τ·logit(2e-3) ≈ −6τ (earlier
+  on a rising edge, later on a falling one): a τ = 5 ms window gets ≈ 60 ms wider.
+* ``gate_mode="blend"``: the level's increments of x and N are multiplied by g_k, a
+  blend of "level on" and "level off", linear in g (affine for the last level), so a
+  smooth gate keeps its nominal timing. Identical to "rows" at g ∈ {0, 1}; prefer it when
+  τ > 0 (tuning).
 
 Damping (float32): λ_k² = lam_rel²·‖J_k‖_F² + lam_abs², taken from the *ungated* J_k (a
 purely relative λ of the gated rows would cancel the gate). lam_rel = 1e-3 (λ² = 1e-6 of
-the Frobenius energy ≥ 1e-6‖JJᵀ‖₂) so the Cholesky factorisation of an exactly singular
-JJᵀ cannot fail in float32: it failed (NaN) for ~20 % of random 12×25 duplicate-row stacks
+the Frobenius energy ≥ 1e-6‖JJᵀ‖₂, ~10× the float32 rounding of JJᵀ) so the Cholesky
+factorisation of an exactly singular JJᵀ stays positive definite: it failed (NaN) for ~20 % of random 12×25 duplicate-row stacks
 at lam_rel = 1e-4, never at ≥ 3e-4. Plain DLS at this λ leaves a relative residual of
 ~1e-4–3e-3 on feasible levels (λ²/σ² and leakage of lower levels and ξ through the inexact
 projectors), so each level does ``refine`` = 1 iterated-Tikhonov step with the same factor:
@@ -70,7 +83,7 @@ def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int) -> Array:
     Aᵀy_i is the damped solution with filter factors 1 − (λ²/(σ² + λ²))^(i+1) instead of
     σ²/(σ² + λ²): the bias of a feasible task drops from λ²/σ² to (λ²/σ²)^(i+1), while
     σ → 0 directions stay damped (filter → 0; gain max_σ f/σ = 0.5/λ plain, 0.79/λ for one
-refinement) and gradients stay finite.
+    refinement) and gradients stay finite.
     """
     G = _mm(A, A.T) + lam_sq * jnp.eye(A.shape[0], dtype=A.dtype)
     cf = cho_factor(G, lower=True)
@@ -83,7 +96,8 @@ refinement) and gradients stay finite.
 def damped_pinv(J: ArrayLike, lam: ArrayLike) -> Array:
     """Damped right pseudo-inverse  J⁺_λ = Jᵀ(JJᵀ + λ²I)⁻¹  (n, m), by Cholesky.
 
-    λ is absolute (units of J); λ > 0 makes it finite with finite gradients for any J.
+    λ is absolute (units of J). In float32 use λ ≳ 3e-4‖J‖_F (e.g. √``task_damping_sq(J)``):
+    a smaller λ lets the Cholesky factorisation of a singular JJᵀ fail (NaN).
     """
     J = jnp.asarray(J)
     return _refined_solve(J, jnp.asarray(lam) ** 2, J, 0).T
@@ -128,8 +142,9 @@ def prioritized_solve(
             w = g
         # A⁺r and A⁺A share one factorisation of AAᵀ + λ²I (one solve for [r, A]).
         y = _refined_solve(A, lam_sq, jnp.concatenate([r[:, None], A], axis=1), refine)
-        x = x + w * _mm(A.T, y[:, 0])
-        N = N - w * _mm(A.T, y[:, 1:])
+        # Left re-projection by N_{k−1} (a no-op in exact arithmetic, see module docstring).
+        x = x + w * _mm(N, _mm(A.T, y[:, 0]))
+        N = N - w * _mm(N, _mm(A.T, y[:, 1:]))
     if xi is not None:
         x = x + _mm(N, jnp.asarray(xi))
     return x

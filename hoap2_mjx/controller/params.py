@@ -1,0 +1,94 @@
+"""Controller parameters (float pytrees: grad / vmap / optax apply) and static options."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+
+from hoap2_mjx.controller.schedule import GainSchedule
+
+
+def _pytree(cls):
+    return jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(cls))
+
+
+@_pytree
+class StepParams:
+    """The single fast step (paper §5.1, DESIGN §2, §6.1). Right foot swings, left stands.
+
+    t_start [s]: step start; duration [s]: T_step; length [m]: along +x; apex [m]: swing
+    height above the start; descent [s]: duration of the downward quintic (rise = duration −
+    descent); com_shift_y [m]: CoM pre-shift toward the stance foot over [t_shift_start,
+    t_start] so that eq. 14's r_vrp_init lies inside the stance sole.
+    """
+
+    t_start: float = 0.5
+    duration: float = 0.3
+    length: float = 0.15
+    apex: float = 0.05
+    descent: float = 0.09
+    com_shift_y: float = 0.015
+    t_shift_start: float = 0.0
+
+
+@_pytree
+class SwingGains:
+    """Swing-foot PD (eq. 22): K_pS, K_oS position/orientation; K_vS, K_ωS velocity."""
+
+    K_p: float = 1000.0
+    K_o: float = 1000.0
+    K_v: float = 60.0
+    K_w: float = 60.0
+
+
+@_pytree
+class HoldGains:
+    """Top-priority joint PD on the joints the lab's 20-DoF model lacks (waist, wrists, neck):
+    θ̈ = K_p (θ_0 − θ) − K_d θ̇ (critically damped at 20 rad/s)."""
+
+    K_p: float = 400.0
+    K_d: float = 40.0
+
+
+@_pytree
+class TouchdownParams:
+    """Touchdown detector (DESIGN §6.5): arms after the swing sole's normal force stayed below
+    `threshold` [N] for `arm_time` [s]; the first crossing latches t_td; if nothing is detected
+    by step end + `fallback` [s] the contact switches by time (flagged)."""
+
+    threshold: float = 2.0
+    arm_time: float = 0.02
+    fallback: float = 0.1
+
+
+@_pytree
+class ControllerParams:
+    step: StepParams = dataclasses.field(default_factory=StepParams)
+    swing: SwingGains = dataclasses.field(default_factory=SwingGains)
+    hold: HoldGains = dataclasses.field(default_factory=HoldGains)
+    touchdown: TouchdownParams = dataclasses.field(default_factory=TouchdownParams)
+    schedule: GainSchedule = dataclasses.field(default_factory=GainSchedule)
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerOptions:
+    """Static (trace-time) structure of the controller.
+
+    dcm_gi_index: "dcm" (measured DCM, the name DCM-GI) or "vrp" (reference VRP, the lab's
+      walking code) as the index point of the support share.
+    torque: "exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32, drops J_B2Cᵀ ṗ_ref).
+    hold_extra_joints: hold waist, wrists and neck with the top-priority PD (DESIGN §6.8).
+    priority: "hierarchical" (strict priority, eq. 21) or "stacked" (REFERENCE §5.2).
+    """
+
+    dcm_gi_index: str = "dcm"
+    torque: str = "exact"
+    hold_extra_joints: bool = True
+    priority: str = "hierarchical"
+
+    def __post_init__(self):
+        for name, allowed in (("dcm_gi_index", ("dcm", "vrp")), ("torque", ("exact", "paper")),
+                              ("priority", ("hierarchical", "stacked"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"controller option {name}={getattr(self, name)!r}: expected one of {allowed}")

@@ -1,0 +1,169 @@
+"""The whole-body torque controller, one control tick (seed eq. 21-31).
+
+Per tick, from the measured state (mjx.Data after the position and velocity stages):
+  1. centroidal and mixed-coordinate quantities (dynamics, mixed);
+  2. gains from the schedule at (t, t_td) (schedule.gains_at);
+  3. commands: DCM feedback → v̇_C,ref (eq. 25-26); base PD → ω̇_B,ref (eq. 23); swing PD
+     → V̇_S,ref (eq. 22); RAA damper Δω̇_ref = −D_ω Δω (eq. 28);
+  4. joint accelerations by priority (eq. 21): [hold joints] → contact (stance feet do not
+     accelerate) → swing foot → RAA (gated, active only in post-impact I) → joint damper
+     ξ = −D_θ θ̇ (eq. 30) in the remaining null space;
+  5. momentum reference L̇_C,ref = A_M q̈_M,ref + Ȧ_M q̇_M (DESIGN §6.2) and DCM-GI (eq. 12);
+  6. torque from the joint rows of the mixed EoM (eq. 31, exact), clipped to the motor limits.
+
+Δω̇ reading (DESIGN §1, REFERENCE §12.2): the lab's, Δω̇ ≡ d/dt(J_ω θ̇), so the RAA row is
+J_ω θ̈ = Δω̇_ref − J̇_ω θ̇ and the damper gives a pure exponential decay dΔω/dt = −D_ω Δω
+(tested). The momentum reference is consistent by construction (step 5 evaluates l̇_C of the
+commanded q̈_M exactly), which equals I_C(ω̇_B,ref + Δω̇_ref) + İ_C ω_C whenever the RAA row holds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from hoap2_mjx import dynamics, mixed
+from hoap2_mjx.controller import dcm, schedule, swing, tasks, wrench
+from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
+from hoap2_mjx.model import LEFT, RIGHT, ModelIndex
+
+Array = jax.Array
+G = 9.81
+
+
+def quat_error(q_des: Array, q: Array) -> Array:
+    """Vector part of q_des ⊗ q⁻¹ (world frame): w v_d − w_d v − v_d × v (REFERENCE §2).
+
+    ≈ half the rotation angle (sin(θ/2) axis): the gains act on it as the lab's do.
+    """
+    w, v = q[0], q[1:]
+    wd, vd = q_des[0], q_des[1:]
+    e = w * vd - wd * v - jnp.cross(vd, v)
+    return jnp.where(wd * w + vd @ v < 0, -e, e)  # shortest way round
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """Per-rollout constants derived from the initial state and the step parameters."""
+
+    dcm: dcm.StepPlan
+    shift: Array  # (3,) CoM pre-shift
+    swing_start: Array  # (3,) right sole at t = 0
+    swing_goal: Array  # (3,) right sole target on the nominal floor
+    quat_base: Array  # (4,) desired torso attitude = initial
+    quat_swing: Array  # (4,) desired swing-foot attitude = initial
+    theta0: Array  # (25,) initial joint angles (held joints' targets)
+    landing_heel_x: Array  # () nominal landing heel x (obstacle placement)
+
+
+def make_plan(m: mjx.Model, d: mjx.Data, idx: ModelIndex, params: ControllerParams,
+              tables: dynamics.BodyTables) -> Plan:
+    """DCM plan of eq. 13-16 on t' = t − t_start (DESIGN §6.1), from the state at t = 0."""
+    st = params.step
+    c = dynamics.centroidal(m, d, idx, tables)
+    sole = d.site_xpos[idx.sole_site]
+    goal = sole[RIGHT] + jnp.array([1.0, 0.0, 0.0]) * st.length
+    goal = goal.at[2].set(0.0)
+    r_a = 0.5 * (sole[LEFT] + goal)
+    r_a = r_a.at[2].set(0.0)
+    shift = jnp.array([0.0, 1.0, 0.0]) * st.com_shift_y
+    z_bar = c.com[2]
+    plan = dcm.plan_step(c.com + shift, r_a, z_bar, st.duration, G)
+    heel = goal[0] - idx.sole_half_extent[0]
+    return Plan(dcm=plan, shift=shift, swing_start=sole[RIGHT], swing_goal=goal,
+                quat_base=d.xquat[idx.torso_body], quat_swing=d.xquat[idx.foot_body[RIGHT]],
+                theta0=d.qpos[idx.joint_qadr], landing_heel_x=heel)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Command:
+    """What one tick computed (all world frame)."""
+
+    tau: Array  # (25,) clipped torque
+    tau_raw: Array  # (25,) before clipping
+    qacc_M: Array  # (31,) q̈_M,ref = (v̇_C, ω̇_B, θ̈)
+    F: Array  # (12,) DCM-GI foot wrenches (f, n about the sole point) L, R
+    Ldot: Array  # (6,) L̇_C,ref
+    share: Array  # () left-foot share s
+    r_X: Array  # (3,) measured DCM
+    r_X_des: Array  # (3,)
+    r_vrp: Array  # (3,) reference VRP
+    swing_des: Array  # (3,) desired swing sole position
+    gains: schedule.Gains
+    cent: dynamics.Centroidal
+    feet: mixed.Feet
+    right_contact: Array  # () controller's contact state of the swing foot (0/1)
+
+
+def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTables,
+            params: ControllerParams, plan: Plan, touched: Array, t_td: Array,
+            opts: ControllerOptions = ControllerOptions()) -> Command:
+    """One tick of the whole-body controller (module docstring). Pure; jit/vmap/grad-safe."""
+    st, sw, hp = params.step, params.swing, params.hold
+    t = d.time
+    c = dynamics.centroidal(m, d, idx, tables)
+    ft = mixed.feet(m, d, idx, tables)
+    mm = mixed.mixed(m, d, idx, c, ft)
+    gn = schedule.gains_at(params.schedule, t, jax.lax.stop_gradient(t_td))
+    theta, dtheta = d.qpos[idx.joint_qadr], d.qvel[idx.joint_dadr]
+    n = theta.shape[0]
+
+    # --- commands (eq. 22-26, 28)
+    r_X_des, dr_X_des = dcm.dcm_reference(plan.dcm, t, st.t_start, plan.shift, st.t_shift_start)
+    r_X, dr_X_ref, a_C = dcm.dcm_feedback(r_X_des, dr_X_des, c.com, c.com_vel, gn.K_X, plan.dcm.T_X)
+    r_vrp = dcm.vrp_ref(r_X, dr_X_ref, plan.dcm.T_X)
+    dw_B = gn.K_oB * quat_error(plan.quat_base, d.xquat[idx.torso_body]) - gn.K_wB * c.omega_B
+    Vdot_M = jnp.concatenate([a_C, dw_B])
+    p_des, v_des, a_des = swing.swing_reference(t, st.t_start, st.duration, st.duration - st.descent,
+                                                plan.swing_start, plan.swing_goal, st.apex)
+    twist_R = ft.twist[RIGHT]
+    acc_S = jnp.concatenate([
+        a_des + sw.K_v * (v_des - twist_R[:3]) + sw.K_p * (p_des - ft.pos[RIGHT]),
+        sw.K_o * quat_error(plan.quat_swing, d.xquat[idx.foot_body[RIGHT]]) - sw.K_w * twist_R[3:],
+    ])
+    d_omega = c.J_omega @ dtheta  # Δω = J_ω θ̇
+    ddomega_ref = -gn.D_omega * d_omega  # eq. 28
+
+    # --- joint accelerations by priority (eq. 21); right foot: contact before the step and
+    # after the latched touchdown, swing task in between (rows blended by the contact flag)
+    rc = jnp.where(t < st.t_start, 1.0, touched)
+    base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot_M) + mm.h  # foot acc. from V̇_M and q̇
+    J_c = jnp.concatenate([mm.J_cM[LEFT], rc * mm.J_cM[RIGHT]])
+    b_c = jnp.concatenate([-base_acc[LEFT], -rc * base_acc[RIGHT]])
+    levels = []
+    if opts.hold_extra_joints:
+        S_h = jnp.eye(n)[idx.held_joints]
+        b_h = hp.K_p * (plan.theta0 - theta)[idx.held_joints] - hp.K_d * dtheta[idx.held_joints]
+        levels.append((S_h, b_h, 1.0))
+    levels += [
+        (J_c, b_c, 1.0),
+        (mm.J_cM[RIGHT], acc_S - base_acc[RIGHT], 1.0 - rc),
+        (c.J_omega, ddomega_ref - dynamics.omega_dot_bias(c), gn.raa_gate),
+    ]
+    xi = -gn.D_theta * dtheta  # eq. 30
+    solve = tasks.prioritized_solve if opts.priority == "hierarchical" else tasks.stacked_solve
+    ddtheta = solve(levels, xi) if opts.priority == "stacked" else solve(levels, xi, gate_mode="blend")
+    qacc_M = jnp.concatenate([Vdot_M, ddtheta])
+
+    # --- momentum reference and DCM-GI (eq. 3, 12; DESIGN §6.2, §6.7)
+    dl_C = c.I_C @ dw_B + c.H_C @ ddtheta + c.c_m
+    Ldot = jnp.concatenate([c.mass * a_C, dl_C])
+    r_I = r_X if opts.dcm_gi_index == "dcm" else r_vrp
+    s = wrench.support_share(r_I[:2], ft.pos[LEFT, :2], ft.pos[RIGHT, :2])
+    a = jnp.stack([1.0 - rc + rc * s, rc * (1.0 - s)])
+    C_c = wrench.contact_map(ft.pos, c.com)
+    F = wrench.distribute(C_c, a, Ldot + wrench.gravity_wrench(c.mass, G))
+
+    # --- torque, eq. 31: τ = H_Cᵀ ω̇_B + M_θC θ̈ + c_θC − J_cMᵀ F (joint rows, exact)
+    tau = mm.M_M[6:, :] @ qacc_M + mm.c_thetaC - jnp.einsum("kij,ki->j", mm.J_cM, F.reshape(2, 6))
+    if opts.torque == "paper":
+        tau = tau - c.J_com[:, idx.joint_dadr].T @ (c.mass * a_C)  # eq. 32 drops J_B2Cᵀ ṗ_ref
+    lim = jnp.asarray(idx.torque_limit)
+    return Command(tau=jnp.clip(tau, -lim, lim), tau_raw=tau, qacc_M=qacc_M, F=F, Ldot=Ldot,
+                   share=s, r_X=r_X, r_X_des=r_X_des, r_vrp=r_vrp, swing_des=p_des, gains=gn,
+                   cent=c, feet=ft, right_contact=rc)

@@ -1,0 +1,114 @@
+"""Fall criterion, survival and per-rollout metrics (DESIGN §6.6, §6.13).
+
+Thresholds live in one frozen block (`FallCriteria`), are written next to every result and are
+never tuned to get an answer. Metrics accumulate in the scan carry (`MetricsAcc`); `finalize`
+turns the accumulator and the final state into a flat dict of per-rollout values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+class Cause(enum.IntEnum):
+    """Failure cause of a rollout (first one wins)."""
+
+    NONE = 0
+    TORSO_LOW = 1  # torso below height_ratio × its initial height
+    TILT = 2  # torso tilted past max_tilt
+    BODY_CONTACT = 3  # knee / hand / head / torso corner within clearance of the ground
+    FLIGHT = 4  # both soles unloaded for longer than max_flight after touchdown
+    DIVERGED = 5  # NaN/Inf in the state
+    NOT_SETTLED = 6  # no fall, but not at rest with the DCM inside the support at the end
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FallCriteria:
+    """height_ratio: torso height fraction of its initial height; max_tilt_deg: torso tilt;
+    clearance [m]: fall-site distance to the ground below it; max_flight [s]: both soles
+    unloaded after touchdown; unloaded_force [N]: "unloaded" threshold; final_speed [m/s]:
+    ‖ṙ_C‖ bound at the end; (the DCM must also be inside the support polygon at the end)."""
+
+    height_ratio: float = 0.6
+    max_tilt_deg: float = 45.0
+    clearance: float = 0.01
+    max_flight: float = 0.05
+    unloaded_force: float = 2.0
+    final_speed: float = 0.05
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class MetricsAcc:
+    fallen: Array  # bool
+    t_fall: Array
+    cause: Array  # int32 Cause
+    flight_time: Array
+    peak_lC: Array  # max |l_C| after touchdown
+    peak_lC_pre: Array  # max |l_C| before touchdown
+    min_cop_margin: Array  # min over loaded steps of the whole-body CoP margin [m]
+    sat_sum: Array  # Σ fraction of saturated joints
+    n_steps: Array
+    max_joint_speed: Array
+    range_violation_steps: Array
+    max_swing_slip: Array  # horizontal speed of the loaded swing sole after touchdown
+    peak_force: Array  # peak swing-sole normal force in the first 10 ms after touchdown
+
+
+def init_acc(dtype=jnp.float32) -> MetricsAcc:
+    z = jnp.zeros((), dtype)
+    return MetricsAcc(fallen=jnp.zeros((), bool), t_fall=jnp.full((), jnp.inf, dtype),
+                      cause=jnp.zeros((), jnp.int32), flight_time=z, peak_lC=z, peak_lC_pre=z,
+                      min_cop_margin=jnp.full((), jnp.inf, dtype), sat_sum=z, n_steps=z,
+                      max_joint_speed=z, range_violation_steps=z, max_swing_slip=z, peak_force=z)
+
+
+def fall_cause(fc: FallCriteria, torso_z: Array, torso_z0: Array, torso_Rzz: Array,
+               site_clear: Array, flight_time: Array, finite: Array) -> Array:
+    """Cause code of a fall at this step (Cause.NONE if none), first criterion wins."""
+    cos_max = jnp.cos(jnp.deg2rad(fc.max_tilt_deg))
+    conds = [~finite, torso_z < fc.height_ratio * torso_z0, torso_Rzz < cos_max,
+             jnp.any(site_clear < fc.clearance), flight_time > fc.max_flight]
+    codes = [Cause.DIVERGED, Cause.TORSO_LOW, Cause.TILT, Cause.BODY_CONTACT, Cause.FLIGHT]
+    cause = jnp.int32(Cause.NONE)
+    for cond, code in zip(reversed(conds), reversed(codes)):
+        cause = jnp.where(cond, jnp.int32(code), cause)
+    return cause
+
+
+def update_acc(acc: MetricsAcc, fc: FallCriteria, *, t, dt, cause_now, touched, t_td,
+               foot_force, l_C_norm, cop_margin, sat_frac, joint_speed, range_violation,
+               swing_slip) -> MetricsAcc:
+    """Accumulate one step (after a fall the accumulator freezes except for step counts)."""
+    alive = ~acc.fallen
+    new_fall = alive & (cause_now != Cause.NONE)
+    both_unloaded = jnp.all(foot_force < fc.unloaded_force)
+    flight = jnp.where(touched & both_unloaded, acc.flight_time + dt, 0.0)
+    loaded = jnp.any(foot_force > fc.unloaded_force)
+    upd = lambda new, old: jnp.where(alive, new, old)
+    early = touched & (t < t_td + 0.01)
+    return MetricsAcc(
+        fallen=acc.fallen | new_fall,
+        t_fall=jnp.where(new_fall, t, acc.t_fall),
+        cause=jnp.where(new_fall, cause_now, acc.cause),
+        flight_time=flight,
+        peak_lC=upd(jnp.where(touched, jnp.maximum(acc.peak_lC, l_C_norm), acc.peak_lC), acc.peak_lC),
+        peak_lC_pre=upd(jnp.where(touched, acc.peak_lC_pre, jnp.maximum(acc.peak_lC_pre, l_C_norm)),
+                        acc.peak_lC_pre),
+        min_cop_margin=upd(jnp.where(loaded, jnp.minimum(acc.min_cop_margin, cop_margin),
+                                     acc.min_cop_margin), acc.min_cop_margin),
+        sat_sum=acc.sat_sum + jnp.where(alive, sat_frac, 0.0),
+        n_steps=acc.n_steps + jnp.where(alive, 1.0, 0.0),
+        max_joint_speed=upd(jnp.maximum(acc.max_joint_speed, joint_speed), acc.max_joint_speed),
+        range_violation_steps=acc.range_violation_steps + jnp.where(alive & range_violation, 1.0, 0.0),
+        max_swing_slip=upd(jnp.maximum(acc.max_swing_slip, swing_slip), acc.max_swing_slip),
+        peak_force=upd(jnp.where(early, jnp.maximum(acc.peak_force, foot_force[1]), acc.peak_force),
+                       acc.peak_force),
+    )
