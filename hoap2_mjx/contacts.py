@@ -2,9 +2,9 @@
 
 The scene's only contacts are the 12 explicit sole pairs (model.py), so contact k is pair k,
 with a static efc address. Pyramidal cone, condim 3: rows f_1..f_4 ≥ 0 with normal force
-Σ f_i and tangential (f_1 − f_2) μ, (f_3 − f_4) μ (MuJoCo's pyramid decoding). Forces act on the
-robot (geom2 = sole sphere): the contact frame's first axis is the normal from geom1 (floor /
-obstacle) towards geom2.
+Σ f_i and tangential (f_1 − f_2) μ, (f_3 − f_4) μ (MuJoCo's pyramid decoding). Returned forces
+act on the robot: the contact normal points from the contact's geom1 to geom2, and MJX orders
+sphere-box pairs as (sphere, box), so those frames are flipped.
 """
 
 from __future__ import annotations
@@ -48,7 +48,11 @@ def contact_forces(m: mjx.Model, d: mjx.Data, idx: ModelIndex, sole_pos: Array) 
     mu = c.friction[:, :2]
     local = jnp.stack([rows.sum(-1), (rows[:, 0] - rows[:, 1]) * mu[:, 0],
                        (rows[:, 2] - rows[:, 3]) * mu[:, 1]], -1)
-    frame = c.frame  # (ncon, 3, 3): rows = normal, tangent1, tangent2 (world)
+    # rows = normal, tangent1, tangent2 (world); the normal points from the contact's geom1 to
+    # geom2 and MJX may order a pair (sphere, box): flip so that it points into the robot
+    sole = jnp.asarray(idx.sole_geoms.ravel())
+    on_robot = jnp.where(jnp.any(c.geom[:, 1:2] == sole[None], -1), 1.0, -1.0)
+    frame = c.frame * on_robot[:, None, None]
     force = jnp.einsum("ki,kij->kj", local, frame)
     onehot = jnp.asarray(np.eye(2)[idx.pair_foot])  # (ncon, 2)
     foot_force = onehot.T @ local[:, 0]

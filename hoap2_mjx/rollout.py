@@ -118,7 +118,7 @@ def _signals(d, cmd: wbc.Command, cf: contacts.ContactForces, det: Detector, cop
                 dcm=cmd.r_X, dcm_des=cmd.r_X_des, vrp_ref=cmd.r_vrp, l_C=cmd.cent.l_C,
                 delta_omega=cmd.cent.delta_omega, cop=cop, cop_feet=cop_feet,
                 foot_force=cf.foot_force, foot_pos=cmd.feet.pos, swing_des=cmd.swing_des,
-                tau=cmd.tau, share=cmd.share, K_X=cmd.gains.K_X, K_oB=cmd.gains.K_oB,
+                tau=cmd.tau, F_ref=cmd.F, share=cmd.share, K_X=cmd.gains.K_X, K_oB=cmd.gains.K_oB,
                 K_wB=cmd.gains.K_wB, raa_gate=cmd.gains.raa_gate, touched=det.touched)
 
 

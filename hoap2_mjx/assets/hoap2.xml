@@ -153,10 +153,10 @@
                       <!-- Webots touch-sensor plate, 0.02 kg solid box, welded to the foot -->
                       <inertial mass="0.02" pos="0 0 0" diaginertia="6.78e-06 1.51e-05 2.113e-05"/>
                       <geom type="box" size="0.047 0.031 0.0075" material="dark"/>
-                      <geom name="l_sole_hl" class="sole" pos="-0.042 0.026 -0.0025"/>
-                      <geom name="l_sole_hr" class="sole" pos="-0.042 -0.026 -0.0025"/>
-                      <geom name="l_sole_tl" class="sole" pos="0.042 0.026 -0.0025"/>
-                      <geom name="l_sole_tr" class="sole" pos="0.042 -0.026 -0.0025"/>
+                      <geom name="l_sole_hl" class="sole" pos="-0.047 0.031 -0.0025"/>
+                      <geom name="l_sole_hr" class="sole" pos="-0.047 -0.031 -0.0025"/>
+                      <geom name="l_sole_tl" class="sole" pos="0.047 0.031 -0.0025"/>
+                      <geom name="l_sole_tr" class="sole" pos="0.047 -0.031 -0.0025"/>
                     </body>
                   </body>
                 </body>
@@ -208,10 +208,10 @@
                       <!-- right plate: not given in Webots; the same 0.02 kg solid box as the left -->
                       <inertial mass="0.02" pos="0 0 0" diaginertia="6.78e-06 1.51e-05 2.113e-05"/>
                       <geom type="box" size="0.047 0.031 0.0075" material="dark"/>
-                      <geom name="r_sole_hl" class="sole" pos="-0.042 0.026 -0.0025"/>
-                      <geom name="r_sole_hr" class="sole" pos="-0.042 -0.026 -0.0025"/>
-                      <geom name="r_sole_tl" class="sole" pos="0.042 0.026 -0.0025"/>
-                      <geom name="r_sole_tr" class="sole" pos="0.042 -0.026 -0.0025"/>
+                      <geom name="r_sole_hl" class="sole" pos="-0.047 0.031 -0.0025"/>
+                      <geom name="r_sole_hr" class="sole" pos="-0.047 -0.031 -0.0025"/>
+                      <geom name="r_sole_tl" class="sole" pos="0.047 0.031 -0.0025"/>
+                      <geom name="r_sole_tr" class="sole" pos="0.047 -0.031 -0.0025"/>
                     </body>
                   </body>
                 </body>

@@ -19,8 +19,15 @@ class StepParams:
 
     t_start [s]: step start; duration [s]: T_step; length [m]: along +x; apex [m]: swing
     height above the start; descent [s]: duration of the downward quintic (rise = duration −
-    descent); com_shift_y [m]: CoM pre-shift toward the stance foot over [t_shift_start,
-    t_start] so that eq. 14's r_vrp_init lies inside the stance sole.
+    descent); com_shift_x, com_shift_y [m]: CoM pre-shift (quintic over [t_shift_start,
+    t_start]) so that eq. 14's r_vrp_init lies well inside the stance sole.
+
+    Pre-shift (DESIGN §6.1, measured in this replica): with no shift r_vrp_init is 7.5 mm outside
+    the stance sole's inner edge (y); during the swing descent the swing leg's reaction asks the
+    stance CoP for ~29 mm behind the VRP (x). With (0.02, 0.02) r_vrp_init,y = 23 mm (15 mm
+    inside the inner edge) and r_vrp_init,x = 7 mm ahead of the sole centre, leaving room for the
+    heel-ward swing reaction; with no x shift the paper's 0.09 s descent tips the stance foot
+    over its heel-inner corner (tested: flat step falls; with the shift it survives).
     """
 
     t_start: float = 0.5
@@ -28,7 +35,8 @@ class StepParams:
     length: float = 0.15
     apex: float = 0.05
     descent: float = 0.09
-    com_shift_y: float = 0.015
+    com_shift_x: float = 0.02
+    com_shift_y: float = 0.02
     t_shift_start: float = 0.0
 
 
@@ -80,12 +88,19 @@ class ControllerOptions:
     torque: "exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32, drops J_B2Cᵀ ṗ_ref).
     hold_extra_joints: hold waist, wrists and neck with the top-priority PD (DESIGN §6.8).
     priority: "hierarchical" (strict priority, eq. 21) or "stacked" (REFERENCE §5.2).
+    cop_margin: None = plain DCM-GI (no unilateral limit); a float [m] = clip each foot's
+      CoP into its sole rectangle shrunk by this margin (REFERENCE §3's CoP limiter). The
+      clipped moment is what the torque then asks of the ground; the unrealised part of the
+      commanded motion shows up as base rotation, which the compliant base gains allow.
     """
 
     dcm_gi_index: str = "dcm"
     torque: str = "exact"
     hold_extra_joints: bool = True
     priority: str = "hierarchical"
+    cop_margin: float | None = 0.005
+    raa_damping: float = 1e-3
+    raa_axes: tuple = (1.0, 1.0, 1.0)
 
     def __post_init__(self):
         for name, allowed in (("dcm_gi_index", ("dcm", "vrp")), ("torque", ("exact", "paper")),

@@ -64,7 +64,7 @@ LAM_REL: float = 1e-3
 LAM_ABS: float = 1e-4
 REFINE: int = 1
 
-Task = tuple[ArrayLike, ArrayLike, ArrayLike]  # (J (m, n), b (m,), gate ())
+Task = tuple  # (J (m, n), b (m,), gate ()) or (J, b, gate, lam_rel)
 
 
 def _mm(a: Array, b: Array) -> Array:
@@ -128,10 +128,13 @@ def prioritized_solve(
     dtype = jnp.result_type(*[jnp.asarray(t[0]) for t in tasks])
     x = jnp.zeros((n,), dtype)
     N = jnp.eye(n, dtype=dtype)
-    for J, b, g in tasks:
+    for task in tasks:
+        J, b, g = task[:3]
         J = jnp.asarray(J)
         b = jnp.asarray(b)
-        lam_sq = task_damping_sq(J, lam_rel, lam_abs)
+        # optional 4th element: this level's own lam_rel (a task of weak authority, e.g.
+        # the RAA through light arms, is damped more so that it never asks for huge motions)
+        lam_sq = task_damping_sq(J, task[3] if len(task) > 3 else lam_rel, lam_abs)
         r = b - _mm(J, x)
         A = _mm(J, N)
         if gate_mode == "rows":
@@ -162,6 +165,7 @@ def stacked_solve(
     the damping when every level is feasible and S has full row rank; no strict priority
     otherwise. λ² = lam_rel²‖S_ungated‖_F² + lam_abs².
     """
+    tasks = [t[:3] for t in tasks]
     S0 = jnp.concatenate([jnp.asarray(J) for J, _, _ in tasks], axis=0)
     gs = jnp.concatenate(
         [jnp.broadcast_to(jnp.asarray(g, S0.dtype), (jnp.asarray(J).shape[0],)) for J, _, g in tasks])

@@ -70,7 +70,7 @@ def make_plan(m: mjx.Model, d: mjx.Data, idx: ModelIndex, params: ControllerPara
     goal = goal.at[2].set(0.0)
     r_a = 0.5 * (sole[LEFT] + goal)
     r_a = r_a.at[2].set(0.0)
-    shift = jnp.array([0.0, 1.0, 0.0]) * st.com_shift_y
+    shift = jnp.stack([st.com_shift_x, st.com_shift_y, 0.0 * st.com_shift_y])
     z_bar = c.com[2]
     plan = dcm.plan_step(c.com + shift, r_a, z_bar, st.duration, G)
     heel = goal[0] - idx.sole_half_extent[0]
@@ -98,6 +98,7 @@ class Command:
     cent: dynamics.Centroidal
     feet: mixed.Feet
     right_contact: Array  # () controller's contact state of the swing foot (0/1)
+    cop_clipped: Array  # (2,) the CoP limiter changed this foot's wrench
 
 
 def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTables,
@@ -135,6 +136,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot_M) + mm.h  # foot acc. from V̇_M and q̇
     J_c = jnp.concatenate([mm.J_cM[LEFT], rc * mm.J_cM[RIGHT]])
     b_c = jnp.concatenate([-base_acc[LEFT], -rc * base_acc[RIGHT]])
+    raa_axes = jnp.asarray(opts.raa_axes, dtype=theta.dtype)
     levels = []
     if opts.hold_extra_joints:
         S_h = jnp.eye(n)[idx.held_joints]
@@ -143,7 +145,8 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     levels += [
         (J_c, b_c, 1.0),
         (mm.J_cM[RIGHT], acc_S - base_acc[RIGHT], 1.0 - rc),
-        (c.J_omega, ddomega_ref - dynamics.omega_dot_bias(c), gn.raa_gate),
+        (c.J_omega * raa_axes[:, None], (ddomega_ref - dynamics.omega_dot_bias(c)) * raa_axes,
+         gn.raa_gate, opts.raa_damping),
     ]
     xi = -gn.D_theta * dtheta  # eq. 30
     solve = tasks.prioritized_solve if opts.priority == "hierarchical" else tasks.stacked_solve
@@ -158,6 +161,10 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     a = jnp.stack([1.0 - rc + rc * s, rc * (1.0 - s)])
     C_c = wrench.contact_map(ft.pos, c.com)
     F = wrench.distribute(C_c, a, Ldot + wrench.gravity_wrench(c.mass, G))
+    if opts.cop_margin is not None:  # optional CoP limiter (stated, tested; see ControllerOptions)
+        F, cop_clipped = wrench.limit_cop(F, ft.R, idx.sole_half_extent, opts.cop_margin)
+    else:
+        cop_clipped = jnp.zeros(2, bool)
 
     # --- torque, eq. 31: τ = H_Cᵀ ω̇_B + M_θC θ̈ + c_θC − J_cMᵀ F (joint rows, exact)
     tau = mm.M_M[6:, :] @ qacc_M + mm.c_thetaC - jnp.einsum("kij,ki->j", mm.J_cM, F.reshape(2, 6))
@@ -166,4 +173,4 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     lim = jnp.asarray(idx.torque_limit)
     return Command(tau=jnp.clip(tau, -lim, lim), tau_raw=tau, qacc_M=qacc_M, F=F, Ldot=Ldot,
                    share=s, r_X=r_X, r_X_des=r_X_des, r_vrp=r_vrp, swing_des=p_des, gains=gn,
-                   cent=c, feet=ft, right_contact=rc)
+                   cent=c, feet=ft, right_contact=rc, cop_clipped=cop_clipped)

@@ -129,3 +129,27 @@ def gravity_wrench(M: ArrayLike, g: ArrayLike = 9.81) -> Array:
     M = jnp.asarray(M, dtype=float)
     z = jnp.zeros_like(M)
     return jnp.stack([z, z, M * g, z, z, z])
+
+
+def limit_cop(F: ArrayLike, R_feet: ArrayLike, half_extent: ArrayLike, margin: ArrayLike) -> tuple[Array, Array]:
+    """Clip each foot's CoP into its sole rectangle shrunk by `margin` (REFERENCE §3's limiter,
+    applied per foot). Optional; DCM-GI itself guarantees no unilateral limit (DESIGN §1).
+
+    Per foot k, in its sole frame (R_k): f = R_kᵀ f_k, n = R_kᵀ n_k, the CoP is
+    p = (−n_y/f_z, n_x/f_z); f_z ← max(f_z, 0); p ← clip(p, −(h − m), h − m); n_x ← p_y f_z,
+    n_y ← −p_x f_z (n_z and f_xy kept). Returns (F_limited (12,), clipped (2,) bool).
+    """
+    F = jnp.asarray(F).reshape(2, 6)
+    R = jnp.asarray(R_feet)
+    lim = jnp.asarray(half_extent) - margin
+    f_l = jnp.einsum("kji,kj->ki", R, F[:, :3])
+    n_l = jnp.einsum("kji,kj->ki", R, F[:, 3:])
+    fz = jnp.maximum(f_l[:, 2], 0.0)
+    safe = jnp.where(fz > 1e-6, fz, 1.0)
+    p = jnp.stack([-n_l[:, 1] / safe, n_l[:, 0] / safe], -1)
+    p_c = jnp.clip(p, -lim, lim)
+    clipped = jnp.any(jnp.abs(p_c - p) > 1e-9, -1) | (f_l[:, 2] < 0)
+    n_new = jnp.stack([p_c[:, 1] * fz, -p_c[:, 0] * fz, n_l[:, 2]], -1)
+    f_new = f_l.at[:, 2].set(fz)
+    out = jnp.concatenate([jnp.einsum("kij,kj->ki", R, f_new), jnp.einsum("kij,kj->ki", R, n_new)], -1)
+    return out.reshape(12), clipped
