@@ -155,8 +155,9 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
         cf = contacts.contact_forces(plant, d1, idx, cmd.feet.pos)
         det_new = _update_detector(det, params, d2.time, dt, cf, idx, cmd.feet.twist[RIGHT, :3])
 
-        # fall check on the state at the start of this step
-        finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        # fall check on the state at the start of this step; divergence on the step's result
+        ok = jnp.all(jnp.isfinite(d2.qpos)) & jnp.all(jnp.isfinite(d2.qvel))
+        finite = ok & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
         site = d.site_xpos[idx.fall_site]
         ground = scen.ground_height(scenario, plan.landing_heel_x, site[:, :2])
         clear = site[:, 2] - ground - jnp.asarray(idx.fall_radius, dtype)
@@ -179,7 +180,6 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
                                  jnp.linalg.norm(cmd.feet.twist[RIGHT, :2]), 0.0))
 
         # a diverged state is frozen (marked DIVERGED above), never propagated
-        ok = jnp.all(jnp.isfinite(d2.qpos)) & jnp.all(jnp.isfinite(d2.qvel))
         keep = lambda new, old: jnp.where(ok, new, old)
         new = Carry(qpos=keep(d2.qpos, carry.qpos), qvel=keep(d2.qvel, carry.qvel),
                     qacc_warmstart=keep(d2.qacc_warmstart, carry.qacc_warmstart),

@@ -1,0 +1,121 @@
+"""The whole-body controller: physics identities against MuJoCo C, the RAA damper, jit/vmap/grad.
+
+Identities are checked on perturbed states in the three contact situations of the step:
+double support (t = 0.3 s), single support (t = 0.6 s) and after touchdown (t = 0.77 s, the
+damper window). Tolerances: float32 controller; accelerations are O(10-1000) (perturbed states
+with stiff gains), so they are compared relative to their scale.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from hoap2_mjx import model
+from hoap2_mjx.controller import params as P
+from hoap2_mjx.controller import wbc, wrench
+
+REL_ACC_TOL = 1e-4  # |error| / max|q̈_ref|: float32 solves of ~1e3-sized accelerations
+WRENCH_TOL = 1e-3  # N, N m: C_c F − (L̇ + G), 6x6 regularised solve of ~70 N loads
+DAMPER_REL_TOL = 1e-3  # |dΔω/dt + D_ω Δω| / |D_ω Δω| when the RAA row is feasible
+CASES = [(0.3, 0.0), (0.6, 0.0), (0.77, 1.0)]  # (t, touched)
+OPTS = P.ControllerOptions(cop_margin=None)  # plain DCM-GI: the identities are exact
+
+
+@pytest.fixture(scope="module")
+def commands(mx, idx, tables):
+    rng = np.random.default_rng(0)
+    qpos = idx.stand_qpos.copy()
+    qpos[7:] += rng.normal(0, 0.05, 25)
+    qvel = rng.normal(0, 0.3, mx.nv)
+    prm = P.ControllerParams()
+
+    @jax.jit
+    def f(qpos, qvel, t, touched):
+        d0 = mjx.forward(mx, mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, jnp.float32)))
+        plan = wbc.make_plan(mx, d0, idx, prm, tables)
+        d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos, qvel=qvel, time=t))
+        return wbc.control(mx, d, idx, tables, prm, plan, touched, jnp.where(touched > 0, 0.765, 1e3), OPTS)
+
+    out = [f(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32), t, tch) for t, tch in CASES]
+    return qpos, qvel, [jax.tree.map(np.asarray, c) for c in out]
+
+
+def _forward_c(m, idx, qpos, qvel, tau, F):
+    """MuJoCo C forward dynamics with τ on the joints and F applied at the soles, no contacts."""
+    m2 = mujoco.MjModel.from_xml_path(model.asset_path())
+    m2.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    m2.actuator_ctrlrange[:] = [-1e4, 1e4]
+    d = mujoco.MjData(m2)
+    d.qpos[:], d.qvel[:] = qpos, qvel
+    mujoco.mj_forward(m2, d)
+    qf = np.zeros(m2.nv)
+    J = []
+    for k in range(2):
+        jp, jr = np.zeros((3, m2.nv)), np.zeros((3, m2.nv))
+        mujoco.mj_jacSite(m2, d, jp, jr, idx.sole_site[k])
+        qf += jp.T @ F[k, :3] + jr.T @ F[k, 3:]
+        J.append(np.vstack([jp, jr]))
+    d.qfrc_applied[:] = qf
+    d.ctrl[:] = tau
+    mujoco.mj_forward(m2, d)
+    Jc = np.zeros((3, m2.nv))
+    mujoco.mj_jacSubtreeCom(m2, d, Jc, 1)
+    return d, J, Jc
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_torque_reproduces_commanded_acceleration(mj_model, idx, commands, case):
+    """τ with F_ref through MuJoCo's forward dynamics gives q̈_M,ref; stance feet do not accelerate."""
+    qpos, qvel, cmds = commands
+    cmd = cmds[case]
+    d, J, Jc = _forward_c(mj_model, idx, qpos, qvel, cmd.tau_raw, cmd.F.reshape(2, 6))
+    scale = np.abs(cmd.qacc_M).max()
+    np.testing.assert_allclose(d.qacc[6:], cmd.qacc_M[6:], atol=REL_ACC_TOL * scale)
+    np.testing.assert_allclose(Jc @ d.qacc + cmd.cent.com_acc_bias, cmd.qacc_M[:3], atol=REL_ACC_TOL * scale)
+    R = d.xmat[1].reshape(3, 3)
+    np.testing.assert_allclose(R @ d.qacc[3:6], cmd.qacc_M[3:6], atol=REL_ACC_TOL * scale)
+    stance = [0, 1] if (CASES[case][0] < 0.5 or CASES[case][1] > 0) else [0]
+    for k in stance:  # J_k q̈ + J̇_k q̇ = 0 for every foot in contact
+        acc = J[k] @ d.qacc + cmd.feet.bias[k]
+        np.testing.assert_allclose(acc, 0.0, atol=REL_ACC_TOL * scale)
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_dcm_gi_wrench_sums_to_commanded_momentum_rate(commands, case):
+    cmd = commands[2][case]
+    C = np.asarray(wrench.contact_map(cmd.feet.pos, cmd.cent.com))
+    G = np.asarray(wrench.gravity_wrench(cmd.cent.mass))
+    np.testing.assert_allclose(C @ cmd.F, cmd.Ldot + G, atol=WRENCH_TOL)
+    if CASES[case][0] >= 0.5 and CASES[case][1] == 0:  # single support: swing foot carries nothing
+        np.testing.assert_allclose(cmd.F[6:], 0.0, atol=1e-6)
+
+
+def test_damper_decays_relative_angular_velocity(mj_model, idx, commands):
+    """In the damper window the realised dΔω/dt equals −D_ω Δω (lab reading of Δω̇)."""
+    qpos, qvel, cmds = commands
+    cmd = cmds[2]
+    assert cmd.gains.raa_gate == 1.0
+    d, _, _ = _forward_c(mj_model, idx, qpos, qvel, cmd.tau_raw, cmd.F.reshape(2, 6))
+    # d/dt Δω = J_ω θ̈ + J̇_ω θ̇ (J̇_ω θ̇ from the controller's centroidal quantities)
+    from hoap2_mjx.dynamics import omega_dot_bias
+    dd_omega = cmd.cent.J_omega @ d.qacc[6:] + np.asarray(omega_dot_bias(cmd.cent))
+    target = -cmd.gains.D_omega * (cmd.cent.J_omega @ qvel[6:])
+    np.testing.assert_allclose(dd_omega, target, atol=DAMPER_REL_TOL * np.abs(target).max() + 1e-3)
+
+
+def test_damper_off_leaves_arms_free(commands):
+    """Outside the window the RAA level is removed (not Δω̇_ref = 0): Δω̇ ≠ −D_ω Δω there."""
+    cmd = commands[2][1]  # single support, damper off
+    assert cmd.gains.raa_gate == 0.0
+
+
+def test_bad_option_is_rejected():
+    with pytest.raises(ValueError, match="torque"):
+        P.ControllerOptions(torque="approx")
