@@ -8,4 +8,10 @@ Module map (one concept each):
   controller/  the whole-body torque controller (DCM, swing, DCM-GI, priorities, RAA, torque)
 """
 
+import contextlib as _contextlib
+import sys as _sys
+
+with _contextlib.redirect_stdout(_sys.stderr):  # mjx prints "Failed to import warp" on stdout
+    import mujoco.mjx  # noqa: F401
+
 __version__ = "0.1.0"

@@ -112,3 +112,35 @@ def update_acc(acc: MetricsAcc, fc: FallCriteria, *, t, dt, cause_now, touched, 
         peak_force=upd(jnp.where(early, jnp.maximum(acc.peak_force, foot_force[1]), acc.peak_force),
                        acc.peak_force),
     )
+
+
+# Smooth surrogate terms (time integrals, accumulated in the scan carry; never the binary
+# survival). Each is ≥ 0, differentiable, and grows as the robot approaches a fall criterion.
+SMOOTH_TERMS = ("tilt", "height", "lC_post", "dcm_err", "cop", "torque", "arm")
+SOFT_COP_SCALE = 0.005  # m: softplus width of the CoP-margin penalty
+
+
+def smooth_terms(fc: FallCriteria, *, torso_z, torso_z0, torso_Rzz, touched, l_C, dcm_err,
+                 cop_margin, loaded, tau_raw, tau_lim, arm_dev) -> dict:
+    """Per-step integrands of the smooth surrogate (see SMOOTH_TERMS).
+
+    tilt:    ((1 − R_zz) / (1 − cos max_tilt))²      (1 at the tilt threshold)
+    height:  softplus-hinge of the torso height loss relative to the fall threshold
+    lC_post: |l_C|² after touchdown                   [kg² m⁴ s⁻²]
+    dcm_err: |r_X − r_X,des|²                         [m²]
+    cop:     s·softplus(−margin/s), s = 5 mm, while a foot is loaded   [m]
+    torque:  Σ relu(|τ| − τ_max)²                     [N² m²]
+    arm:     |θ_arm − θ_arm,0|²                       [rad²]
+    """
+    cos_max = jnp.cos(jnp.deg2rad(fc.max_tilt_deg))
+    z_fall = fc.height_ratio * torso_z0
+    s = SOFT_COP_SCALE
+    return dict(
+        tilt=((1.0 - torso_Rzz) / (1.0 - cos_max)) ** 2,
+        height=jax.nn.softplus((1.0 - (torso_z - z_fall) / (torso_z0 - z_fall)) * 5.0) / 5.0,
+        lC_post=touched * jnp.sum(l_C**2),
+        dcm_err=jnp.sum(dcm_err**2),
+        cop=jnp.where(loaded, s * jax.nn.softplus(-jnp.clip(cop_margin, -0.1, 0.1) / s), 0.0),
+        torque=jnp.sum(jax.nn.relu(jnp.abs(tau_raw) - tau_lim) ** 2),
+        arm=jnp.sum(arm_dev**2),
+    )

@@ -107,6 +107,7 @@ class Carry:
     time: Array
     det: Detector
     acc: metrics.MetricsAcc
+    cost: dict  # smooth surrogate terms, time integrals (metrics.SMOOTH_TERMS)
 
 
 def _signals(d, cmd: wbc.Command, cf: contacts.ContactForces, det: Detector, cop: Array) -> dict:
@@ -148,7 +149,9 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
         d = mjx.fwd_velocity(plant, d)
         det = carry.det
         cmd = wbc.control(plant, d, idx, tables, params, plan, det.touched, det.t_td, spec.opts)
-        d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
+        # after a fall the motors go limp (the rollout has ended; no flailing, no blow-up)
+        tau = jnp.where(carry.acc.fallen, 0.0, cmd.tau)
+        d1 = mjx.fwd_actuation(plant, d.replace(ctrl=tau))
         d1 = mjx.fwd_acceleration(plant, d1)
         d1 = mjx.solve(plant, d1)
         d2 = mjx.euler(plant, d1)
@@ -181,15 +184,23 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
 
         # a diverged state is frozen (marked DIVERGED above), never propagated
         keep = lambda new, old: jnp.where(ok, new, old)
+        terms = metrics.smooth_terms(
+            fall, torso_z=torso_z, torso_z0=torso_z0, torso_Rzz=d.xmat[idx.torso_body, 2, 2],
+            touched=det.touched, l_C=cmd.cent.l_C, dcm_err=cmd.r_X - cmd.r_X_des,
+            cop_margin=margin, loaded=jnp.any(loaded), tau_raw=cmd.tau_raw,
+            tau_lim=jnp.asarray(idx.torque_limit, dtype),
+            arm_dev=(theta - plan.theta0)[idx.arm_joints])
+        cost = {k: carry.cost[k] + dt * jnp.where(finite, v, 0.0) for k, v in terms.items()}
         new = Carry(qpos=keep(d2.qpos, carry.qpos), qvel=keep(d2.qvel, carry.qvel),
                     qacc_warmstart=keep(d2.qacc_warmstart, carry.qacc_warmstart),
-                    time=d2.time, det=det_new, acc=acc)
+                    time=d2.time, det=det_new, acc=acc, cost=cost)
         sig = _signals(d, cmd, cf, det, cop) if spec.record_every else None
         return new, sig
 
     body = jax.checkpoint(step) if spec.remat else step
     carry0 = Carry(qpos=d_nom.qpos, qvel=d_nom.qvel, qacc_warmstart=d_nom.qacc_warmstart,
-                   time=d_nom.time, det=_init_detector(dtype), acc=metrics.init_acc(dtype))
+                   time=d_nom.time, det=_init_detector(dtype), acc=metrics.init_acc(dtype),
+                   cost={k: jnp.zeros((), dtype) for k in metrics.SMOOTH_TERMS})
     if spec.record_every:
         def outer(carry, _):
             carry, sig = jax.lax.scan(body, carry, None, length=spec.record_every)
@@ -228,5 +239,5 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
         torque_saturation=acc.sat_sum / jnp.maximum(acc.n_steps, 1.0),
         max_joint_speed=acc.max_joint_speed, range_violation_time=acc.range_violation_steps * mx.opt.timestep,
         max_swing_slip=acc.max_swing_slip, peak_impact_force=acc.peak_force,
-        obstacle_height=jnp.asarray(scenario.obstacle_height),
+        **{f"cost_{k}": v for k, v in final.cost.items()},
     )

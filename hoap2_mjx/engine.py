@@ -1,0 +1,96 @@
+"""The loaded model and the compiled rollout functions, shared by every command.
+
+One `Engine` per process: the MJCF is parsed once, names resolved once, and each distinct
+static `RolloutSpec` is compiled once (cached by spec); a batch is vmapped over
+(ControllerParams, Scenario) pytrees whose leaves carry a leading batch axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import platform
+import subprocess
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hoap2_mjx import dynamics, model
+from hoap2_mjx import rollout as R
+
+
+@dataclasses.dataclass(eq=False)  # identity hash: methods are cached per engine
+class Engine:
+    mj_model: object
+    idx: model.ModelIndex
+    mx: object
+    tables: dynamics.BodyTables
+
+    @classmethod
+    @functools.cache
+    def get(cls) -> "Engine":
+        m = model.load()
+        return cls(mj_model=m, idx=model.index(m), mx=model.put(m), tables=dynamics.body_tables(m))
+
+    @property
+    def dt(self) -> float:
+        return float(self.mj_model.opt.timestep)
+
+    @functools.cache
+    def single(self, spec: R.RolloutSpec):
+        """jit(rollout) for one scenario: (params, scenario, fall) -> (metrics, signals)."""
+        return jax.jit(lambda p, sc, fall: R.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec))
+
+    @functools.cache
+    def batched(self, spec: R.RolloutSpec):
+        """jit(vmap(rollout)) metrics only: (params[B], scenario[B], fall) -> metrics[B]."""
+        def one(p, sc, fall):
+            return R.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec)[0]
+        return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+
+
+def stack(items):
+    """Stack a list of float pytrees into one pytree of (B,) float32 arrays."""
+    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *items)
+
+
+def to_numpy(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def provenance() -> dict:
+    """Versions, git revision and device: written next to every result."""
+    import mujoco
+    import optax
+
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).parent, timeout=5).stdout.strip() or "unknown"
+    except Exception:  # noqa: BLE001  (no git: a wheel install)
+        rev = "unknown"
+    from hoap2_mjx import __version__
+
+    dev = jax.devices()[0]
+    return {"hoap2_mjx": __version__, "git_revision": rev, "jax": jax.__version__,
+            "mujoco": mujoco.__version__, "optax": optax.__version__, "numpy": np.__version__,
+            "python": platform.python_version(), "device": f"{dev.platform}:{dev.device_kind}",
+            "device_count": jax.device_count(), "process_count": jax.process_count()}
+
+
+def json_default(o):
+    if isinstance(o, (np.generic,)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, jax.Array):
+        return np.asarray(o).tolist()
+    return str(o)
+
+
+def write_json(path, obj) -> Path:
+    path = Path(path)
+    path.write_text(json.dumps(obj, indent=2, default=json_default, allow_nan=True))
+    return path
