@@ -1,9 +1,14 @@
 """`hoap2-mjx` command line: one thin subcommand per job (parse, validate, call the library).
 
-    hoap2-mjx model [--out DIR]     model facts (table + summary.json) and a stand snapshot
+    hoap2-mjx model [--out DIR]                  model facts and a stand snapshot
+    hoap2-mjx simulate [CONFIG] [--out DIR]      one rollout: signals, metrics, paper figures
+    hoap2-mjx sweep [SWEEP] [--out DIR]          survival-map sweep (resumable), then the maps
+    hoap2-mjx plot DIR [--select axis=value]     maps of a finished sweep
+    hoap2-mjx bench [--batch N ...]              closed loop vs bare mjx.step throughput
 
-Exit codes: 0 ok; 2 usage error (click); 3 rendering unavailable (the other outputs are
-still written; the message on stderr says what to install).
+Exit codes: 0 ok; 2 usage error (click) or invalid config/sweep file (one-line message naming
+the key); 3 rendering unavailable (the other outputs are still written; the message on stderr
+says what to install); 130 interrupted (completed sweep chunks are kept: --resume).
 """
 
 from __future__ import annotations
@@ -98,8 +103,115 @@ def model_cmd(out_dir: Path, width: int, height: int, camera: str) -> None:
     click.echo(f"wrote {png}")
 
 
-# Further subcommands (simulate, sweep, plot, tune, bench, render) are registered here, each
-# as a thin @main.command over a library function.
+# ---------------------------------------------------------------- run commands
+# Each is a thin @main.command over a library function; library imports are lazy so that
+# `hoap2-mjx model` / `--help` stay fast.
+
+EXIT_BAD_INPUT = 2
+
+
+def _config_error(exc: Exception) -> None:
+    click.echo(f"error: {exc}", err=True)
+    sys.exit(EXIT_BAD_INPUT)
+
+
+@main.command("simulate")
+@click.argument("config", default="paper_obstacle")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output folder (default out/simulate/<config name>).")
+@click.option("--compare/--no-compare", default=True, show_default=True,
+              help="Also run the same config without the damper and overlay it in Fig. 2.")
+@click.option("--video", is_flag=True, help="Also render an mp4 (GIF without imageio-ffmpeg).")
+@click.option("--no-snapshots", is_flag=True, help="Skip the snapshot strip.")
+def simulate_cmd(config: str, out_dir: Path | None, compare: bool, video: bool, no_snapshots: bool) -> None:
+    """Run one rollout of CONFIG (a name in configs/ or a TOML path)."""
+    with contextlib.redirect_stdout(sys.stderr):
+        from hoap2_mjx import config as config_lib
+        from hoap2_mjx import simulate as sim_lib
+    try:
+        cfg = config_lib.load_config(config)
+    except (config_lib.ConfigError, FileNotFoundError) as exc:
+        _config_error(exc)
+    out_dir = out_dir or Path("out/simulate") / cfg.name
+    click.echo(f"simulating {cfg.name} ({cfg.duration} s) -> {out_dir}")
+    s = sim_lib.simulate(cfg, out_dir, compare_undamped=compare, video=video,
+                         snapshots=not no_snapshots, log=lambda m: click.echo(m, err=True))
+    m = s["metrics"]
+    click.echo(f"survived={bool(m['survived'])} cause={int(m['cause'])} t_td={float(m['t_td']):.3f} s "
+               f"impact_speed={float(m['impact_speed']):.3f} m/s peak|l_C|={float(m['peak_lC']):.3f}")
+    if "comparison" in s:
+        n = s["comparison"]["no_damping"]
+        click.echo(f"without damper: survived={bool(n['survived'])} peak|l_C|={float(n['peak_lC']):.3f}")
+    click.echo(f"wrote {out_dir}/summary.json, signals.nc and {len(s['files'])} figures")
+
+
+@main.command("sweep")
+@click.argument("sweep_file", default="default")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output folder (default out/sweep/<sweep name>).")
+@click.option("--resume", is_flag=True, help="Continue an interrupted sweep in OUT.")
+@click.option("--no-plot", is_flag=True, help="Do not draw the maps at the end.")
+def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool) -> None:
+    """Run the survival-map sweep SWEEP_FILE (a name in sweeps/ or a TOML path)."""
+    with contextlib.redirect_stdout(sys.stderr):
+        from hoap2_mjx import config as config_lib
+        from hoap2_mjx import maps, sweep
+    try:
+        sw = sweep.load_sweep(sweep_file)
+    except (config_lib.ConfigError, FileNotFoundError) as exc:
+        _config_error(exc)
+    out_dir = out_dir or Path("out/sweep") / sw.name
+    click.echo(f"sweep {sw.name}: {sw.n_cells} rollouts ({' x '.join(map(str, sw.shape))}) in "
+               f"{sw.n_chunks} chunks of {sw.chunk_size} -> {out_dir}")
+    try:
+        path = sweep.run_sweep(sw, out_dir, resume=resume, log=lambda m: click.echo(m, err=True))
+    except config_lib.ConfigError as exc:
+        _config_error(exc)
+    except KeyboardInterrupt:
+        sys.exit(130)
+    click.echo(f"wrote {path}")
+    if not no_plot and len(sw.axes) >= 2:
+        files = maps.survival_maps(sweep.open_results(out_dir), out_dir / "maps")
+        click.echo(f"wrote {len(files)} map files in {out_dir / 'maps'}")
+
+
+@main.command("plot")
+@click.argument("sweep_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--x", "x_axis", default=None, help="Axis on the horizontal (default: first axis).")
+@click.option("--y", "y_axis", default=None, help="Axis on the vertical (default: second axis).")
+@click.option("--select", multiple=True, help="Fix an axis: axis=value (repeatable).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output folder (default SWEEP_DIR/maps).")
+def plot_cmd(sweep_dir: Path, x_axis, y_axis, select, out_dir) -> None:
+    """Draw survival / difference / time-to-fall / peak-|l_C| maps of a finished sweep."""
+    with contextlib.redirect_stdout(sys.stderr):
+        from hoap2_mjx import maps, sweep
+    if not (sweep_dir / "results.nc").exists():
+        _config_error(f"{sweep_dir}: no results.nc (sweep not finished? run `hoap2-mjx sweep ... --resume`)")
+    try:
+        files = maps.survival_maps(sweep.open_results(sweep_dir), out_dir or sweep_dir / "maps",
+                                   x_axis, y_axis, maps.parse_select(select))
+    except (ValueError, KeyError) as exc:
+        _config_error(exc)
+    for f in files:
+        click.echo(f"wrote {f}")
+
+
+@main.command("bench")
+@click.option("--batch", "batches", type=int, multiple=True, default=(64,), show_default=True,
+              help="Batch sizes (repeatable), e.g. --batch 1024 --batch 8192.")
+@click.option("--steps", type=int, default=200, show_default=True, help="Steps per timed call.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/bench"), show_default=True)
+def bench_cmd(batches, steps, out_dir) -> None:
+    """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
+    with contextlib.redirect_stdout(sys.stderr):
+        from hoap2_mjx import bench
+        from hoap2_mjx.engine import write_json
+    res = bench.run_bench(batches, steps, log=click.echo)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "bench.json", res)
+    click.echo(f"device {res['provenance']['device']}; wrote {out_dir / 'bench.json'}")
 
 
 if __name__ == "__main__":

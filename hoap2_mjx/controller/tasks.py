@@ -55,10 +55,11 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_factor, cho_solve
 
+from hoap2_mjx.controller.precision import mm
+
 ArrayLike = jax.typing.ArrayLike
 Array = jax.Array
 
-_HI = jax.lax.Precision.HIGHEST  # no TF32 in the controller's solves (DESIGN §6.9)
 
 LAM_REL: float = 1e-3
 LAM_ABS: float = 1e-4
@@ -68,7 +69,7 @@ Task = tuple  # (J (m, n), b (m,), gate ()) or (J, b, gate, lam_rel)
 
 
 def _mm(a: Array, b: Array) -> Array:
-    return jnp.matmul(a, b, precision=_HI)
+    return mm(a, b)  # HIGHEST on GPU (no TF32), default on CPU: see precision.py
 
 
 def task_damping_sq(J: ArrayLike, lam_rel: float = LAM_REL, lam_abs: float = LAM_ABS) -> Array:

@@ -149,6 +149,10 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
          gn.raa_gate, opts.raa_damping),
     ]
     xi = -gn.D_theta * dtheta  # eq. 30
+    # materialise the task matrices before the solves: without the barrier XLA (CPU) fuses
+    # their producers into the Cholesky loops and recomputes them there (measured 33 ms vs
+    # 0.7 ms per batch-8 control tick)
+    levels, xi = jax.lax.optimization_barrier((levels, xi))
     solve = tasks.prioritized_solve if opts.priority == "hierarchical" else tasks.stacked_solve
     ddtheta = solve(levels, xi) if opts.priority == "stacked" else solve(levels, xi, gate_mode="blend")
     qacc_M = jnp.concatenate([Vdot_M, ddtheta])

@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+from hoap2_mjx.controller.precision import solve_precision
 from jax.scipy.linalg import cho_factor, cho_solve
 
 ArrayLike = jax.typing.ArrayLike
 Array = jax.Array
 
-_HI = jax.lax.Precision.HIGHEST  # no TF32 in the controller's solves (DESIGN §6.9)
 
 # Tikhonov term of the 6×6 solve, relative to its mean diagonal. C_c W⁻¹ C_cᵀ is well
 # conditioned for any a ≥ 0 with a_1 + a_2 > 0 (each block C_k is unit-triangular, for
@@ -79,9 +80,9 @@ def support_share(
     """
     r_I_xy, r1_xy, r2_xy = jnp.asarray(r_I_xy), jnp.asarray(r1_xy), jnp.asarray(r2_xy)
     d = r1_xy - r2_xy
-    dd = jnp.dot(d, d, precision=_HI)
+    dd = jnp.dot(d, d, precision=solve_precision())
     ok = dd > 1e-12
-    x = jnp.where(ok, jnp.dot(d, r_I_xy - r2_xy, precision=_HI) / jnp.where(ok, dd, 1.0), 0.5)
+    x = jnp.where(ok, jnp.dot(d, r_I_xy - r2_xy, precision=solve_precision()) / jnp.where(ok, dd, 1.0), 0.5)
     if sharpness is None:
         return jnp.clip(x, 0.0, 1.0)
     return smooth_clip01(x, sharpness)
@@ -116,11 +117,11 @@ def distribute(
     a = jnp.asarray(share_weights)
     w_inv = jnp.repeat(a, 6)                                       # (12,) diag of W⁻¹
     CW = C_c * w_inv[None, :]                                      # C_c W⁻¹
-    A = jnp.matmul(CW, C_c.T, precision=_HI)
+    A = jnp.matmul(CW, C_c.T, precision=solve_precision())
     eps = rel_reg * jnp.trace(A) / 6.0 + ABS_REG
     A = A + eps * jnp.eye(6, dtype=A.dtype)
     y = cho_solve(cho_factor(A, lower=True), jnp.asarray(wrench))
-    return jnp.matmul(CW.T, y, precision=_HI)
+    return jnp.matmul(CW.T, y, precision=solve_precision())
 
 
 def gravity_wrench(M: ArrayLike, g: ArrayLike = 9.81) -> Array:
