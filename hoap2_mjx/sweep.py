@@ -194,25 +194,27 @@ def load_sweep(path) -> SweepSpec:
 
 
 def cell_inputs(sw: SweepSpec, flat_ids: np.ndarray):
-    """(params, scenario) pytrees of (len(flat_ids),) float32 for the given flat cell ids."""
-    multi = np.unravel_index(flat_ids, sw.shape)
+    """(params, scenario) pytrees of (len(flat_ids),) float32 for the given flat cell ids.
+
+    Vectorised: every leaf starts as the base value broadcast over the cells; the schedule
+    axis and each sweep axis then overwrite their leaf by indexing a value table.
+    """
+    multi = np.unravel_index(np.asarray(flat_ids), sw.shape)
+    n = len(flat_ids)
     base = sw.base
-    rows_p, rows_s = [], []
-    for k in range(len(flat_ids)):
-        sched = sw.schedules[multi[0][k]][1]
-        params = dataclasses.replace(base.params, schedule=sched)
-        scen = base.scenario
-        for a_i, ax in enumerate(sw.axes):
-            v = ax.values[multi[a_i + 1][k]]
-            sec, field = _resolve_path(ax.key, "<sweep>")
-            if sec == "scenario":
-                scen = dataclasses.replace(scen, **{field: v})
-            else:
-                params = dataclasses.replace(params, **{sec: dataclasses.replace(getattr(params, sec), **{field: v})})
-        rows_p.append(params)
-        rows_s.append(scen)
-    stack = lambda items: jax.tree.map(lambda *x: np.asarray(x, np.float32), *items)
-    return stack(rows_p), stack(rows_s)
+    full = lambda tree: jax.tree.map(lambda x: np.full(n, x, np.float32), tree)
+    scheds = [s for _, s in sw.schedules]
+    sched = jax.tree.map(lambda *vals: np.asarray(vals, np.float32)[multi[0]], *scheds)
+    params = dataclasses.replace(full(base.params), schedule=sched)
+    scen = full(base.scenario)
+    for a_i, ax in enumerate(sw.axes):
+        col = np.asarray(ax.values, np.float32)[multi[a_i + 1]]
+        sec, field = _resolve_path(ax.key, "<sweep>")
+        if sec == "scenario":
+            scen = dataclasses.replace(scen, **{field: col})
+        else:
+            params = dataclasses.replace(params, **{sec: dataclasses.replace(getattr(params, sec), **{field: col})})
+    return params, scen
 
 
 def _mesh():

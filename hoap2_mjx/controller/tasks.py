@@ -49,6 +49,7 @@ for ‖J‖_F ≥ 0.1 and bounds ∂x/∂J at J = 0 by ~|b|/λ². Near singulari
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import jax
@@ -78,6 +79,34 @@ def task_damping_sq(J: ArrayLike, lam_rel: float = LAM_REL, lam_abs: float = LAM
     return lam_rel**2 * jnp.sum(J * J) + lam_abs**2
 
 
+# Small SPD solves: "unrolled" is a column-by-column Cholesky and two substitutions written as
+# m static steps of vector ops (m ≤ 26 here), which XLA fuses on the GPU; "xla" calls
+# jax.scipy.linalg.cho_factor / cho_solve (a cuSolver/LAPACK call per batch). Same maths.
+SOLVER = os.environ.get("HOAP2_SOLVER", "unrolled")
+
+
+def chol_solve(G: Array, R: Array) -> Array:
+    """Solve G y = R for SPD G (m, m), R (m,) or (m, k)."""
+    if SOLVER == "xla":
+        return cho_solve(cho_factor(G, lower=True), R)
+    m = G.shape[0]
+    L = jnp.zeros_like(G)
+    rows = jnp.arange(m)
+    for j in range(m):
+        col = G[:, j] - mm(L[:, :j], L[j, :j]) if j else G[:, j]
+        d = jnp.sqrt(jnp.maximum(col[j], jnp.finfo(G.dtype).tiny))
+        L = L.at[:, j].set(jnp.where(rows >= j, col / d, 0.0))
+    vec = R.ndim == 1
+    Y = R[:, None] if vec else R
+    Z = jnp.zeros_like(Y)
+    for i in range(m):  # L z = r
+        Z = Z.at[i].set((Y[i] - (mm(L[i, :i], Z[:i]) if i else 0.0)) / L[i, i])
+    X = jnp.zeros_like(Y)
+    for i in reversed(range(m)):  # Lᵀ x = z
+        X = X.at[i].set((Z[i] - (mm(L[i + 1:, i], X[i + 1:]) if i < m - 1 else 0.0)) / L[i, i])
+    return X[:, 0] if vec else X
+
+
 def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int) -> Array:
     """Iterated Tikhonov: y_0 = K R, y_{i+1} = K (R + λ² y_i), K = (AAᵀ + λ²I)⁻¹ (Cholesky).
 
@@ -87,10 +116,15 @@ def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int) -> Array:
     refinement) and gradients stay finite.
     """
     G = _mm(A, A.T) + lam_sq * jnp.eye(A.shape[0], dtype=A.dtype)
-    cf = cho_factor(G, lower=True)
-    y = cho_solve(cf, R)
+    if SOLVER == "xla":
+        cf = cho_factor(G, lower=True)
+        y = cho_solve(cf, R)
+        for _ in range(refine):
+            y = cho_solve(cf, R + lam_sq * y)
+        return y
+    y = chol_solve(G, R)
     for _ in range(refine):
-        y = cho_solve(cf, R + lam_sq * y)
+        y = chol_solve(G, R + lam_sq * y)
     return y
 
 

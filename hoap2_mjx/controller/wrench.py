@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from hoap2_mjx.controller.precision import solve_precision
+from hoap2_mjx.controller.tasks import chol_solve
 from jax.scipy.linalg import cho_factor, cho_solve
 
 ArrayLike = jax.typing.ArrayLike
@@ -120,7 +121,7 @@ def distribute(
     A = jnp.matmul(CW, C_c.T, precision=solve_precision())
     eps = rel_reg * jnp.trace(A) / 6.0 + ABS_REG
     A = A + eps * jnp.eye(6, dtype=A.dtype)
-    y = cho_solve(cho_factor(A, lower=True), jnp.asarray(wrench))
+    y = chol_solve(A, jnp.asarray(wrench))
     return jnp.matmul(CW.T, y, precision=solve_precision())
 
 
