@@ -1,0 +1,91 @@
+"""Sweeps: validation, one compiled function for all chunks, interrupt + resume, NaN cells."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hoap2_mjx import config as C
+from hoap2_mjx import maps, sweep
+
+TINY = {
+    "name": "tiny", "base": "paper_obstacle", "chunk_size": 2, "duration": 0.3,
+    "axes": {"scenario.obstacle_height": {"values": [0.0, 0.02]},
+             "controller.step.descent": {"values": [0.09]}},
+    "schedules": {"no_damping": {"preset": "paper_obstacle_nodamping"},
+                  "paper": {"preset": "paper_obstacle"}},
+}
+
+
+@pytest.mark.parametrize("patch, needle", [
+    ({"chunk": 3}, "unknown key 'chunk'"),
+    ({"axes": {"scenario.heigth": {"values": [0.0]}}}, "unknown key 'heigth'"),
+    ({"axes": {"scenario.obstacle_height": {"start": 0, "stop": 1}}}, "'axes.scenario.obstacle_height'"),
+    ({"axes": {"scenario.obstacle_height": {"values": ["high"]}}}, "finite numbers"),
+    ({"schedules": {"x": {"preset": "nope"}}}, "unknown preset"),
+    ({"schedules": {"x": {"damper_duration": -0.1}}}, "damper_duration"),
+    ({"chunk_size": 0}, "chunk_size"),
+])
+def test_bad_sweep_files_give_one_line_errors(patch, needle):
+    with pytest.raises(C.ConfigError) as e:
+        sweep.parse_sweep({**TINY, **patch}, "bad.toml")
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+def test_packaged_default_sweep_loads():
+    sw = sweep.load_sweep("default")
+    assert sw.n_cells >= 32 and [n for n, _ in sw.schedules] == ["no_damping", "paper"]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return sweep.parse_sweep(TINY, "tiny.toml")
+
+
+def test_interrupt_resume_gives_every_cell_once(tiny, tmp_path):
+    out = tmp_path / "sw"
+    assert sweep.run_sweep(tiny, out, max_chunks=1, progress=False) is None  # "killed"
+    assert len(list((out / "chunks").glob("chunk_*.npz"))) == 1
+    with pytest.raises(C.ConfigError, match="--resume"):
+        sweep.run_sweep(tiny, out, progress=False)  # never silently overwrites partial work
+    path = sweep.run_sweep(tiny, out, resume=True, progress=False)
+    ds = sweep.open_results(out)
+    assert path.exists() and ds["survived"].shape == tiny.shape
+    # an uninterrupted run of the same sweep gives the same dataset
+    ref = sweep.open_results(sweep.run_sweep(tiny, tmp_path / "ref", progress=False).parent)
+    for v in ("survived", "t_td", "impact_speed", "peak_lC"):
+        np.testing.assert_array_equal(ds[v].values, ref[v].values, err_msg=v)
+    assert "fall_criteria" in ds.attrs and "git_revision" in ds.attrs
+    # one compiled function served every chunk of both runs
+    eng = sweep.Engine.get()
+    spec = dataclasses.replace(tiny.base.spec(eng.dt), record_every=0)
+    assert eng.batched(spec)._cache_size() == 1
+
+
+def test_sweep_cell_equals_single_simulate(tiny, tmp_path):
+    from hoap2_mjx import simulate
+
+    ds = sweep.open_results(sweep.run_sweep(tiny, tmp_path / "a", progress=False).parent)
+    cfg = dataclasses.replace(tiny.base, scenario=dataclasses.replace(tiny.base.scenario, obstacle_height=0.02),
+                              params=dataclasses.replace(tiny.base.params, schedule=tiny.schedules[1][1]))
+    met, _ = simulate.run(cfg)
+    cell = ds.sel(schedule="paper", obstacle_height=0.02, descent=0.09)
+    for v in ("t_td", "impact_speed", "peak_lC_pre"):
+        np.testing.assert_allclose(float(cell[v]), float(met[v]), rtol=1e-4, atol=1e-6, err_msg=v)
+
+
+def test_nan_cell_is_marked_and_the_sweep_goes_on(tiny, tmp_path):
+    bad = dataclasses.replace(tiny, axes=(sweep.Axis("scenario.friction", (1.0, float("nan"))),),
+                              text=tiny.text + "nan")
+    ds = sweep.open_results(sweep.run_sweep(bad, tmp_path / "nan", progress=False).parent)
+    div = ds["diverged"].values
+    assert div[:, 1].all() and not div[:, 0].any()
+
+
+def test_select_parsing():
+    assert maps.parse_select(["obstacle_height=0.02", "schedule=paper"]) == {"obstacle_height": 0.02,
+                                                                            "schedule": "paper"}
+    with pytest.raises(ValueError, match="axis=value"):
+        maps.parse_select(["oops"])
