@@ -5,6 +5,7 @@
     hoap2-mjx sweep [SWEEP] [--out DIR]          survival-map sweep (resumable), then the maps
     hoap2-mjx plot DIR [--select axis=value]     maps of a finished sweep
     hoap2-mjx bench [--batch N ...]              closed loop vs bare mjx.step throughput
+    hoap2-mjx render DIR --select axis=value     re-run sweep cells and render a video
 
 Exit codes: 0 ok; 2 usage error (click) or invalid config/sweep file (one-line message naming
 the key); 3 rendering unavailable (the other outputs are still written; the message on stderr
@@ -195,6 +196,29 @@ def plot_cmd(sweep_dir: Path, x_axis, y_axis, select, out_dir) -> None:
         _config_error(exc)
     for f in files:
         click.echo(f"wrote {f}")
+
+
+@main.command("render")
+@click.argument("sweep_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--select", multiple=True, help="axis=value for every sweep axis; leave out "
+              "'schedule' to render all schedules side by side (repeatable).")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Video file (default SWEEP_DIR/render.mp4; GIF if no ffmpeg).")
+@click.option("--camera", type=click.Choice(["side", "front"]), default="side", show_default=True)
+def render_cmd(sweep_dir: Path, select, out_path, camera) -> None:
+    """Re-run cells of a finished sweep from their scenario and render them to mp4 / GIF."""
+    with contextlib.redirect_stdout(sys.stderr):
+        from hoap2_mjx import maps, replay
+    try:
+        sel = maps.parse_select(select)
+        path = replay.render_cells(sweep_dir, sel, out_path or sweep_dir / "render.mp4", camera=camera,
+                                   log=click.echo)
+    except ValueError as exc:
+        _config_error(exc)
+    except render.RenderUnavailable as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_RENDER_UNAVAILABLE)
+    click.echo(f"wrote {path}")
 
 
 @main.command("bench")
