@@ -6,6 +6,11 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
+# CI has 2 cores and the suite is compile-bound: XLA's backend at -O0 compiles the rollout
+# ~3x faster (78 s -> 25 s measured) with unchanged run time at test batch sizes; results
+# agree to float32 rounding. Tests that need other XLA flags extend this value.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

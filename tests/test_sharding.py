@@ -27,7 +27,8 @@ SCRIPT = textwrap.dedent("""
 
 
 def _run(tmp_path, name, ndev):
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={ndev}", JAX_PLATFORMS="cpu")
+    flags = os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ndev}"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path / name)], env=env, capture_output=True,
                          text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
