@@ -88,17 +88,17 @@ def test_nan_state_is_marked_diverged_not_raised(batch_rollout):
 
 
 def test_grad_wrt_damping_is_finite_on_short_horizon(mx, idx, tables):
-    """Reverse mode through 450 steps with remat: an early step puts the impact inside."""
-    spec = R.RolloutSpec(horizon=450, remat=True)
-    step = P.StepParams(t_start=0.05, t_shift_start=0.0)
-    sched = dataclasses.replace(Sch.paper_obstacle(), t_compliant=0.2, tau=0.005)
+    """Reverse mode with remat through the paper's step up to the end of the damper window."""
+    spec = R.RolloutSpec(horizon=820, remat=True)
+    sched = dataclasses.replace(Sch.paper_obstacle(), tau=0.005)
     sc = S.Scenario(obstacle_height=0.02)
 
     def loss(D_omega):
-        p = P.ControllerParams(step=step, schedule=dataclasses.replace(sched, D_omega=D_omega))
+        p = P.ControllerParams(schedule=dataclasses.replace(sched, D_omega=D_omega))
         m = R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0]
-        return m["peak_lC"] + m["final_com_speed"]
+        return m["cost_lC_post"] + m["cost_tilt"], m["touched"]
 
-    val, g = jax.jit(jax.value_and_grad(loss))(jnp.float32(100.0))
+    (val, touched), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(jnp.float32(100.0))
+    assert bool(touched)  # the impact and the damper window are inside the horizon
     assert np.isfinite(val) and np.isfinite(g)
     assert g != 0.0
