@@ -6,6 +6,7 @@
     hoap2-mjx plot DIR [--select axis=value]     maps of a finished sweep
     hoap2-mjx bench [--batch N ...]              closed loop vs bare mjx.step throughput
     hoap2-mjx render DIR --select axis=value     re-run sweep cells and render a video
+    hoap2-mjx tune [CONFIG] [--out DIR]          gradient tuning of the schedule (resumable)
 
 Exit codes: 0 ok; 2 usage error (click) or invalid config/sweep file (one-line message naming
 the key); 3 rendering unavailable (the other outputs are still written; the message on stderr
@@ -219,6 +220,31 @@ def render_cmd(sweep_dir: Path, select, out_path, camera) -> None:
         click.echo(f"error: {exc}", err=True)
         sys.exit(EXIT_RENDER_UNAVAILABLE)
     click.echo(f"wrote {path}")
+
+
+@main.command("tune")
+@click.argument("config", default="configs/tune_default.toml")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/tune"), show_default=True)
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.npz.")
+@click.option("--compare", "with_compare", is_flag=True,
+              help="Then run the gradient-free baselines (CMA-ES, random) at the same budget.")
+def tune_cmd(config: str, out_dir: Path, resume: bool, with_compare: bool) -> None:
+    """Tune D_ω, the damping window and the post-impact gains by gradient descent."""
+    with contextlib.redirect_stdout(sys.stderr):
+        from hoap2_mjx import config as config_lib
+        from hoap2_mjx import tune
+    try:
+        summary = tune.train(config, out_dir, resume=resume, log=lambda m: click.echo(m, err=True))
+        if with_compare:
+            tune.compare(config, out_dir, log=lambda m: click.echo(m, err=True))
+    except (config_lib.ConfigError, FileNotFoundError) as exc:
+        _config_error(exc)
+    except KeyboardInterrupt:
+        click.echo(f"interrupted; continue with --resume (checkpoint in {out_dir})", err=True)
+        sys.exit(130)
+    click.echo(json.dumps({k: v for k, v in summary.items() if not isinstance(v, (list, dict))},
+                          indent=2, default=str))
 
 
 @main.command("bench")
