@@ -16,7 +16,7 @@ Layout of a tune config (TOML; unknown keys are errors, messages are one line na
     description = "..."
     base = "paper_obstacle"       # run config (packaged name or path, relative to this file)
     tau = 0.005                   # gate temperature of the training rollouts [s] (>= 3 dt)
-    duration = 1.2                # training horizon [s] (default: the base config's duration)
+    duration = 1.0                # training horizon [s] (default: the base config's duration)
     [base_override]               # optional tables merged into the base run config
     [scenarios]                   # the distribution, [lo, hi] uniform (lo = hi: fixed)
     obstacle_height = [0.005, 0.04]   # m
@@ -26,6 +26,8 @@ Layout of a tune config (TOML; unknown keys are errors, messages are one line na
     [train]      n, seed, batch (minibatch per step; 0 = all n)
     [heldout]    n (0 = skip), seed (!= train.seed), duration [s] (default base), chunk
     [weights]    tilt, height, lC_post, dcm_err, cop, torque, arm   (absent = 0)
+    [objective]  transform ("none" | "log1p" of each case's cost), mask_nonfinite (true),
+                 case_clip_norm (0 = off: per-case gradient clip before the mean)
     [params]     name = [lo, hi]  or  name = true (DEFAULT_BOUNDS)
     [optimizer]  lr, clip_norm, steps, select ("best" training loss or "last" iterate)
     [checkpoint] every (steps; 0 = only at the end)
@@ -35,12 +37,22 @@ Purity: `objective`, `apply`, `init_params`, the scenario sampling and the compi
 pure (jit/vmap/grad-safe). `train`, `compare`, `bench_grad_step` and `gradient_check` are
 host-side loops (impure: files, timers, progress bars, NumPy RNG state), labelled as such.
 
+Gradient quality (measured, float32, CPU; tests/test_tune.py): through contact the loss is
+piecewise smooth with small jumps (MJX's Newton solve with 1 iteration ends in an early-exit line
+search), amplified by the closed loop after impact. In the damper's stable range (D_ω ≤ 30) and
+over ~40 ms after impact, central differences (h = 0.03 in u) agree with jax.grad to 0.4–26 %
+(random directions) and 4–77 % (coordinates). At the paper's D_ω = 100 the replica's post-impact
+loop is chaotic: the loss changes by ~0.5 % between two XLA compilations of the same rollout,
+FD at h = 1e-3…1e-1 disagree with each other in sign, per-case gradient norms reach 1e2–1e9.
+Hence the defaults: log1p of each case's cost, per-case masking of non-finite gradients, global
+norm clipping before Adam (optionally a per-case clip), and the "best" iterate.
+
 Rollout accounting for the budget comparison (gradient vs CMA-ES vs random search): one
 *rollout* = one forward simulation of one scenario over the training horizon. A gradient step
 over a batch of B scenarios costs ``B × grad_rollout_factor`` rollouts, the factor being the
 measured wall-time ratio of one value-and-grad call (forward + remat recompute + backward) to one
-forward call on the same batch and device (`bench_grad_step` measures it; the config carries the
-value used, and `compare` records a fresh measurement next to it). A CMA-ES / random-search
+forward call on the same batch and device (`bench_grad_step` measures it: 2.6 on 2 CPU cores,
+B = 8, 1000 steps; the config carries the value used, default 3). A CMA-ES / random-search
 candidate evaluated on the n training scenarios costs n rollouts.
 """
 
@@ -143,6 +155,9 @@ class TuneConfig:
     heldout_duration: float
     heldout_chunk: int
     weights: Mapping[str, float]    # every metrics.SMOOTH_TERMS key
+    transform: str                  # φ of each case's weighted cost: "none" | "log1p"
+    mask_nonfinite: bool            # leave non-finite cases out of the mean and its gradient
+    case_clip_norm: float           # > 0: per-case gradient-norm clip before the mean (0 = off)
     params: ParamSpec
     lr: float
     clip_norm: float
@@ -194,6 +209,7 @@ _SECTIONS: dict[str, dict[str, tuple[type, Any]]] = {
     "": {"name": (str, None), "description": (str, ""), "base": (str, "paper_obstacle"),
          "tau": (float, 0.005), "duration": (float, None), "base_override": (dict, None),
          "scenarios": (dict, None), "train": (dict, None), "heldout": (dict, None),
+         "objective": (dict, None),
          "weights": (dict, None), "params": (dict, None), "optimizer": (dict, None),
          "checkpoint": (dict, None), "baseline": (dict, None)},
     "scenarios": {"obstacle_height": (list, [0.005, 0.04]), "obstacle_offset": (list, [-0.01, -0.01]),
@@ -201,6 +217,8 @@ _SECTIONS: dict[str, dict[str, tuple[type, Any]]] = {
     "train": {"n": (int, 8), "seed": (int, 0), "batch": (int, 0)},
     "heldout": {"n": (int, 16), "seed": (int, 1), "duration": (float, None), "chunk": (int, 1024)},
     "weights": {k: (float, 0.0) for k in Mt.SMOOTH_TERMS},
+    "objective": {"transform": (str, "none"), "mask_nonfinite": (bool, True),
+                  "case_clip_norm": (float, 0.0)},
     "optimizer": {"lr": (float, 0.1), "clip_norm": (float, 1.0), "steps": (int, 20),
                   "select": (str, "best")},
     "checkpoint": {"every": (int, 5)},
@@ -208,7 +226,7 @@ _SECTIONS: dict[str, dict[str, tuple[type, Any]]] = {
                  "grad_rollout_factor": (float, 3.0), "eval_points": (int, 4)},
 }
 DEFAULT_WEIGHTS = {"tilt": 1.0, "height": 1.0, "lC_post": 1.0, "dcm_err": 10.0, "cop": 10.0,
-                   "torque": 1e-4, "arm": 0.01}
+                   "torque": 1e-5, "arm": 0.01}
 
 
 def _fail(source: str, msg: str):
@@ -227,6 +245,8 @@ def _typed(source: str, key: str, v: Any, tp: type) -> Any:
         if isinstance(v, bool) or not isinstance(v, int):
             _fail(source, f"'{key}': expected an integer, got {C._got(v)}")
         return v
+    if tp is bool and not isinstance(v, bool):
+        _fail(source, f"'{key}': expected true or false, got {C._got(v)}")
     if tp is str and not isinstance(v, str):
         _fail(source, f"'{key}': expected a string, got {C._got(v)}")
     if tp is dict and not isinstance(v, Mapping):
@@ -341,6 +361,12 @@ def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | N
             _fail(source, f"'weights.{k}' must be >= 0, got {w:g}")
     if not any(w > 0 for w in weights.values()):
         _fail(source, "'weights': at least one weight must be > 0")
+    ob = sec["objective"]
+    if ob["case_clip_norm"] < 0:
+        _fail(source, f"'objective.case_clip_norm' must be >= 0 (0 = off), got {ob['case_clip_norm']:g}")
+    if ob["transform"] not in TRANSFORMS:
+        _fail(source, f"'objective.transform' must be one of {', '.join(TRANSFORMS)}, "
+                      f"got {C._got(ob['transform'])}")
 
     # tuned parameters
     fields = {f.name for f in dataclasses.fields(GainSchedule)} - set(NOT_TUNABLE)
@@ -400,8 +426,9 @@ def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | N
         base=top["base"], base_path=str(base_path), base_override=override, run=run, tau=tau,
         duration=float(duration), n_train=tr["n"], seed_train=tr["seed"], batch=batch,
         n_heldout=ho["n"], seed_heldout=ho["seed"], heldout_duration=float(ho_dur),
-        heldout_chunk=ho["chunk"], weights=weights, params=pspec, lr=opt["lr"],
-        clip_norm=opt["clip_norm"], steps=opt["steps"], select=opt["select"],
+        heldout_chunk=ho["chunk"], weights=weights, transform=ob["transform"],
+        mask_nonfinite=ob["mask_nonfinite"], case_clip_norm=ob["case_clip_norm"], params=pspec,
+        lr=opt["lr"], clip_norm=opt["clip_norm"], steps=opt["steps"], select=opt["select"],
         checkpoint_every=ck["every"], popsize=bl["popsize"], sigma0=bl["sigma0"],
         seed_baseline=bl["seed"], grad_rollout_factor=bl["grad_rollout_factor"],
         eval_points=bl["eval_points"], source=source, raw=json.loads(json.dumps(dict(data))),
@@ -526,17 +553,20 @@ def batch_to_dict(b: Batch) -> dict:
 class Context:
     """Everything the objective needs besides u and the batch. A pytree: base params, fall
     criteria, weights and bounds are traced data (changing them does not recompile); the
-    rollout spec is static."""
+    rollout spec, the transform and the masking switch are static."""
 
     base: ControllerParams          # schedule.tau = the training tau
     fall: Mt.FallCriteria
     weights: dict                   # term -> f32 weight (every SMOOTH_TERMS key)
     bounds: dict                    # name -> (lo, hi) f32
     spec: R.RolloutSpec
+    transform: str = "none"         # φ of each case's cost: "none" | "log1p"
+    mask_nonfinite: bool = True
+    case_clip_norm: float = 0.0     # > 0: clip each case's gradient norm before the mean
 
 
 jax.tree_util.register_dataclass(Context, data_fields=["base", "fall", "weights", "bounds"],
-                                 meta_fields=["spec"])
+                                 meta_fields=["spec", "transform", "mask_nonfinite", "case_clip_norm"])
 
 
 def _f32_tree(tree):
@@ -549,7 +579,8 @@ def make_context(cfg: TuneConfig, spec: R.RolloutSpec | None = None, tau: float 
     return Context(base=_f32_tree(dataclasses.replace(base, schedule=sched)), fall=_f32_tree(cfg.run.fall),
                    weights={k: jnp.float32(cfg.weights[k]) for k in Mt.SMOOTH_TERMS},
                    bounds={n: (jnp.float32(lo), jnp.float32(hi)) for n, lo, hi in cfg.params.entries},
-                   spec=spec if spec is not None else cfg.train_spec())
+                   spec=spec if spec is not None else cfg.train_spec(), transform=cfg.transform,
+                   mask_nonfinite=cfg.mask_nonfinite, case_clip_norm=cfg.case_clip_norm)
 
 
 def _engine():
@@ -561,16 +592,12 @@ def _engine():
         return Engine.get()
 
 
-def batch_metrics(schedule: GainSchedule, batch: Batch, ctx: Context) -> dict:
-    """vmap(rollout) over the batch with one shared schedule (pure). metrics: dict of (N,)."""
+def scenario_metrics(schedule: GainSchedule, descent: Array, scenario: S.Scenario, ctx: Context) -> dict:
+    """One rollout's metrics with the schedule and this case's swing descent (pure)."""
     eng = _engine()
-
-    def one(descent, sc):
-        p = dataclasses.replace(ctx.base, schedule=schedule,
-                                step=dataclasses.replace(ctx.base.step, descent=descent))
-        return R.rollout(eng.mx, eng.idx, eng.tables, p, sc, ctx.fall, ctx.spec)[0]
-
-    return jax.vmap(one)(batch.descent, batch.scenario)
+    p = dataclasses.replace(ctx.base, schedule=schedule,
+                            step=dataclasses.replace(ctx.base.step, descent=descent))
+    return R.rollout(eng.mx, eng.idx, eng.tables, p, scenario, ctx.fall, ctx.spec)[0]
 
 
 def weighted_cost(m: Mapping, weights: Mapping) -> Array:
@@ -578,20 +605,68 @@ def weighted_cost(m: Mapping, weights: Mapping) -> Array:
     return sum(weights[k] * m[f"cost_{k}"] for k in Mt.SMOOTH_TERMS)
 
 
-def objective(u: Mapping[str, Array], batch: Batch, ctx: Context) -> tuple[Array, dict]:
-    """Mean over the batch of Σ_k w_k cost_k (smooth surrogate, time integrals) -> (loss, aux).
+TRANSFORMS = ("none", "log1p")
 
-    aux: survival (training-batch survival rate, binary, for reporting only — never
-    differentiated), terms (batch means of each cost term), per_scenario (N,), diverged (count).
-    Pure; use with jax.value_and_grad(..., has_aux=True). Remat comes from ctx.spec.
+
+def scenario_loss(u: Mapping[str, Array], descent: Array, scenario: S.Scenario, ctx: Context):
+    """ℓ_i = φ(Σ_k w_k cost_k,i) of one case, φ = identity ("none") or log1p -> (ℓ_i, metrics)."""
+    m = scenario_metrics(apply(u, ctx.base.schedule, ctx.bounds), descent, scenario, ctx)
+    c = weighted_cost(m, ctx.weights)
+    return (jnp.log1p(c) if ctx.transform == "log1p" else c), m
+
+
+def _masked_mean(x: Array, ok: Array) -> Array:
+    """Mean of x over ok (NaN when nothing is ok, so the host skips the step)."""
+    n = jnp.sum(ok)
+    return jnp.where(n > 0, jnp.sum(jnp.where(ok, x, 0.0)) / jnp.maximum(n, 1), jnp.nan)
+
+
+def _aux(per: Array, m: Mapping, ok: Array) -> dict:
+    return {"survival": jnp.mean(jax.lax.stop_gradient(m["survived"]).astype(jnp.float32)),
+            "terms": {k: _masked_mean(m[f"cost_{k}"], ok) for k in Mt.SMOOTH_TERMS},
+            "per_scenario": per,
+            "masked": jnp.sum(~ok).astype(jnp.int32),
+            "diverged": jnp.sum(m["diverged"].astype(jnp.int32))}
+
+
+def objective(u: Mapping[str, Array], batch: Batch, ctx: Context) -> tuple[Array, dict]:
+    """L(u) = mean over the batch of ℓ_i = φ(Σ_k w_k cost_k,i) -> (L, aux)   (pure).
+
+    The cost terms are the smooth surrogate's time integrals (metrics.smooth_terms); φ is the
+    identity by default (``[objective] transform``). With ``mask_nonfinite`` (default) a case
+    whose ℓ_i is not finite is left out of the mean and counted in aux["masked"]; if all are,
+    L = NaN. aux: survival (training-batch survival rate, binary, reported only — never
+    differentiated), terms (means of each cost term), per_scenario ℓ (N,), masked, diverged.
+    Use `value_and_grad_fn` for the gradient: it also masks cases whose gradient is not finite
+    (a where() in front of a NaN rollout does not stop NaN in its backward pass).
     """
-    m = batch_metrics(apply(u, ctx.base.schedule, ctx.bounds), batch, ctx)
-    per = weighted_cost(m, ctx.weights)
-    aux = {"survival": jnp.mean(jax.lax.stop_gradient(m["survived"]).astype(jnp.float32)),
-           "terms": {k: jnp.mean(m[f"cost_{k}"]) for k in Mt.SMOOTH_TERMS},
-           "per_scenario": per,
-           "diverged": jnp.sum(m["diverged"].astype(jnp.int32))}
-    return jnp.mean(per), aux
+    per, m = jax.vmap(scenario_loss, in_axes=(None, 0, 0, None))(u, batch.descent, batch.scenario, ctx)
+    ok = jnp.isfinite(per) if ctx.mask_nonfinite else jnp.ones(per.shape, bool)
+    return _masked_mean(per, ok), _aux(per, m, ok)
+
+
+def objective_value_and_grad(u: Mapping[str, Array], batch: Batch, ctx: Context):
+    """((L, aux), ∇_u L) with per-case gradients (vmap of value_and_grad over the batch; the same
+    reverse pass as grad of the mean). With mask_nonfinite, a case whose ℓ_i or ∇ℓ_i is not
+    finite is left out of both the mean and its gradient (counted in aux["masked"]). With
+    case_clip_norm = c > 0, each ∇ℓ_i is scaled to norm ≤ c before the mean (per-case clipping:
+    through contact a few chaotic cases carry gradients 10³–10⁶ × the others). aux adds
+    case_grad_norm (N,) (pure)."""
+    vg1 = jax.value_and_grad(scenario_loss, has_aux=True)
+    (per, m), g = jax.vmap(vg1, in_axes=(None, 0, 0, None))(u, batch.descent, batch.scenario, ctx)
+    ok = jnp.isfinite(per)
+    for leaf in jax.tree.leaves(g):
+        ok = ok & jnp.isfinite(leaf)
+    if not ctx.mask_nonfinite:
+        ok = jnp.ones(per.shape, bool)
+    norms = jnp.sqrt(sum(jnp.square(x) for x in jax.tree.leaves(g)))  # (N,) per-case ‖∇ℓ_i‖
+    if ctx.case_clip_norm > 0:  # each case's gradient clipped before the mean (one chaotic case
+        scale = jnp.minimum(1.0, ctx.case_clip_norm / jnp.maximum(norms, 1e-30))  # cannot dominate)
+        g = jax.tree.map(lambda x: jnp.where(ok, x * scale, 0.0), g)
+    grads = jax.tree.map(lambda x: _masked_mean(x, ok), g)
+    aux = _aux(per, m, ok)
+    aux["case_grad_norm"] = norms
+    return (_masked_mean(per, ok), aux), grads
 
 
 # =========================================================================== compiled functions
@@ -602,14 +677,14 @@ TRACE_COUNT: dict[str, int] = {}  # name -> times traced (recompilation check; t
 
 @functools.cache
 def value_and_grad_fn(spec: R.RolloutSpec) -> Callable:
-    """jit(value_and_grad(objective)): (u, batch, ctx) -> ((loss, aux), grads). One per spec."""
+    """jit(objective_value_and_grad): (u, batch, ctx) -> ((loss, aux), grads). One per spec."""
     key = f"value_and_grad:{hash(spec)}"
 
     def f(u, batch, ctx):
         TRACE_COUNT[key] = TRACE_COUNT.get(key, 0) + 1
-        return objective(u, batch, ctx)
+        return objective_value_and_grad(u, batch, ctx)
 
-    g = jax.jit(jax.value_and_grad(f, has_aux=True))
+    g = jax.jit(f)
     g.trace_key = key  # type: ignore[attr-defined]
     return g
 
@@ -701,7 +776,9 @@ def train_step(cfg: TuneConfig, state: TrainState, batch: Batch, ctx: Context | 
         state.nan_skips += 1
     rec = {"step": state.step, "loss": _float(loss), "grad_norm": _float(gnorm),
            "train_survival": float(aux["survival"]), "skipped": not finite,
-           "diverged": int(aux["diverged"]), "terms": {k: _float(v) for k, v in aux["terms"].items()},
+           "diverged": int(aux["diverged"]), "masked": int(aux["masked"]),
+           "case_grad_norm": [_float(x) for x in np.asarray(aux["case_grad_norm"])],
+           "terms": {k: _float(v) for k, v in aux["terms"].items()},
            "u": u_before, "params": {n: float(v) for n, v in bounded(u_before, cfg.params).items()},
            "grad": {n: _float(g) for n, g in grads.items()}, "wall_s": wall,
            "rollouts": (state.step + 1) * len(batch) * cfg.grad_rollout_factor}
@@ -1029,7 +1106,8 @@ def gradient_check(cfg: TuneConfig | str | Path, points: Sequence[Mapping], batc
     one random direction per point, "coords": every coordinate, or a list of dicts), compares
     D_fd = (L(u + h d) − L(u − h d)) / 2h with D_ad = ∇L(u)·d. L is evaluated by the same compiled
     value-and-grad function (one compile for everything). Returns records with fd, ad,
-    rel_err = |fd − ad| / max(|fd|, |ad|, 1e-12) and the loss values.
+    rel_err = |fd − ad| / max(|fd|, |ad|, 1e-12), err_over_grad_norm = |fd − ad| / (‖∇L‖‖d‖)
+    (robust when d happens to be nearly orthogonal to ∇L) and the loss values.
     """
     cfg = _as_config(cfg)
     ctx = ctx or make_context(cfg)
@@ -1055,9 +1133,13 @@ def gradient_check(cfg: TuneConfig | str | Path, points: Sequence[Mapping], batc
             Lp = float(vg(up, batch, ctx)[0][0])
             Lm = float(vg(dn, batch, ctx)[0][0])
             fd = (Lp - Lm) / (2 * h)
-            out.append({"point": i, "u": {n: float(u[n]) for n in names}, "direction": {n: float(d[n]) for n in names},
+            gnorm = math.sqrt(sum(float(g[n]) ** 2 for n in names))
+            dnorm = math.sqrt(sum(float(d[n]) ** 2 for n in names))
+            out.append({"point": i, "u": {n: float(u[n]) for n in names},
+                        "direction": {n: float(d[n]) for n in names},
                         "loss": float(L0), "loss_plus": Lp, "loss_minus": Lm, "fd": fd, "ad": ad,
                         "abs_err": abs(fd - ad), "rel_err": abs(fd - ad) / max(abs(fd), abs(ad), 1e-12),
+                        "err_over_grad_norm": abs(fd - ad) / max(gnorm * dnorm, 1e-12), "grad_norm": gnorm,
                         "h": h, "train_survival": float(aux["survival"])})
     return out
 
@@ -1082,7 +1164,7 @@ def _track(best, U, losses, spent):
 
 
 def cma_search(cfg: TuneConfig, budget_rollouts: float, batch: Batch | None = None,
-               ctx: Context | None = None, progress: bool = False) -> dict:
+               ctx: Context | None = None) -> dict:
     """CMA-ES (pycma) in u-space from the base schedule, candidates scored on the full
     training set; stops when the next generation would exceed the rollout budget (host side)."""
     import cma
@@ -1096,13 +1178,18 @@ def cma_search(cfg: TuneConfig, budget_rollouts: float, batch: Batch | None = No
     n = len(batch)
     spent = 0.0
     best = {"loss": np.inf, "x": x0, "trace": []}
+    wall, timed = 0.0, 0.0
     while spent + cfg.popsize * n <= budget_rollouts + 1e-9:
         U = np.asarray(es.ask())
+        t0 = time.perf_counter()
         losses = _population_losses(cfg, U, batch, ctx)
+        if spent > 0:  # the first generation includes the compile
+            wall, timed = wall + time.perf_counter() - t0, timed + cfg.popsize * n
         es.tell(list(U), [float(x) if np.isfinite(x) else 1e30 for x in losses])
         spent += cfg.popsize * n
         _track(best, U, losses, spent)
-    return {"method": "cma", "budget": budget_rollouts, "spent": spent, **best, "x": best["x"].tolist()}
+    return {"method": "cma", "budget": budget_rollouts, "spent": spent, **best, "x": best["x"].tolist(),
+            "wall_s": wall, "wall_rollouts": timed}
 
 
 def random_search(cfg: TuneConfig, budget_rollouts: float, batch: Batch | None = None,
@@ -1134,13 +1221,15 @@ def _at_budget(trace: Sequence[Mapping], b: float):
 
 
 def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress: bool = True,
-            log: Callable = print) -> dict:
+            measured_factor: float | None = None, log: Callable = print) -> dict:
     """Gradient vs CMA-ES vs random search at equal simulation budget (host side, impure).
 
     Needs out_dir/history.json from `train` (runs it if absent). Budget = the gradient run's
     steps × batch × grad_rollout_factor rollouts. Each method's best-so-far (by training loss)
     is evaluated on the held-out set (tau = 0, binary survival) at `eval_points` budget
     fractions. Writes compare.json, compare.md and compare.png (held-out survival vs rollouts).
+    `measured_factor` (from `bench_grad_step` on the device that ran `train`) is recorded next
+    to the configured `baseline.grad_rollout_factor`, which sets the budget.
     """
     cfg = _as_config(cfg_path)
     out = Path(out_dir)
@@ -1161,7 +1250,7 @@ def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress:
     # gradient trace: best-so-far training loss by the rollouts spent when it was evaluated
     best, gtrace = np.inf, []
     for r in hist:
-        spent = r["step"] * cfg.batch * cfg.grad_rollout_factor  # u_k was scored after k steps
+        spent = (r["step"] + 1) * cfg.batch * cfg.grad_rollout_factor  # scoring u_k = step k's call
         if r["loss"] is not None and r["loss"] < best:
             best, x = r["loss"], [r["u"][n] for n in cfg.params.names]
         if np.isfinite(best):
@@ -1185,22 +1274,22 @@ def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress:
             pts.append({"rollouts": f * budget, "heldout_survival": s, "best_loss": t["best_loss"],
                         "params": {n: float(getattr(to_sched(t["x"]), n)) for n in cfg.params.names}})
         curves[m] = pts
-    # a fresh measurement of the gradient-rollout factor on this device (reported next to the one used)
-    meas = bench_grad_step(cfg, batch=min(cfg.batch, 8), repeats=1, log=lambda *_: None)
     table = [{"method": m, "rollouts": budget, "spent": res[m]["spent"], "best_train_loss": _float(res[m]["loss"]),
               "heldout_survival": curves[m][-1]["heldout_survival"],
               "params": curves[m][-1].get("params")} for m in ("gradient", "cma", "random")]
     result = {"budget_rollouts": budget, "grad_rollout_factor_used": cfg.grad_rollout_factor,
-              "grad_rollout_factor_measured": meas["factor"], "heldout_n": cfg.n_heldout,
+              "grad_rollout_factor_measured": measured_factor, "heldout_n": cfg.n_heldout,
               "heldout_survival_base": ev_base, "table": table, "curves": curves, "search_s": search_s}
     _write_json(out / "compare.json", result)
     md = ["| method | rollouts spent | best training loss | held-out survival |", "|---|---|---|---|",
           f"| base schedule | 0 | - | {ev_base:.3f} |"]
-    md += [f"| {r['method']} | {r['spent']:g} | {r['best_train_loss'] if r['best_train_loss'] is None else format(r['best_train_loss'], '.4g')} "
-           f"| {r['heldout_survival']:.3f} |" for r in table]
+    fmt = lambda x: "-" if x is None else format(x, ".4g")
+    md += [f"| {r['method']} | {r['spent']:g} | {fmt(r['best_train_loss'])} | {r['heldout_survival']:.3f} |"
+           for r in table]
     md += ["", f"Budget: {budget:g} rollouts (1 rollout = 1 forward simulation of one training scenario "
-               f"over {cfg.duration:g} s; a gradient step over B scenarios = B x {cfg.grad_rollout_factor:g}; "
-               f"measured now: {meas['factor']:.2f}). Held-out: {cfg.n_heldout} scenarios (seed "
+               f"over {cfg.duration:g} s; a gradient step over B scenarios = B x {cfg.grad_rollout_factor:g}"
+               + (f"; measured: {measured_factor:.2f}" if measured_factor else "")
+               + f"). Held-out: {cfg.n_heldout} scenarios (seed "
                f"{cfg.seed_heldout}), {cfg.heldout_duration:g} s, tau = 0, binary survival."]
     (out / "compare.md").write_text("\n".join(md) + "\n")
     _plot_compare(curves, ev_base, out / "compare.png")
