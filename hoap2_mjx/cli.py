@@ -76,7 +76,15 @@ def format_summary(s: dict) -> str:
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="hoap2-mjx")
 def main() -> None:
-    """HOAP-2 balance control after an unknown-obstacle impact, in MuJoCo MJX."""
+    """HOAP-2 balance control after an unknown-obstacle impact, in MuJoCo MJX.
+
+    Compiled functions are kept in a persistent cache (~/.cache/hoap2-mjx/jax; set
+    HOAP2_MJX_CACHE to another folder, or to "off"), so a rerun of the same shapes skips the
+    compile.
+    """
+    from hoap2_mjx.engine import enable_compilation_cache
+
+    enable_compilation_cache()
 
 
 @main.command("model")

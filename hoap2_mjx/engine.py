@@ -52,6 +52,30 @@ class Engine:
         return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
 
 
+def enable_compilation_cache(path: str | None = None) -> str | None:
+    """Turn on JAX's persistent compilation cache (host side, impure: global JAX config).
+
+    A closed-loop rollout takes ~50 s to compile on a GPU and minutes for its gradient; with
+    the cache a second `sweep`/`tune` of the same shapes starts in seconds. Directory:
+    `path`, else $HOAP2_MJX_CACHE, else ~/.cache/hoap2-mjx/jax; "off" (or "") disables it.
+    A cache directory already configured (JAX_COMPILATION_CACHE_DIR, a test harness) is kept.
+    Returns the directory used, or None when disabled.
+    """
+    import os
+
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    path = os.environ.get("HOAP2_MJX_CACHE", "~/.cache/hoap2-mjx/jax") if path is None else path
+    if not path or path.lower() == "off":
+        return None
+    path = str(Path(path).expanduser())
+    Path(path).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
 def stack(items):
     """Stack a list of float pytrees into one pytree of (B,) float32 arrays."""
     return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *items)

@@ -935,6 +935,54 @@ def plot_learning_curves(history: Sequence[Mapping], path: str | Path) -> Path:
     return path
 
 
+def plot_heldout_map(heldout: Mapping, path: str | Path, bins: tuple[int, int] = (7, 6)) -> Path:
+    """Held-out survival maps before/after tuning (host side): survival rate binned over
+    obstacle height x impact speed (an outcome, DESIGN §6.4; the same for both schedules, which
+    differ only after touchdown), each case a dot (o survived, x fell), and after − before."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = 1e3 * np.asarray(heldout["scenarios"]["obstacle_height"], float)
+    v = np.asarray(heldout["before"]["impact_speed"], float)
+    ok = np.isfinite(v)
+    he = np.linspace(h.min(), h.max() + 1e-9, bins[0] + 1)
+    ve = np.linspace(np.nanmin(v), np.nanmax(v) + 1e-9, bins[1] + 1)
+
+    def rate(surv):
+        s = np.asarray(surv, float)[ok]
+        n, _, _ = np.histogram2d(h[ok], v[ok], (he, ve))
+        k, _, _ = np.histogram2d(h[ok], v[ok], (he, ve), weights=s)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(n > 0, k / n, np.nan).T
+
+    r = {k: rate(heldout[k]["survived"]) for k in ("before", "after")}
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4.2), sharey=True)
+    ext = (he[0], he[-1], ve[0], ve[-1])
+    for a, k in zip(ax[:2], ("before", "after")):
+        im = a.imshow(r[k], origin="lower", extent=ext, aspect="auto", vmin=0, vmax=1, cmap="viridis")
+        s = np.asarray(heldout[k]["survived"], bool)
+        a.scatter(h[ok & s], v[ok & s], s=6, marker="o", facecolors="none", edgecolors="w", lw=0.5)
+        a.scatter(h[ok & ~s], v[ok & ~s], s=6, marker="x", c="k", lw=0.5)
+        a.set_title(f"{heldout[k]['label']}: survival {heldout[k]['survival']:.3f}", fontsize=9)
+        a.set_xlabel("obstacle height [mm]")
+    fig.colorbar(im, ax=ax[1], label="survival rate (bin)")
+    im = ax[2].imshow(r["after"] - r["before"], origin="lower", extent=ext, aspect="auto", vmin=-1, vmax=1,
+                      cmap="RdBu")
+    fig.colorbar(im, ax=ax[2], label="after - before")
+    ax[2].set_title("change in survival rate", fontsize=9)
+    ax[2].set_xlabel("obstacle height [mm]")
+    ax[0].set_ylabel("impact speed [m/s] (outcome)")
+    fig.suptitle(f"held-out: {heldout['n']} scenarios (seed {heldout['seed']}), {heldout['duration_s']:g} s, "
+                 f"tau = 0, binary survival; {int((~ok).sum())} without touchdown not shown", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _write_json(path: Path, obj) -> Path:
     from hoap2_mjx.engine import json_default
 
@@ -997,7 +1045,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
 
     Writes to out_dir: checkpoint.npz (every `checkpoint.every` steps and at the end; atomic),
     history.json, learning_curves.png, tuned_schedule.toml (a run config `load_config` accepts),
-    heldout.json (survival before/after at tau = 0 on n_heldout scenarios drawn with another
+    heldout.json + heldout_map.png (survival before/after at tau = 0 on n_heldout scenarios drawn with another
     seed), summary.json. `resume=True` continues from out_dir/checkpoint.npz if it exists.
     `max_new_steps` stops after that many steps of this call without the final outputs (an
     interruption, for tests).
@@ -1019,7 +1067,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
     else:
         state = init_state(cfg)
     vg = value_and_grad_fn(ctx.spec)
-    traces0, cache0 = _traces(vg), _cache_size(vg)
+    traces0 = _traces(vg)
     t_start = time.perf_counter()
     compile_s = None
     bar = tqdm(total=cfg.steps, initial=min(state.step, cfg.steps), unit="step", disable=not progress,
@@ -1036,14 +1084,16 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
                 raise RuntimeError("tune: the value-and-grad function was recompiled between steps")
             new += 1
             bar.update(1)
-            bar.set_postfix(loss=f"{rec['loss'] if rec['loss'] is not None else float('nan'):.4g}",
-                            surv=f"{rec['train_survival']:.2f}", gnorm=f"{rec['grad_norm'] or float('nan'):.3g}",
-                            skipped=state.nan_skips)
+            nan = float("nan")
+            bar.set_postfix(loss=f"{rec['loss'] if rec['loss'] is not None else nan:.4g}",
+                            surv=f"{rec['train_survival']:.2f}",
+                            gnorm=f"{rec['grad_norm'] if rec['grad_norm'] is not None else nan:.3g}",
+                            skipped=state.nan_skips, masked=rec["masked"])
             if cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
                 save_checkpoint(ck, state, cfg)
     finally:
         bar.close()
-    if new > 1:  # no recompilation across steps (train_step also checks each step)
+    if new > 1:  # no recompilation across steps (also checked after every step above)
         assert _traces(vg) == traces1, "value_and_grad recompiled across steps"
         c = _cache_size(vg)
         assert c is None or cache1 is None or c == cache1, "value_and_grad recompiled across steps"
@@ -1075,12 +1125,14 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
         t0 = time.perf_counter()
         ho = heldout_set(cfg)
         ev = evaluate(cfg, {"before": cfg.run.params.schedule, "after": tuned}, ho)
-        _write_json(out / "heldout.json", {
+        heldout = {
             "n": cfg.n_heldout, "seed": cfg.seed_heldout, "duration_s": cfg.heldout_duration, "tau": 0.0,
             "criterion": "binary survival (metrics.FallCriteria, DESIGN §6.6)",
             "fall": dataclasses.asdict(cfg.run.fall), "scenarios": batch_to_dict(ho),
             "before": {"label": f"base schedule ({cfg.base})", **ev["before"]},
-            "after": {"label": f"tuned ({TUNED})", **ev["after"]}})
+            "after": {"label": f"tuned ({TUNED})", **ev["after"]}}
+        _write_json(out / "heldout.json", heldout)
+        plot_heldout_map(json.loads((out / "heldout.json").read_text()), out / "heldout_map.png")
         summary.update(heldout_survival_before=ev["before"]["survival"],
                        heldout_survival_after=ev["after"]["survival"], heldout_s=time.perf_counter() - t0)
         log(f"tune: held-out survival {ev['before']['survival']:.3f} (base) -> "

@@ -12,6 +12,10 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
+# the CLI's own persistent cache (engine.enable_compilation_cache) stays off unless the harness
+# set JAX_COMPILATION_CACHE_DIR (then that one is used): tests never write to ~/.cache
+os.environ.setdefault("HOAP2_MJX_CACHE", "off")
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

@@ -89,3 +89,45 @@ def test_select_parsing():
                                                                             "schedule": "paper"}
     with pytest.raises(ValueError, match="axis=value"):
         maps.parse_select(["oops"])
+
+
+def test_tuned_schedule_file_round_trips_through_simulate_and_sweep(tiny, tmp_path):
+    """tune.write_tuned_schedule -> a run config for `simulate` and a `file =` schedule of a sweep:
+    the tuned values arrive in both (config, compiled inputs, results attrs) and the sweep cell
+    equals the single simulation of the tuned config."""
+    import json
+
+    from hoap2_mjx import simulate
+    from hoap2_mjx import tune as T
+
+    tcfg = T.parse_tune_config({"base": "paper_obstacle", "train": {"n": 1}, "heldout": {"n": 0},
+                                "params": {"D_omega": [0.0, 300.0], "damper_duration": [0.005, 0.2],
+                                           "K_oB_impact": [1.0, 300.0]}}, "t.toml")
+    want = {"D_omega": 57.25, "damper_duration": 0.0523, "K_oB_impact": 19.1}
+    sched0 = tcfg.run.params.schedule
+    u = T.init_params(dataclasses.replace(sched0, **want), tcfg.params)
+    path = T.write_tuned_schedule(tmp_path / "tuned_schedule.toml", tcfg, u)
+
+    run = C.load_config(path)  # what `hoap2-mjx simulate tuned_schedule.toml` loads
+    for k, v in want.items():
+        assert getattr(run.params.schedule, k) == pytest.approx(v, rel=1e-5), k
+    assert run.params.schedule.tau == 0.0
+    # untuned fields keep the base schedule's values
+    assert run.params.schedule.K_X_impact == pytest.approx(sched0.K_X_impact)
+
+    sw = sweep.parse_sweep({**TINY, "schedules": {"paper": {"preset": "paper_obstacle"},
+                                                  "tuned": {"file": str(path)}}}, "rt.toml")
+    params, _ = sweep.cell_inputs(sw, np.arange(sw.n_cells))
+    tuned_cells = np.unravel_index(np.arange(sw.n_cells), sw.shape)[0] == 1
+    for k, v in want.items():
+        np.testing.assert_allclose(np.asarray(getattr(params.schedule, k))[tuned_cells], v, rtol=1e-5, err_msg=k)
+    ds = sweep.open_results(sweep.run_sweep(sw, tmp_path / "sw", progress=False).parent)
+    recorded = json.loads(ds.attrs["schedules"])["tuned"]
+    for k, v in want.items():
+        assert recorded[k] == pytest.approx(v, rel=1e-5), k
+    cfg = dataclasses.replace(run, duration=tiny.base.duration,
+                              scenario=dataclasses.replace(tiny.base.scenario, obstacle_height=0.02))
+    met, _ = simulate.run(cfg)
+    cell = ds.sel(schedule="tuned", obstacle_height=0.02, descent=0.09)
+    for v in ("t_td", "impact_speed", "peak_lC_pre"):
+        np.testing.assert_allclose(float(cell[v]), float(met[v]), rtol=1e-4, atol=1e-6, err_msg=v)

@@ -34,8 +34,11 @@ from hoap2_mjx.config import ConfigError, load_config
 # scale of the solver's jumps. The smooth terms used are those without a hard switch in the
 # integrand (cop has `loaded`, torque a saturation spike at impact): DESIGN §5 expects poor FD
 # agreement in float32 through contact, so the tolerance is what was measured, with margin.
+# Measured at these points (seed-0 random directions): rel_err 0.26 / 0.08 / 0.006 (the first
+# directional derivative is small: err / |grad| = 0.02 / 0.05 / 0.005), the same at XLA -O0
+# (conftest) and -O2; at the paper's D_omega = 100 rel_err is 1.1 (wrong sign): chaotic, not tested.
 FD_STEP = 0.03
-FD_REL_TOL = 0.5  # |fd - ad| / max(|fd|, |ad|): agreement in magnitude and sign
+FD_REL_TOL = 0.5  # |fd - ad| / max(|fd|, |ad|): agreement in magnitude and sign, 2x the worst seen
 FD_POINTS = ({"D_omega": 10.0}, {"D_omega": 5.0, "damper_duration": 0.06},
              {"D_omega": 20.0, "damper_duration": 0.04})
 
@@ -105,6 +108,9 @@ def test_gradient_matches_central_differences(cfg, ctx):
     points = [T.init_params(dataclasses.replace(sched, **p), cfg.params) for p in FD_POINTS]
     recs = T.gradient_check(cfg, points, h=FD_STEP, directions="random", seed=0, ctx=ctx)
     assert len(recs) == len(FD_POINTS)
+    for r in recs:  # shown with -s or on failure: the measured agreement
+        print(f"FD point {r['point']}: fd {r['fd']:.4g} ad {r['ad']:.4g} rel_err {r['rel_err']:.3f} "
+              f"err/|grad| {r['err_over_grad_norm']:.3f}")
     for r in recs:
         assert math.isfinite(r["ad"]) and math.isfinite(r["fd"]), r
         assert r["ad"] != 0.0, r
