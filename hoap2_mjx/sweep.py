@@ -14,6 +14,7 @@ Sweep file (TOML):
     no_damping = { preset = "paper_obstacle_nodamping" }
     paper      = { preset = "paper_obstacle" }
     tuned      = { file = "runs/tune/tuned_schedule.toml", D_omega = 50.0 }   # + overrides
+                 # (a relative file is looked up next to the sweep file, then in the working folder)
 
 Devices: each chunk's batch axis is sharded over all local devices (jax.sharding); under
 jax.distributed each process takes the chunks k with k % process_count == process_index and
@@ -137,8 +138,11 @@ def _schedule(name, spec, base: C.RunConfig, src) -> Sch.GainSchedule:
     bad = set(spec) - _SCHED_KEYS - fields
     if bad:
         _err(src, f"unknown key 'schedules.{name}.{sorted(bad)[0]}'")
-    if "file" in spec:
-        sched = C.load_config(spec["file"]).params.schedule
+    if "file" in spec:  # relative paths: next to the sweep file first, then the working folder
+        f = Path(spec["file"])
+        if not f.is_absolute() and (Path(src).parent / f).is_file():
+            f = Path(src).parent / f
+        sched = C.load_config(f).params.schedule
     elif "preset" in spec:
         if spec["preset"] not in C.PRESETS:
             _err(src, f"'schedules.{name}.preset': unknown preset {spec['preset']!r} (allowed: {', '.join(C.PRESETS)})")

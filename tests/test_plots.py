@@ -141,3 +141,25 @@ def test_signals_roundtrip(tmp_path):
 def test_signals_reject_reserved(tmp_path):
     with pytest.raises(ValueError):
         signals_io.write_signals(tmp_path / "x.nc", synthetic(T=10), {}, {"metrics": 1})
+
+
+def test_heldout_map_from_a_synthetic_heldout_file(tmp_path):
+    """tune.plot_heldout_map on a heldout.json-shaped dict: binned rates, a case without
+    touchdown (NaN impact speed) left out and counted, the picture drawn."""
+    from hoap2_mjx import tune
+
+    rng = np.random.default_rng(0)
+    n = 200
+    h = rng.uniform(0.005, 0.04, n)
+    v = 0.5 + 20 * h + rng.normal(0, 0.05, n)
+    v[3] = np.nan
+    before = (v < 0.9).tolist()
+    after = (v < 1.1).tolist()
+    held = {"n": n, "seed": 1, "duration_s": 2.5,
+            "scenarios": {"obstacle_height": h.tolist()},
+            "before": {"label": "base", "survival": float(np.mean(before)), "survived": before,
+                       "impact_speed": v.tolist()},
+            "after": {"label": "tuned", "survival": float(np.mean(after)), "survived": after,
+                      "impact_speed": v.tolist()}}
+    p = tune.plot_heldout_map(held, tmp_path / "heldout_map.png")
+    check_png(p, min_px=(800, 300))
