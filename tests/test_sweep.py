@@ -131,3 +131,21 @@ def test_tuned_schedule_file_round_trips_through_simulate_and_sweep(tiny, tmp_pa
     cell = ds.sel(schedule="tuned", obstacle_height=0.02, descent=0.09)
     for v in ("t_td", "impact_speed", "peak_lC_pre"):
         np.testing.assert_allclose(float(cell[v]), float(met[v]), rtol=1e-4, atol=1e-6, err_msg=v)
+
+
+def test_schedule_file_is_found_next_to_the_sweep_file(tmp_path):
+    """`file = "x.toml"` in a sweep resolves next to the sweep file (any working folder);
+    a missing one is a one-line error naming it."""
+    (tmp_path / "sub").mkdir()
+    run = C.load_config("paper_obstacle").to_dict()
+    run["controller"]["schedule"] = {**run["controller"]["schedule"], "D_omega": 42.0}
+    from hoap2_mjx import tune as T
+
+    (tmp_path / "sub" / "mine.toml").write_text(T.toml_dumps(run))
+    (tmp_path / "sub" / "s.toml").write_text('base = "paper_obstacle"\n[schedules]\nmine = { file = "mine.toml" }\n')
+    sw = sweep.load_sweep(tmp_path / "sub" / "s.toml")
+    assert dict(sw.schedules)["mine"].D_omega == 42.0
+    (tmp_path / "sub" / "t.toml").write_text('base = "paper_obstacle"\n[schedules]\nx = { file = "nope.toml" }\n')
+    with pytest.raises(C.ConfigError) as e:
+        sweep.load_sweep(tmp_path / "sub" / "t.toml")
+    assert "nope.toml" in str(e.value) and "\n" not in str(e.value)
