@@ -1,0 +1,121 @@
+"""Gain-schedule tuning by gradient descent through the simulation, with gradient-free baselines.
+
+DESIGN §3 ("differentiable schedule") and §6.12. The tuned quantities are fields of
+`GainSchedule` (D_ω, damper delay/duration, post-impact gains, recovery length, ...), each a
+sigmoid of an unconstrained float (``lo + (hi − lo)·σ(u)``), so Adam steps in u can never leave
+the bounds. The objective is the smooth surrogate of the rollout (``metrics.smooth_terms``, time
+integrals, weighted), averaged over a batch of training scenarios drawn from a distribution of
+obstacle heights/offsets, swing descent times (hence impact speeds) and friction; the phase
+boundaries are smoothed with the gate temperature ``tau`` (≥ 3 dt). The binary survival is never
+differentiated: it is reported on the training batch and, at the end, on held-out scenarios
+(another seed) at ``tau = 0`` with the binary fall criterion, before (base schedule) and after.
+
+Modules (every name below is re-exported here, use ``tune.X``):
+
+    config     TuneConfig, ParamSpec, DEFAULT_BOUNDS; parse_tune_config, load_tune_config
+    params     the bounded sigmoid reparameterisation: init_params, bounded, apply, to/from_vector
+    objective  Batch, scenario sampling, Context, objective, objective_value_and_grad, the compiled
+               value_and_grad_fn / population_fn and TRACE_COUNT
+    train      optimizer, TrainState, train_step, checkpoints, select_params, tuned-schedule TOML,
+               evaluate (held-out), train
+    figures    learning curves, held-out survival map, comparison plot
+    baselines  cma_search, random_search, compare (equal rollout budget)
+    checks     gradient_check (finite differences), bench_grad_step (timing, rollout-cost factor)
+
+(The function names `train` and `objective` shadow their submodules as package attributes:
+reach the modules with ``from hoap2_mjx.tune.train import ...`` or ``importlib.import_module``.)
+
+Layout of a tune config (TOML; unknown keys are errors, messages are one line naming the key):
+
+    name = "tune_default"
+    description = "..."
+    base = "paper_obstacle"       # run config (packaged name or path, relative to this file)
+    tau = 0.005                   # gate temperature of the training rollouts [s] (>= 3 dt)
+    duration = 1.0                # training horizon [s] (default: the base config's duration)
+    [base_override]               # optional tables merged into the base run config
+    [scenarios]                   # the distribution, [lo, hi] uniform (lo = hi: fixed)
+    obstacle_height = [0.005, 0.04]   # m
+    obstacle_offset = [-0.02, -0.005] # m
+    descent = [0.07, 0.12]            # s (controller.step.descent, sets the impact speed)
+    friction = [0.8, 1.2]
+    [train]      n, seed, batch (minibatch per step; 0 = all n)
+    [heldout]    n (0 = skip), seed (!= train.seed), duration [s] (default base), chunk
+    [weights]    tilt, height, lC_post, dcm_err, cop, torque, arm   (absent = 0)
+    [objective]  transform ("none" | "log1p" of each case's cost), mask_nonfinite (true),
+                 case_clip_norm (0 = off: per-case gradient clip before the mean)
+    [params]     name = [lo, hi]  or  name = true (DEFAULT_BOUNDS)
+    [optimizer]  lr, clip_norm, steps, select ("best" training loss or "last" iterate)
+    [checkpoint] every (steps; 0 = only at the end)
+    [baseline]   popsize, sigma0, seed, grad_rollout_factor, eval_points
+
+Purity: `objective`, `apply`, `init_params`, the scenario sampling and the compiled functions are
+pure (jit/vmap/grad-safe). `train`, `compare`, `bench_grad_step` and `gradient_check` are
+host-side loops (impure: files, timers, progress bars, NumPy RNG state), labelled as such.
+
+Gradient quality (measured, float32, CPU; tests/test_tune.py): through contact the loss is
+piecewise smooth with small jumps (MJX's Newton solve with 1 iteration ends in an early-exit line
+search), amplified by the closed loop after impact. In the damper's stable range (D_ω ≤ 30) and
+over ~40 ms after impact, central differences (h = 0.03 in u) agree with jax.grad to 0.4–26 %
+(random directions) and 4–77 % (coordinates). At the paper's D_ω = 100 the replica's post-impact
+loop is chaotic: the loss changes by ~0.5 % between two XLA compilations of the same rollout,
+FD at h = 1e-3…1e-1 disagree with each other in sign, per-case gradient norms reach 1e2–1e9.
+Hence the defaults: log1p of each case's cost, per-case masking of non-finite gradients, global
+norm clipping before Adam (optionally a per-case clip), and the "best" iterate.
+
+Rollout accounting for the budget comparison (gradient vs CMA-ES vs random search): one
+*rollout* = one forward simulation of one scenario over the training horizon. A gradient step
+over a batch of B scenarios costs ``B × grad_rollout_factor`` rollouts, the factor being the
+measured wall-time ratio of one value-and-grad call (forward + remat recompute + backward) to one
+forward call on the same batch and device (`bench_grad_step` measures it: 2.6 on 2 CPU cores,
+B = 8, 1000 steps; the config carries the value used, default 3). A CMA-ES / random-search
+candidate evaluated on the n training scenarios costs n rollouts.
+"""
+
+from __future__ import annotations
+
+from hoap2_mjx.tune.config import (DEFAULT_BOUNDS, DEFAULT_WEIGHTS, MIN_TAU_STEPS, NOT_TUNABLE, TRANSFORMS,
+                                   ParamSpec, TuneConfig, load_tune_config, parse_tune_config)
+from hoap2_mjx.tune.params import INIT_MARGIN, Array, apply, bounded, from_vector, init_params, to_vector
+from hoap2_mjx.tune.objective import (TRACE_COUNT, Batch, Context, batch_to_dict, heldout_set, make_context,
+                                      objective, objective_value_and_grad, population_fn, sample_scenarios,
+                                      scenario_loss, scenario_metrics, training_set, value_and_grad_fn,
+                                      weighted_cost)
+from hoap2_mjx.tune.figures import plot_heldout_map, plot_learning_curves
+from hoap2_mjx.tune.train import (CHECKPOINT, TUNED, TrainState, evaluate, init_state, load_checkpoint,
+                                  make_optimizer, save_checkpoint, select_params, toml_dumps, train,
+                                  train_step, tuned_run_config, write_tuned_schedule)
+from hoap2_mjx.tune.baselines import cma_search, compare, random_search
+from hoap2_mjx.tune.checks import bench_grad_step, gradient_check
+
+# private helpers of the former single module, still reachable as tune._x (tests, notebooks)
+from hoap2_mjx.tune.config import (_SCEN_KEYS, _SECTIONS, _as_config, _fail, _merge,  # noqa: F401
+                                   _range, _resolve_base, _section, _typed)
+from hoap2_mjx.tune.params import _bounds  # noqa: F401
+from hoap2_mjx.tune.objective import (_aux, _cache_size, _engine, _f32_tree, _masked_mean,  # noqa: F401
+                                      _traces)
+from hoap2_mjx.tune.figures import _plot_compare  # noqa: F401
+from hoap2_mjx.tune.train import (_float, _global_norm, _minibatch, _toml_key, _toml_value,  # noqa: F401
+                                  _update_fn, _write_json)
+from hoap2_mjx.tune.baselines import _at_budget, _population_losses, _track  # noqa: F401
+
+__all__ = [
+    # config
+    "DEFAULT_BOUNDS", "DEFAULT_WEIGHTS", "MIN_TAU_STEPS", "NOT_TUNABLE", "TRANSFORMS", "ParamSpec",
+    "TuneConfig", "load_tune_config", "parse_tune_config",
+    # params
+    "INIT_MARGIN", "Array", "apply", "bounded", "from_vector", "init_params", "to_vector",
+    # objective
+    "TRACE_COUNT", "Batch", "Context", "batch_to_dict", "heldout_set", "make_context", "objective",
+    "objective_value_and_grad", "population_fn", "sample_scenarios", "scenario_loss", "scenario_metrics",
+    "training_set", "value_and_grad_fn", "weighted_cost",
+    # train
+    "CHECKPOINT", "TUNED", "TrainState", "evaluate", "init_state", "load_checkpoint", "make_optimizer",
+    "save_checkpoint", "select_params", "toml_dumps", "train", "train_step", "tuned_run_config",
+    "write_tuned_schedule",
+    # figures
+    "plot_heldout_map", "plot_learning_curves",
+    # baselines
+    "cma_search", "compare", "random_search",
+    # checks
+    "bench_grad_step", "gradient_check",
+]

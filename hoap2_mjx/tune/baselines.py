@@ -1,0 +1,173 @@
+"""Gradient-free baselines (CMA-ES, random search) and the equal-budget comparison with the
+gradient run (host side, impure: NumPy RNG, timers, files). Candidates are scored by the pure,
+compiled `objective.population_fn`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hoap2_mjx.config import ConfigError
+from hoap2_mjx.tune.config import TuneConfig, _as_config
+from hoap2_mjx.tune.figures import _plot_compare
+from hoap2_mjx.tune.objective import (Batch, Context, _engine, heldout_set, make_context, population_fn,
+                                      training_set)
+from hoap2_mjx.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
+from hoap2_mjx.tune.train import _float, _write_json, evaluate, train
+
+
+def _population_losses(cfg, U: np.ndarray, batch: Batch, ctx: Context) -> np.ndarray:
+    """Losses of candidates U[λ, d] (u-space) on the batch; non-finite -> +inf (host side)."""
+    f = population_fn(ctx.spec)
+    Uj = {n: jnp.asarray(U[:, i], jnp.float32) for i, n in enumerate(cfg.params.names)}
+    loss, _ = f(Uj, batch, ctx)
+    loss = np.asarray(loss, np.float64)
+    return np.where(np.isfinite(loss), loss, np.inf)
+
+
+def _track(best, U, losses, spent):
+    k = int(np.argmin(losses))
+    if losses[k] < best["loss"]:
+        best.update(loss=float(losses[k]), x=np.array(U[k]))
+    best["trace"].append({"rollouts": spent, "best_loss": best["loss"], "x": best["x"].tolist()})
+
+
+def cma_search(cfg: TuneConfig, budget_rollouts: float, batch: Batch | None = None,
+               ctx: Context | None = None) -> dict:
+    """CMA-ES (pycma) in u-space from the base schedule, candidates scored on the full
+    training set; stops when the next generation would exceed the rollout budget (host side)."""
+    import cma
+
+    cfg = _as_config(cfg)
+    batch = batch if batch is not None else training_set(cfg)
+    ctx = ctx or make_context(cfg, cfg.forward_spec(_engine().dt))
+    x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
+    es = cma.CMAEvolutionStrategy(x0, cfg.sigma0, {"popsize": cfg.popsize, "seed": cfg.seed_baseline + 1,
+                                                   "verbose": -9})
+    n = len(batch)
+    spent = 0.0
+    best = {"loss": np.inf, "x": x0, "trace": []}
+    wall, timed = 0.0, 0.0
+    while spent + cfg.popsize * n <= budget_rollouts + 1e-9:
+        U = np.asarray(es.ask())
+        t0 = time.perf_counter()
+        losses = _population_losses(cfg, U, batch, ctx)
+        if spent > 0:  # the first generation includes the compile
+            wall, timed = wall + time.perf_counter() - t0, timed + cfg.popsize * n
+        es.tell(list(U), [float(x) if np.isfinite(x) else 1e30 for x in losses])
+        spent += cfg.popsize * n
+        _track(best, U, losses, spent)
+    return {"method": "cma", "budget": budget_rollouts, "spent": spent, **best, "x": best["x"].tolist(),
+            "wall_s": wall, "wall_rollouts": timed}
+
+
+def random_search(cfg: TuneConfig, budget_rollouts: float, batch: Batch | None = None,
+                  ctx: Context | None = None) -> dict:
+    """Uniform random search in the bounded box (first candidate: the base schedule), in groups
+    of `baseline.popsize` (one compiled function with CMA-ES), within the budget (host side)."""
+    cfg = _as_config(cfg)
+    batch = batch if batch is not None else training_set(cfg)
+    ctx = ctx or make_context(cfg, cfg.forward_spec(_engine().dt))
+    rng = np.random.default_rng(cfg.seed_baseline)
+    x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
+    n, lam = len(batch), cfg.popsize
+    spent, first = 0.0, True
+    best = {"loss": np.inf, "x": x0, "trace": []}
+    while spent + lam * n <= budget_rollouts + 1e-9:
+        frac = rng.uniform(INIT_MARGIN, 1 - INIT_MARGIN, size=(lam, len(x0)))
+        U = np.log(frac / (1 - frac))
+        if first:
+            U[0], first = x0, False
+        losses = _population_losses(cfg, U, batch, ctx)
+        spent += lam * n
+        _track(best, U, losses, spent)
+    return {"method": "random", "budget": budget_rollouts, "spent": spent, **best, "x": best["x"].tolist()}
+
+
+def _at_budget(trace: Sequence[Mapping], b: float):
+    ok = [t for t in trace if t["rollouts"] <= b + 1e-9]
+    return ok[-1] if ok else None
+
+
+def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress: bool = True,
+            measured_factor: float | None = None, log: Callable = print) -> dict:
+    """Gradient vs CMA-ES vs random search at equal simulation budget (host side, impure).
+
+    Needs out_dir/history.json from `train` (runs it if absent). Budget = the gradient run's
+    steps × batch × grad_rollout_factor rollouts. Each method's best-so-far (by training loss)
+    is evaluated on the held-out set (tau = 0, binary survival) at `eval_points` budget
+    fractions. Writes compare.json, compare.md and compare.png (held-out survival vs rollouts).
+    `measured_factor` (from `bench_grad_step` on the device that ran `train`) is recorded next
+    to the configured `baseline.grad_rollout_factor`, which sets the budget.
+    """
+    cfg = _as_config(cfg_path)
+    out = Path(out_dir)
+    if not (out / "history.json").is_file():
+        train(cfg, out, progress=progress, log=log)
+    hist = json.loads((out / "history.json").read_text())["history"]
+    if cfg.n_heldout < 1:
+        raise ConfigError(f"{cfg.source}: 'heldout.n' must be >= 1 for compare")
+    budget = len(hist) * cfg.batch * cfg.grad_rollout_factor
+    eng = _engine()
+    fctx = make_context(cfg, cfg.forward_spec(eng.dt))
+    train_b = training_set(cfg)
+    log(f"compare: budget {budget:g} rollouts ({len(hist)} steps x {cfg.batch} x factor "
+        f"{cfg.grad_rollout_factor:g})")
+    t0 = time.perf_counter()
+    res = {"cma": cma_search(cfg, budget, train_b, fctx), "random": random_search(cfg, budget, train_b, fctx)}
+    search_s = time.perf_counter() - t0
+    # gradient trace: best-so-far training loss by the rollouts spent when it was evaluated
+    best, gtrace = np.inf, []
+    for r in hist:
+        spent = (r["step"] + 1) * cfg.batch * cfg.grad_rollout_factor  # scoring u_k = step k's call
+        if r["loss"] is not None and r["loss"] < best:
+            best, x = r["loss"], [r["u"][n] for n in cfg.params.names]
+        if np.isfinite(best):
+            gtrace.append({"rollouts": spent, "best_loss": best, "x": x})
+    res["gradient"] = {"method": "gradient", "budget": budget, "spent": budget, "trace": gtrace,
+                       "loss": best, "x": gtrace[-1]["x"] if gtrace else None}
+
+    fracs = [(k + 1) / cfg.eval_points for k in range(cfg.eval_points)]
+    ho = heldout_set(cfg)
+    base = cfg.run.params.schedule
+    to_sched = lambda x: jax.tree.map(float, apply(from_vector(x, cfg.params), base, cfg.params))
+    ev_base = evaluate(cfg, {"base": base}, ho)["base"]["survival"]
+    curves: dict[str, list] = {}
+    for m in ("gradient", "cma", "random"):
+        pts = [{"rollouts": 0.0, "heldout_survival": ev_base, "best_loss": None}]
+        for f in fracs:
+            t = _at_budget(res[m]["trace"], f * budget)
+            if t is None:
+                continue
+            s = evaluate(cfg, {"x": to_sched(t["x"])}, ho)["x"]["survival"]
+            pts.append({"rollouts": f * budget, "heldout_survival": s, "best_loss": t["best_loss"],
+                        "params": {n: float(getattr(to_sched(t["x"]), n)) for n in cfg.params.names}})
+        curves[m] = pts
+    table = [{"method": m, "rollouts": budget, "spent": res[m]["spent"], "best_train_loss": _float(res[m]["loss"]),
+              "heldout_survival": curves[m][-1]["heldout_survival"],
+              "params": curves[m][-1].get("params")} for m in ("gradient", "cma", "random")]
+    result = {"budget_rollouts": budget, "grad_rollout_factor_used": cfg.grad_rollout_factor,
+              "grad_rollout_factor_measured": measured_factor, "heldout_n": cfg.n_heldout,
+              "heldout_survival_base": ev_base, "table": table, "curves": curves, "search_s": search_s}
+    _write_json(out / "compare.json", result)
+    md = ["| method | rollouts spent | best training loss | held-out survival |", "|---|---|---|---|",
+          f"| base schedule | 0 | - | {ev_base:.3f} |"]
+    fmt = lambda x: "-" if x is None else format(x, ".4g")
+    md += [f"| {r['method']} | {r['spent']:g} | {fmt(r['best_train_loss'])} | {r['heldout_survival']:.3f} |"
+           for r in table]
+    md += ["", f"Budget: {budget:g} rollouts (1 rollout = 1 forward simulation of one training scenario "
+               f"over {cfg.duration:g} s; a gradient step over B scenarios = B x {cfg.grad_rollout_factor:g}"
+               + (f"; measured: {measured_factor:.2f}" if measured_factor else "")
+               + f"). Held-out: {cfg.n_heldout} scenarios (seed "
+               f"{cfg.seed_heldout}), {cfg.heldout_duration:g} s, tau = 0, binary survival."]
+    (out / "compare.md").write_text("\n".join(md) + "\n")
+    _plot_compare(curves, ev_base, out / "compare.png")
+    return result

@@ -1,0 +1,404 @@
+"""The training loop (host side, impure): optax Adam with NaN-step skipping, checkpoints,
+parameter selection, held-out evaluation and the output files (tuned schedule TOML, JSON).
+
+Only the jitted optimizer update is pure; everything else touches files, timers, progress bars
+or NumPy RNG state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import re
+import time
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hoap2_mjx import config as C
+from hoap2_mjx import rollout as R
+from hoap2_mjx.config import ConfigError
+from hoap2_mjx.controller.schedule import GainSchedule
+from hoap2_mjx.tune.config import TuneConfig, _as_config
+from hoap2_mjx.tune.figures import plot_heldout_map, plot_learning_curves
+from hoap2_mjx.tune.objective import (Batch, Context, _cache_size, _engine, _f32_tree, _traces,
+                                      batch_to_dict, heldout_set, make_context, training_set,
+                                      value_and_grad_fn)
+from hoap2_mjx.tune.params import apply, bounded, init_params
+
+CHECKPOINT = "checkpoint.npz"
+TUNED = "tuned_schedule.toml"
+
+
+# =========================================================================== optimizer
+
+
+@functools.cache
+def _update_fn(lr: float, clip_norm: float):
+    import optax
+
+    opt = optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
+
+    @jax.jit
+    def update(grads, opt_state, u):
+        updates, opt_state = opt.update(grads, opt_state, u)
+        return optax.apply_updates(u, updates), opt_state
+
+    return opt, update
+
+
+def make_optimizer(cfg: TuneConfig):
+    """optax.chain(clip_by_global_norm(clip_norm), adam(lr)) and its jitted update."""
+    return _update_fn(float(cfg.lr), float(cfg.clip_norm))
+
+
+# =========================================================================== training (host side, impure)
+
+
+@dataclasses.dataclass
+class TrainState:
+    u: dict
+    opt_state: Any
+    step: int = 0
+    nan_skips: int = 0
+    rng: np.random.Generator = dataclasses.field(default_factory=np.random.default_rng)
+    history: list = dataclasses.field(default_factory=list)
+
+
+def init_state(cfg: TuneConfig) -> TrainState:
+    u = init_params(cfg.run.params.schedule, cfg.params)
+    opt, _ = make_optimizer(cfg)
+    return TrainState(u=u, opt_state=opt.init(u), rng=np.random.default_rng([cfg.seed_train, 7919]))
+
+
+def _float(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _global_norm(tree) -> float:
+    return float(np.sqrt(sum(float(np.sum(np.square(np.asarray(x, np.float64)))) for x in jax.tree.leaves(tree))))
+
+
+def train_step(cfg: TuneConfig, state: TrainState, batch: Batch, ctx: Context | None = None) -> dict:
+    """One Adam step on `batch` (host side, impure: mutates `state`). Returns the history record.
+
+    A non-finite loss or gradient is detected on the host, the update is skipped (params and
+    optimizer state unchanged), `state.nan_skips` is incremented; nothing non-finite is ever
+    applied. (`train` checks that the value-and-grad function is not traced again between steps.)
+    """
+    ctx = ctx if ctx is not None else make_context(cfg)
+    vg = value_and_grad_fn(ctx.spec)
+    t0 = time.perf_counter()
+    (loss, aux), grads = vg(state.u, batch, ctx)
+    grads = jax.block_until_ready(grads)
+    wall = time.perf_counter() - t0
+    gnorm = _global_norm(grads)
+    finite = math.isfinite(gnorm) and math.isfinite(float(loss))
+    u_before = {n: float(v) for n, v in state.u.items()}
+    if finite:
+        _, update = make_optimizer(cfg)
+        state.u, state.opt_state = update(grads, state.opt_state, state.u)
+    else:
+        state.nan_skips += 1
+    rec = {"step": state.step, "loss": _float(loss), "grad_norm": _float(gnorm),
+           "train_survival": float(aux["survival"]), "skipped": not finite,
+           "diverged": int(aux["diverged"]), "masked": int(aux["masked"]),
+           "case_grad_norm": [_float(x) for x in np.asarray(aux["case_grad_norm"])],
+           "terms": {k: _float(v) for k, v in aux["terms"].items()},
+           "u": u_before, "params": {n: float(v) for n, v in bounded(u_before, cfg.params).items()},
+           "grad": {n: _float(g) for n, g in grads.items()}, "wall_s": wall,
+           "rollouts": (state.step + 1) * len(batch) * cfg.grad_rollout_factor}
+    state.step += 1
+    state.history.append(rec)
+    return rec
+
+
+def save_checkpoint(path: str | Path, state: TrainState, cfg: TuneConfig) -> Path:
+    """params + optax state + step + rng + history + nan count, written atomically (tmp + rename)."""
+    path = Path(path)
+    arrays = {f"u__{n}": np.asarray(state.u[n]) for n in cfg.params.names}
+    for i, leaf in enumerate(jax.tree.leaves(state.opt_state)):
+        arrays[f"opt__{i}"] = np.asarray(leaf)
+    meta = {"step": state.step, "nan_skips": state.nan_skips, "rng": state.rng.bit_generator.state,
+            "history": state.history, "digest": cfg.digest(), "names": list(cfg.params.names)}
+    arrays["meta"] = np.asarray(json.dumps(meta))
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path, cfg: TuneConfig) -> TrainState:
+    """Inverse of save_checkpoint (the optax state's structure comes from the config)."""
+    with np.load(Path(path), allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        if meta["digest"] != cfg.digest() or meta["names"] != list(cfg.params.names):
+            raise ConfigError(f"{path}: checkpoint was written for a different tune config "
+                              "(scenarios, weights, params, optimizer or base changed); start afresh "
+                              "without --resume")
+        template = init_state(cfg)
+        u = {n: jnp.asarray(z[f"u__{n}"]) for n in cfg.params.names}
+        leaves, treedef = jax.tree.flatten(template.opt_state)
+        opt_leaves = [jnp.asarray(z[f"opt__{i}"], dtype=np.asarray(l).dtype) for i, l in enumerate(leaves)]
+    rng = np.random.default_rng()
+    rng.bit_generator.state = meta["rng"]
+    return TrainState(u=u, opt_state=jax.tree.unflatten(treedef, opt_leaves), step=int(meta["step"]),
+                      nan_skips=int(meta["nan_skips"]), rng=rng, history=list(meta["history"]))
+
+
+def _minibatch(cfg: TuneConfig, train: Batch, state: TrainState) -> Batch:
+    if cfg.batch >= len(train):
+        return train
+    return train.take(np.sort(state.rng.choice(len(train), size=cfg.batch, replace=False)))
+
+
+def select_params(cfg: TuneConfig, state: TrainState) -> tuple[dict, int]:
+    """(u, step) of the result: the best training loss seen ("best") or the last iterate.
+
+    "best" compares the loss recorded at each iterate (with minibatches: a noisy estimate); the
+    final iterate u_K has no recorded loss and is chosen only by "last".
+    """
+    if cfg.select == "last" or not state.history:
+        return state.u, state.step
+    ok = [r for r in state.history if r["loss"] is not None]
+    if not ok:
+        return state.u, state.step
+    best = min(ok, key=lambda r: r["loss"])
+    return {n: jnp.float32(v) for n, v in best["u"].items()}, best["step"]
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def _toml_key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"toml: non-finite value {v}")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"toml: cannot write {type(v).__name__}")
+
+
+def toml_dumps(d: Mapping, _prefix: tuple = ()) -> str:
+    """A minimal TOML writer for nested tables of scalars and lists (what RunConfig.to_dict gives)."""
+    lines = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, Mapping)]
+    out = "\n".join(lines)
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            p = _prefix + (k,)
+            scalars = any(not isinstance(x, Mapping) for x in v.values())
+            body = toml_dumps(v, p)
+            head = f"[{'.'.join(_toml_key(x) for x in p)}]\n" if scalars or not v else ""
+            out += ("\n\n" if out else "") + head + body
+    return out.strip("\n") + "\n" if _prefix == () else out
+
+
+def tuned_run_config(cfg: TuneConfig, schedule: GainSchedule, note: str = "") -> dict:
+    """The base run config (overrides applied) with the tuned schedule, tau = 0 (validation)."""
+    run = dataclasses.replace(cfg.run, name=f"{cfg.name}_tuned",
+                              description=f"schedule tuned by hoap2_mjx.tune from {cfg.source}" + note,
+                              params=dataclasses.replace(cfg.run.params,
+                                                         schedule=dataclasses.replace(schedule, tau=0.0)))
+    return run.to_dict()
+
+
+def write_tuned_schedule(path: str | Path, cfg: TuneConfig, u: Mapping, note: str = "") -> Path:
+    sched = apply({n: jnp.float32(v) for n, v in u.items()}, cfg.run.params.schedule, cfg.params)
+    sched = jax.tree.map(float, sched)
+    d = tuned_run_config(cfg, sched, note)
+    text = (f"# Tuned gain schedule (hoap2_mjx.tune): a run config for `hoap2-mjx simulate`;\n"
+            f"# sweeps read its [controller.schedule] table (file = \"{Path(path).name}\").\n"
+            f"# Tuned fields: {', '.join(cfg.params.names)}. tau = 0 (exact phase boundaries).\n"
+            + toml_dumps(d))
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    C.parse_config(tomllib.loads(text), str(path))  # never write a file load_config would refuse
+    os.replace(tmp, path)
+    return path
+
+
+def _write_json(path: Path, obj) -> Path:
+    from hoap2_mjx.engine import json_default
+
+    def clean(o):
+        if isinstance(o, float) and not math.isfinite(o):
+            return None
+        if isinstance(o, Mapping):
+            return {k: clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        return o
+
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(clean(json.loads(json.dumps(obj, default=json_default))), indent=2))
+    os.replace(tmp, path)
+    return path
+
+
+# --------------------------------------------------------------------------- held-out evaluation
+
+
+def evaluate(cfg: TuneConfig, schedules: Mapping[str, GainSchedule], batch: Batch,
+             spec: R.RolloutSpec | None = None) -> dict:
+    """Binary survival of each schedule on `batch` at tau = 0 (host side: chunked, padded).
+
+    Uses the shared `Engine.batched(spec)` (the sweep's compiled forward rollout), spec =
+    cfg.heldout_spec() by default. Returns name -> {survival, survived[N], t_fall[N], ...}.
+    """
+    eng = _engine()
+    spec = spec or cfg.heldout_spec(eng.dt)
+    f = eng.batched(spec)
+    n = len(batch)
+    chunk = min(cfg.heldout_chunk, n)
+    out = {}
+    for name, sched in schedules.items():
+        sched = dataclasses.replace(jax.tree.map(float, sched), tau=0.0)
+        res = []
+        for s in range(0, n, chunk):
+            ids = np.arange(s, s + chunk) % n  # pad the last chunk: one shape, one compile
+            b = batch.take(ids)
+            params = jax.tree.map(lambda x: jnp.full((chunk,), x, jnp.float32),
+                                  dataclasses.replace(cfg.run.params, schedule=sched))
+            params = dataclasses.replace(params, step=dataclasses.replace(params.step, descent=b.descent))
+            m = jax.tree.map(np.asarray, f(params, b.scenario, _f32_tree(cfg.run.fall)))
+            res.append({k: v[: min(chunk, n - s)] for k, v in m.items()})
+        m = {k: np.concatenate([r[k] for r in res]) for k in res[0]}
+        out[name] = {"survival": float(np.mean(m["survived"])), "survived": m["survived"].tolist(),
+                     "cause": m["cause"].tolist(), "t_fall": m["t_fall"].tolist(),
+                     "peak_lC": m["peak_lC"].tolist(), "impact_speed": m["impact_speed"].tolist(),
+                     "schedule": {k: float(v) for k, v in dataclasses.asdict(sched).items()}}
+    return out
+
+
+# --------------------------------------------------------------------------- train
+
+
+def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool = False, *,
+          progress: bool = True, max_new_steps: int | None = None, log: Callable = print) -> dict:
+    """Tune the schedule (host-side loop, impure). Returns a summary dict.
+
+    Writes to out_dir: checkpoint.npz (every `checkpoint.every` steps and at the end; atomic),
+    history.json, learning_curves.png, tuned_schedule.toml (a run config `load_config` accepts),
+    heldout.json + heldout_map.png (survival before/after at tau = 0 on n_heldout scenarios drawn with another
+    seed), summary.json. `resume=True` continues from out_dir/checkpoint.npz if it exists.
+    `max_new_steps` stops after that many steps of this call without the final outputs (an
+    interruption, for tests).
+    """
+    from tqdm import tqdm
+
+    cfg = _as_config(cfg_path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ck = out / CHECKPOINT
+    eng = _engine()
+    ctx = make_context(cfg, cfg.train_spec(eng.dt))
+    train_b = training_set(cfg)
+    resumed_from = None
+    if resume and ck.is_file():
+        state = load_checkpoint(ck, cfg)
+        resumed_from = state.step
+        log(f"tune: resuming from {ck} at step {state.step}")
+    else:
+        state = init_state(cfg)
+    vg = value_and_grad_fn(ctx.spec)
+    traces0 = _traces(vg)
+    t_start = time.perf_counter()
+    compile_s = None
+    bar = tqdm(total=cfg.steps, initial=min(state.step, cfg.steps), unit="step", disable=not progress,
+               desc=f"tune {cfg.name}")
+    new = 0
+    try:
+        while state.step < cfg.steps and (max_new_steps is None or new < max_new_steps):
+            t0 = time.perf_counter()
+            rec = train_step(cfg, state, _minibatch(cfg, train_b, state), ctx)
+            if compile_s is None:
+                compile_s = time.perf_counter() - t0
+                traces1, cache1 = _traces(vg), _cache_size(vg)
+            elif _traces(vg) != traces1:
+                raise RuntimeError("tune: the value-and-grad function was recompiled between steps")
+            new += 1
+            bar.update(1)
+            nan = float("nan")
+            bar.set_postfix(loss=f"{rec['loss'] if rec['loss'] is not None else nan:.4g}",
+                            surv=f"{rec['train_survival']:.2f}",
+                            gnorm=f"{rec['grad_norm'] if rec['grad_norm'] is not None else nan:.3g}",
+                            skipped=state.nan_skips, masked=rec["masked"])
+            if cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
+                save_checkpoint(ck, state, cfg)
+    finally:
+        bar.close()
+    if new > 1:  # no recompilation across steps (also checked after every step above)
+        assert _traces(vg) == traces1, "value_and_grad recompiled across steps"
+        c = _cache_size(vg)
+        assert c is None or cache1 is None or c == cache1, "value_and_grad recompiled across steps"
+    save_checkpoint(ck, state, cfg)
+    summary = {"name": cfg.name, "out_dir": str(out), "steps": state.step, "new_steps": new,
+               "resumed_from": resumed_from, "nan_skips": state.nan_skips,
+               "first_call_s": compile_s, "wall_s": time.perf_counter() - t_start,
+               "traces": _traces(vg) - traces0, "checkpoint": str(ck)}
+    if max_new_steps is not None and state.step < cfg.steps:
+        summary["interrupted"] = True
+        return summary
+
+    u_sel, step_sel = select_params(cfg, state)
+    _write_json(out / "history.json", {"config": cfg.raw, "digest": cfg.digest(),
+                                       "grad_rollout_factor": cfg.grad_rollout_factor,
+                                       "nan_skips": state.nan_skips, "history": state.history,
+                                       "final_u": {n: float(v) for n, v in state.u.items()},
+                                       "selected": {"step": step_sel, "rule": cfg.select,
+                                                    "u": {n: float(v) for n, v in u_sel.items()}}})
+    if state.history:
+        plot_learning_curves(state.history, out / "learning_curves.png")
+    write_tuned_schedule(out / TUNED, cfg, u_sel, note=f" (step {step_sel}, rule {cfg.select})")
+    tuned = C.load_config(out / TUNED).params.schedule
+    summary.update(tuned_schedule=str(out / TUNED),
+                   tuned={n: float(getattr(tuned, n)) for n in cfg.params.names},
+                   selected_step=step_sel,
+                   final_loss=state.history[-1]["loss"] if state.history else None)
+    if cfg.n_heldout > 0:
+        t0 = time.perf_counter()
+        ho = heldout_set(cfg)
+        ev = evaluate(cfg, {"before": cfg.run.params.schedule, "after": tuned}, ho)
+        heldout = {
+            "n": cfg.n_heldout, "seed": cfg.seed_heldout, "duration_s": cfg.heldout_duration, "tau": 0.0,
+            "criterion": "binary survival (metrics.FallCriteria, DESIGN §6.6)",
+            "fall": dataclasses.asdict(cfg.run.fall), "scenarios": batch_to_dict(ho),
+            "before": {"label": f"base schedule ({cfg.base})", **ev["before"]},
+            "after": {"label": f"tuned ({TUNED})", **ev["after"]}}
+        _write_json(out / "heldout.json", heldout)
+        plot_heldout_map(json.loads((out / "heldout.json").read_text()), out / "heldout_map.png")
+        summary.update(heldout_survival_before=ev["before"]["survival"],
+                       heldout_survival_after=ev["after"]["survival"], heldout_s=time.perf_counter() - t0)
+        log(f"tune: held-out survival {ev['before']['survival']:.3f} (base) -> "
+            f"{ev['after']['survival']:.3f} (tuned) on {cfg.n_heldout} scenarios")
+    else:
+        _write_json(out / "heldout.json", {"n": 0, "skipped": "heldout.n = 0"})
+    from hoap2_mjx.engine import provenance
+
+    summary["provenance"] = provenance()
+    _write_json(out / "summary.json", summary)
+    return summary
