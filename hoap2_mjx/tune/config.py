@@ -223,6 +223,19 @@ def _resolve_base(base: str, rel_to: Path | None) -> Path:
     return C._resolve(base)
 
 
+# (section, key, op, bound, note): scalar ranges of the optimizer / checkpoint / baseline tables
+_RANGE_CHECKS = (
+    ("optimizer", "lr", ">", 0, ""),
+    ("optimizer", "clip_norm", ">", 0, ""),
+    ("optimizer", "steps", ">=", 0, ""),
+    ("checkpoint", "every", ">=", 0, " (0 = only at the end)"),
+    ("baseline", "popsize", ">=", 2, ""),
+    ("baseline", "sigma0", ">", 0, ""),
+    ("baseline", "grad_rollout_factor", ">", 0, ""),
+    ("baseline", "eval_points", ">=", 1, ""),
+)
+
+
 def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | None = None,
                       default_name: str = "tune", dt: float = C.DEFAULT_DT) -> TuneConfig:
     """Validate a tune-config dict (file layout) into a `TuneConfig` (raises `ConfigError`)."""
@@ -330,24 +343,13 @@ def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | N
             if msgs:
                 _fail(source, f"'params.{name}': bound {v:g} is invalid: {msgs[0]}")
 
-    if opt["lr"] <= 0:
-        _fail(source, f"'optimizer.lr' must be > 0, got {opt['lr']:g}")
-    if opt["clip_norm"] <= 0:
-        _fail(source, f"'optimizer.clip_norm' must be > 0, got {opt['clip_norm']:g}")
-    if opt["steps"] < 0:
-        _fail(source, f"'optimizer.steps' must be >= 0, got {opt['steps']}")
+    sections = {"optimizer": opt, "checkpoint": ck, "baseline": bl}
+    for sec, key, op, bound, note in _RANGE_CHECKS:
+        v = sections[sec][key]
+        if not C._OPS[op](v, bound):
+            _fail(source, f"'{sec}.{key}' must be {op} {bound:g}{note}, got {v:g}")
     if opt["select"] not in ("best", "last"):
         _fail(source, f"'optimizer.select' must be \"best\" or \"last\", got {C._got(opt['select'])}")
-    if ck["every"] < 0:
-        _fail(source, f"'checkpoint.every' must be >= 0 (0 = only at the end), got {ck['every']}")
-    if bl["popsize"] < 2:
-        _fail(source, f"'baseline.popsize' must be >= 2, got {bl['popsize']}")
-    if bl["sigma0"] <= 0:
-        _fail(source, f"'baseline.sigma0' must be > 0, got {bl['sigma0']:g}")
-    if bl["grad_rollout_factor"] <= 0:
-        _fail(source, f"'baseline.grad_rollout_factor' must be > 0, got {bl['grad_rollout_factor']:g}")
-    if bl["eval_points"] < 1:
-        _fail(source, f"'baseline.eval_points' must be >= 1, got {bl['eval_points']}")
 
     return TuneConfig(
         name=top["name"] if top["name"] is not None else default_name, description=top["description"],
