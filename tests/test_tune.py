@@ -152,6 +152,8 @@ def test_checkpoint_resume_continues_with_identical_params(cfg, tmp_path):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert [r["loss"] for r in a.history] == [r["loss"] for r in b.history]
     assert full["nan_skips"] == 0 and all(r["loss"] is not None for r in a.history)
+    # binary rates are reported per step (never differentiated); survival implies upright
+    assert all(0.0 <= r["train_survival"] <= r["train_upright"] <= 1.0 for r in a.history)
     # one compiled function across steps and runs (traced at most once, by the first test)
     assert T.TRACE_COUNT.get(vg.trace_key, 0) - traces0 <= 1
 

@@ -24,8 +24,11 @@ def plot_learning_curves(history: Sequence[Mapping], path: str | Path) -> Path:
     ax[0].set_ylabel("training loss")
     ax[1].semilogy(steps, nan("grad_norm"), "o-", ms=3)
     ax[1].set_ylabel("grad norm (before clip)")
-    ax[2].plot(steps, nan("train_survival"), "o-", ms=3)
-    ax[2].set_ylabel("train survival")
+    ax[2].plot(steps, nan("train_survival"), "o-", ms=3, label="survived (settled at the end)")
+    if all("train_upright" in r for r in history):
+        ax[2].plot(steps, nan("train_upright"), "s--", ms=3, label="upright (no fall in the horizon)")
+    ax[2].legend(fontsize=8)
+    ax[2].set_ylabel("training batch rate")
     ax[2].set_ylim(-0.05, 1.05)
     ax[2].set_xlabel("step")
     for r in history:

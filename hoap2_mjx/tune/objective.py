@@ -146,6 +146,9 @@ def _masked_mean(x: Array, ok: Array) -> Array:
 
 def _aux(per: Array, m: Mapping, ok: Array) -> dict:
     return {"survival": jnp.mean(jax.lax.stop_gradient(m["survived"]).astype(jnp.float32)),
+            # not fallen within the horizon: the informative rate when the training horizon is
+            # too short to settle (survival needs the robot settled at the end, DESIGN §6.6)
+            "upright": jnp.mean(~jax.lax.stop_gradient(m["fallen"])).astype(jnp.float32),
             "terms": {k: _masked_mean(m[f"cost_{k}"], ok) for k in Mt.SMOOTH_TERMS},
             "per_scenario": per,
             "masked": jnp.sum(~ok).astype(jnp.int32),
@@ -159,7 +162,8 @@ def objective(u: Mapping[str, Array], batch: Batch, ctx: Context) -> tuple[Array
     identity by default (``[objective] transform``). With ``mask_nonfinite`` (default) a case
     whose ℓ_i is not finite is left out of the mean and counted in aux["masked"]; if all are,
     L = NaN. aux: survival (training-batch survival rate, binary, reported only — never
-    differentiated), terms (means of each cost term), per_scenario ℓ (N,), masked, diverged.
+    differentiated), upright (rate of no fall within the horizon, likewise), terms (means of each
+    cost term), per_scenario ℓ (N,), masked, diverged.
     Use `value_and_grad_fn` for the gradient: it also masks cases whose gradient is not finite
     (a where() in front of a NaN rollout does not stop NaN in its backward pass).
     """

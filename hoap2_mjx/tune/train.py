@@ -110,7 +110,8 @@ def train_step(cfg: TuneConfig, state: TrainState, batch: Batch, ctx: Context | 
     else:
         state.nan_skips += 1
     rec = {"step": state.step, "loss": _float(loss), "grad_norm": _float(gnorm),
-           "train_survival": float(aux["survival"]), "skipped": not finite,
+           "train_survival": float(aux["survival"]), "train_upright": float(aux["upright"]),
+           "skipped": not finite,
            "diverged": int(aux["diverged"]), "masked": int(aux["masked"]),
            "case_grad_norm": [_float(x) for x in np.asarray(aux["case_grad_norm"])],
            "terms": {k: _float(v) for k, v in aux["terms"].items()},
@@ -344,7 +345,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
             bar.update(1)
             nan = float("nan")
             bar.set_postfix(loss=f"{rec['loss'] if rec['loss'] is not None else nan:.4g}",
-                            surv=f"{rec['train_survival']:.2f}",
+                            surv=f"{rec['train_survival']:.2f}", up=f"{rec['train_upright']:.2f}",
                             gnorm=f"{rec['grad_norm'] if rec['grad_norm'] is not None else nan:.3g}",
                             skipped=state.nan_skips, masked=rec["masked"])
             if cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
