@@ -60,14 +60,19 @@ over ~40 ms after impact, central differences (h = 0.03 in u) agree with jax.gra
 loop is chaotic: the loss changes by ~0.5 % between two XLA compilations of the same rollout,
 FD at h = 1e-3…1e-1 disagree with each other in sign, per-case gradient norms reach 1e2–1e9.
 Hence the defaults: log1p of each case's cost, per-case masking of non-finite gradients, global
-norm clipping before Adam (optionally a per-case clip), and the "best" iterate.
+norm clipping before Adam, a per-case clip (``case_clip_norm``, 0.1 in the shipped configs;
+0 = off), and the "best" iterate. Measured on the GPU study (README "Tuning the schedule"): the
+smoothed gates make training rollouts optimistic (survival 0.59 at tau = 5 ms vs 0.34 at tau = 0
+for the same schedule and scenarios), and the surrogate loss does not rank schedules by held-out
+survival (CMA-ES: higher loss, higher survival).
 
 Rollout accounting for the budget comparison (gradient vs CMA-ES vs random search): one
 *rollout* = one forward simulation of one scenario over the training horizon. A gradient step
 over a batch of B scenarios costs ``B × grad_rollout_factor`` rollouts, the factor being the
 measured wall-time ratio of one value-and-grad call (forward + remat recompute + backward) to one
 forward call on the same batch and device (`bench_grad_step` measures it: 2.6 on 2 CPU cores,
-B = 8, 1000 steps; the config carries the value used, default 3). A CMA-ES / random-search
+B = 8, 1000 steps; 3.78 on an H200, B = 1024, 2500 steps; the config carries the value
+used, default 3). A CMA-ES / random-search
 candidate evaluated on the n training scenarios costs n rollouts.
 """
 
