@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -167,6 +168,24 @@ def test_checkpoint_resume_continues_with_identical_params(cfg, tmp_path):
     assert tuned.params.step.t_start == pytest.approx(0.3)  # the base override travels with it
     for f in ("history.json", "learning_curves.png", "heldout.json", "summary.json"):
         assert (tmp_path / "full" / f).is_file(), f
+
+
+def test_annealed_tau_follows_the_schedule_without_recompiling(cfg, tmp_path):
+    """tau_final: tau_k geometric from tau to tau_final, recorded per step; same compiled function."""
+    ann = T.parse_tune_config({**cfg.raw, "tau_final": 0.003,
+                               "optimizer": {**cfg.raw["optimizer"], "select": "last"}}, "ann.toml",
+                              rel_to=Path(cfg.source).parent)
+    assert ann.digest() != cfg.digest()  # a checkpoint of the constant-tau run does not resume here
+    assert [ann.tau_at(k) for k in range(ann.steps)] == pytest.approx([0.005, 0.003], rel=1e-6)
+    vg = T.value_and_grad_fn(T.make_context(cfg).spec)
+    T.train(cfg, tmp_path / "warm", progress=False, max_new_steps=1)  # traced here at the latest
+    traces0 = T.TRACE_COUNT.get(vg.trace_key, 0)
+    res = T.train(ann, tmp_path / "ann", progress=False)
+    hist = T.load_checkpoint(tmp_path / "ann" / T.CHECKPOINT, ann).history
+    assert [r["tau"] for r in hist] == pytest.approx([0.005, 0.003], rel=1e-6)
+    assert res["steps"] == 2 and T.TRACE_COUNT.get(vg.trace_key, 0) == traces0
+    with pytest.raises(ConfigError, match="select"):  # "best" would compare losses across tau
+        T.parse_tune_config({**cfg.raw, "tau_final": 0.003}, "ann.toml", rel_to=Path(cfg.source).parent)
 
 
 def test_tune_config_rejects_unknown_and_bad_keys(cfg_path):

@@ -31,6 +31,8 @@ Layout of a tune config (TOML; unknown keys are errors, messages are one line na
     description = "..."
     base = "paper_obstacle"       # run config (packaged name or path, relative to this file)
     tau = 0.005                   # gate temperature of the training rollouts [s] (>= 3 dt)
+    tau_final = 0.003             # optional: anneal tau geometrically to this over the steps
+                                  # (needs optimizer.select = "last"; baselines score at tau_final)
     duration = 1.0                # training horizon [s] (default: the base config's duration)
     [base_override]               # optional tables merged into the base run config
     [scenarios]                   # the distribution, [lo, hi] uniform (lo = hi: fixed)

@@ -48,7 +48,7 @@ def cma_search(cfg: TuneConfig, budget_rollouts: float, batch: Batch | None = No
 
     cfg = _as_config(cfg)
     batch = batch if batch is not None else training_set(cfg)
-    ctx = ctx or make_context(cfg, cfg.forward_spec(_engine().dt))
+    ctx = ctx or make_context(cfg, cfg.forward_spec(_engine().dt), tau=cfg.tau_final)
     x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
     es = cma.CMAEvolutionStrategy(x0, cfg.sigma0, {"popsize": cfg.popsize, "seed": cfg.seed_baseline + 1,
                                                    "verbose": -9})
@@ -75,7 +75,7 @@ def random_search(cfg: TuneConfig, budget_rollouts: float, batch: Batch | None =
     of `baseline.popsize` (one compiled function with CMA-ES), within the budget (host side)."""
     cfg = _as_config(cfg)
     batch = batch if batch is not None else training_set(cfg)
-    ctx = ctx or make_context(cfg, cfg.forward_spec(_engine().dt))
+    ctx = ctx or make_context(cfg, cfg.forward_spec(_engine().dt), tau=cfg.tau_final)
     rng = np.random.default_rng(cfg.seed_baseline)
     x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
     n, lam = len(batch), cfg.popsize
@@ -117,7 +117,7 @@ def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress:
         raise ConfigError(f"{cfg.source}: 'heldout.n' must be >= 1 for compare")
     budget = len(hist) * cfg.batch * cfg.grad_rollout_factor
     eng = _engine()
-    fctx = make_context(cfg, cfg.forward_spec(eng.dt))
+    fctx = make_context(cfg, cfg.forward_spec(eng.dt), tau=cfg.tau_final)  # the final objective
     train_b = training_set(cfg)
     log(f"compare: budget {budget:g} rollouts ({len(hist)} steps x {cfg.batch} x factor "
         f"{cfg.grad_rollout_factor:g})")
@@ -125,10 +125,12 @@ def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress:
     res = {"cma": cma_search(cfg, budget, train_b, fctx), "random": random_search(cfg, budget, train_b, fctx)}
     search_s = time.perf_counter() - t0
     # gradient trace: best-so-far training loss by the rollouts spent when it was evaluated
+    # (with an annealed tau: the current iterate, as optimizer.select = "last")
     best, gtrace = np.inf, []
     for r in hist:
         spent = (r["step"] + 1) * cfg.batch * cfg.grad_rollout_factor  # scoring u_k = step k's call
-        if r["loss"] is not None and r["loss"] < best:
+        annealed = cfg.tau_final != cfg.tau  # losses at different tau: follow the iterate ("last")
+        if r["loss"] is not None and (annealed or r["loss"] < best):
             best, x = r["loss"], [r["u"][n] for n in cfg.params.names]
         if np.isfinite(best):
             gtrace.append({"rollouts": spent, "best_loss": best, "x": x})

@@ -69,7 +69,8 @@ class TuneConfig:
     base_path: str
     base_override: Mapping
     run: C.RunConfig                # the base run config with base_override applied
-    tau: float
+    tau: float                      # gate temperature of the first training step [s]
+    tau_final: float                # ... of the last step: geometric annealing (= tau: constant)
     duration: float                 # training horizon [s]
     obstacle_height: tuple[float, float]
     obstacle_offset: tuple[float, float]
@@ -118,6 +119,15 @@ class TuneConfig:
         return R.RolloutSpec(horizon=self.heldout_horizon(dt), record_every=0, remat=False,
                              opts=self.run.options)
 
+    def tau_at(self, step: int) -> float:
+        """Gate temperature of training step k: τ_k = τ (τ_final / τ)^(k / (steps − 1)), geometric
+        from `tau` to `tau_final` (constant when they are equal). τ is data in the compiled
+        objective, so annealing never recompiles."""
+        if self.tau_final == self.tau or self.steps < 2:
+            return self.tau
+        k = min(max(step, 0), self.steps - 1)
+        return float(self.tau * (self.tau_final / self.tau) ** (k / (self.steps - 1)))
+
     def digest(self) -> str:
         """Hash of what a checkpoint depends on (not steps/checkpoint/heldout/baseline/names)."""
         keep = {k: v for k, v in self.raw.items()
@@ -135,7 +145,7 @@ class TuneConfig:
 _SCEN_KEYS = ("obstacle_height", "obstacle_offset", "descent", "friction")
 _SECTIONS: dict[str, dict[str, tuple[type, Any]]] = {
     "": {"name": (str, None), "description": (str, ""), "base": (str, "paper_obstacle"),
-         "tau": (float, 0.005), "duration": (float, None), "base_override": (dict, None),
+         "tau": (float, 0.005), "tau_final": (float, None), "duration": (float, None), "base_override": (dict, None),
          "scenarios": (dict, None), "train": (dict, None), "heldout": (dict, None),
          "objective": (dict, None),
          "weights": (dict, None), "params": (dict, None), "optimizer": (dict, None),
@@ -264,6 +274,10 @@ def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | N
     if tau < MIN_TAU_STEPS * dt - 1e-12:
         _fail(source, f"'tau' must be >= {MIN_TAU_STEPS} dt = {MIN_TAU_STEPS * dt:g} s "
                       f"(smooth phase boundaries for the gradient, DESIGN §6.12), got {tau:g}")
+    tau_final = top["tau_final"] if top["tau_final"] is not None else tau
+    if tau_final < MIN_TAU_STEPS * dt - 1e-12:
+        _fail(source, f"'tau_final' must be >= {MIN_TAU_STEPS} dt = {MIN_TAU_STEPS * dt:g} s "
+                      f"(smooth phase boundaries for the gradient, DESIGN §6.12), got {tau_final:g}")
     duration = top["duration"] if top["duration"] is not None else run.duration
     if duration <= 0:
         _fail(source, f"'duration' must be > 0 s, got {duration:g}")
@@ -350,10 +364,14 @@ def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | N
             _fail(source, f"'{sec}.{key}' must be {op} {bound:g}{note}, got {v:g}")
     if opt["select"] not in ("best", "last"):
         _fail(source, f"'optimizer.select' must be \"best\" or \"last\", got {C._got(opt['select'])}")
+    if tau_final != tau and opt["select"] == "best":
+        _fail(source, "'optimizer.select' must be \"last\" when 'tau_final' != 'tau' (losses at "
+                      "different gate temperatures are not comparable)")
 
     return TuneConfig(
         name=top["name"] if top["name"] is not None else default_name, description=top["description"],
         base=top["base"], base_path=str(base_path), base_override=override, run=run, tau=tau,
+        tau_final=float(tau_final),
         duration=float(duration), n_train=tr["n"], seed_train=tr["seed"], batch=batch,
         n_heldout=ho["n"], seed_heldout=ho["seed"], heldout_duration=float(ho_dur),
         heldout_chunk=ho["chunk"], weights=weights, transform=ob["transform"],

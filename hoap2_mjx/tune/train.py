@@ -111,6 +111,7 @@ def train_step(cfg: TuneConfig, state: TrainState, batch: Batch, ctx: Context | 
         state.nan_skips += 1
     rec = {"step": state.step, "loss": _float(loss), "grad_norm": _float(gnorm),
            "train_survival": float(aux["survival"]), "train_upright": float(aux["upright"]),
+           "tau": float(ctx.base.schedule.tau),
            "skipped": not finite,
            "diverged": int(aux["diverged"]), "masked": int(aux["masked"]),
            "case_grad_norm": [_float(x) for x in np.asarray(aux["case_grad_norm"])],
@@ -335,6 +336,8 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
     try:
         while state.step < cfg.steps and (max_new_steps is None or new < max_new_steps):
             t0 = time.perf_counter()
+            if cfg.tau_final != cfg.tau:  # annealed gate temperature: new data, same compile
+                ctx = make_context(cfg, ctx.spec, tau=cfg.tau_at(state.step))
             rec = train_step(cfg, state, _minibatch(cfg, train_b, state), ctx)
             if compile_s is None:
                 compile_s = time.perf_counter() - t0
