@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from hoap2_mjx import config
+from hoap2_mjx import config, config_reference
 from hoap2_mjx.config import ConfigError, RunConfig, load_config, parse_config
 from hoap2_mjx.controller.params import ControllerOptions
 from hoap2_mjx.rollout import RolloutSpec
@@ -241,31 +241,31 @@ def _dataclass_keys() -> set[str]:
 
 def test_every_field_is_documented():
     keys = _dataclass_keys()
-    missing = sorted(keys - set(config.FIELD_DOCS))
-    stale = sorted(set(config.FIELD_DOCS) - keys)
-    assert not missing, f"add units/meanings to config.FIELD_DOCS for: {missing}"
-    assert not stale, f"config.FIELD_DOCS entries with no dataclass field: {stale}"
-    for key, (unit, doc) in config.FIELD_DOCS.items():
+    missing = sorted(keys - set(config_reference.FIELD_DOCS))
+    stale = sorted(set(config_reference.FIELD_DOCS) - keys)
+    assert not missing, f"add units/meanings to config_reference.FIELD_DOCS for: {missing}"
+    assert not stale, f"config_reference.FIELD_DOCS entries with no dataclass field: {stale}"
+    for key, (unit, doc) in config_reference.FIELD_DOCS.items():
         assert unit and doc, key
 
 
 def test_reference_table_covers_every_field(monkeypatch):
-    md = config.config_reference_markdown()
+    md = config_reference.config_reference_markdown()
     for key in _dataclass_keys():
         sec, name = key.rsplit(".", 1)
         assert f"| {sec} | `{name}` |" in md, key
     for name in PAPER_CONFIGS:
         assert f"| `{name}` |" in md
     # a field without a doc entry breaks the generator (so the table cannot silently drift)
-    monkeypatch.delitem(config.FIELD_DOCS, "scenario.friction")
+    monkeypatch.delitem(config_reference.FIELD_DOCS, "scenario.friction")
     with pytest.raises(KeyError):
-        config.config_reference_markdown()
+        config_reference.config_reference_markdown()
 
 
 def test_committed_reference_is_up_to_date():
     committed = (REPO / "docs" / "config_reference.md").read_text(encoding="utf-8")
-    assert committed == config.config_reference_markdown(), \
-        "docs/config_reference.md is stale: run `python -m hoap2_mjx.config > docs/config_reference.md`"
+    assert committed == config_reference.config_reference_markdown(), \
+        "docs/config_reference.md is stale: run `python -m hoap2_mjx.config_reference > docs/config_reference.md`"
 
 
 def test_constraint_rows_match_keys_and_the_defaults_pass():

@@ -1,0 +1,149 @@
+"""Units and meanings of every run-config key, and the Markdown reference generated from them.
+
+Documentation only (no validation: that is `hoap2_mjx.config`). The keys, types and defaults come
+from the config dataclasses; this module adds the unit and meaning of each (FIELD_DOCS; a test
+fails when a field has no entry or an entry has no field) and renders the table:
+
+    python -m hoap2_mjx.config_reference > docs/config_reference.md
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from hoap2_mjx.config import (_SIM_FIELDS, _TOP_FIELDS, CONSTRAINTS, DEFAULT_DT, DEFAULT_PRESET, DERIVED,
+                              PRESETS, SECTIONS, GainSchedule, _field_specs)
+
+# Units and meanings of the dataclass fields, keyed "section.key". A test fails if a field has
+# no entry or an entry has no field, so this table cannot drift from the dataclasses.
+FIELD_DOCS: dict[str, tuple[str, str]] = {
+    "scenario.obstacle_height": ("m", "top of the obstacle above the floor; 0 = flat ground"),
+    "scenario.obstacle_offset": ("m", "rear edge of the obstacle relative to the nominal landing heel (world x; < 0 = behind)"),
+    "scenario.obstacle_length": ("m", "obstacle length along x"),
+    "scenario.friction": ("-", "sole-floor / sole-obstacle tangential friction coefficient"),
+    "scenario.contact_timeconst": ("s", "contact solref time constant"),
+    "scenario.contact_dampratio": ("-", "contact solref damping ratio"),
+    "scenario.torso_mass_scale": ("-", "plant torso mass and inertia multiplier (the controller keeps nominal)"),
+    "controller.step.t_start": ("s", "step start"),
+    "controller.step.duration": ("s", "step duration T_step"),
+    "controller.step.length": ("m", "step length along +x"),
+    "controller.step.apex": ("m", "swing apex height above the start"),
+    "controller.step.descent": ("s", "duration of the downward swing quintic (rise = duration - descent)"),
+    "controller.step.com_shift_x": ("m", "CoM pre-shift along x before the step"),
+    "controller.step.com_shift_y": ("m", "CoM pre-shift along y before the step"),
+    "controller.step.t_shift_start": ("s", "start of the CoM pre-shift quintic (ends at t_start)"),
+    "controller.swing.K_p": ("1/s²", "swing-foot position gain K_pS (eq. 22)"),
+    "controller.swing.K_o": ("1/s²", "swing-foot orientation gain K_oS (eq. 22)"),
+    "controller.swing.K_v": ("1/s", "swing-foot linear velocity gain K_vS (eq. 22)"),
+    "controller.swing.K_w": ("1/s", "swing-foot angular velocity gain K_ωS (eq. 22)"),
+    "controller.hold.K_p": ("1/s²", "stiffness of the joint hold on waist, wrists, neck"),
+    "controller.hold.K_d": ("1/s", "damping of the joint hold on waist, wrists, neck"),
+    "controller.touchdown.threshold": ("N", "swing-sole normal force that detects touchdown"),
+    "controller.touchdown.arm_time": ("s", "time the swing sole must stay unloaded before the detector arms"),
+    "controller.touchdown.fallback": ("s", "switch contact by time this long after the step end if nothing is detected"),
+    "controller.schedule.K_X_pre": ("1/s", "DCM gain K_X before touchdown"),
+    "controller.schedule.K_oB_stiff": ("1/s²", "base orientation gain K_oB before t_compliant"),
+    "controller.schedule.K_wB_stiff": ("1/s", "base angular velocity gain K_ωB before t_compliant"),
+    "controller.schedule.t_compliant": ("s", "absolute time the base turns compliant (swing II)"),
+    "controller.schedule.K_oB_swing": ("1/s²", "K_oB from t_compliant to touchdown"),
+    "controller.schedule.K_wB_swing": ("1/s", "K_ωB from t_compliant to touchdown"),
+    "controller.schedule.impact_duration": ("s", "post-impact I length from the detected touchdown"),
+    "controller.schedule.K_X_impact": ("1/s", "K_X in post-impact I (start of the post-impact II ramp)"),
+    "controller.schedule.K_oB_impact": ("1/s²", "K_oB in post-impact I (start of the ramp)"),
+    "controller.schedule.K_wB_impact": ("1/s", "K_ωB in post-impact I (start of the ramp)"),
+    "controller.schedule.damper_delay": ("s", "RAA damper window start after the detected touchdown"),
+    "controller.schedule.damper_duration": ("s", "RAA damper window length"),
+    "controller.schedule.D_omega": ("1/s", "RAA angular-velocity damping D_ω (eq. 28)"),
+    "controller.schedule.damper_gain": ("-", "RAA level gate in the window: 0 = damper off, 1 = on"),
+    "controller.schedule.recovery_duration": ("s", "post-impact II quintic ramp length"),
+    "controller.schedule.K_X_final": ("1/s", "K_X after the ramp"),
+    "controller.schedule.K_oB_final": ("1/s²", "K_oB after the ramp"),
+    "controller.schedule.K_wB_final": ("1/s", "K_ωB after the ramp"),
+    "controller.schedule.D_theta": ("1/s", "joint velocity damping D_θ of the null space (eq. 30)"),
+    "controller.schedule.tau": ("s", "phase gate temperature; 0 = exact phase boundaries"),
+    "options.dcm_gi_index": ("-", '"dcm" (measured DCM) or "vrp" (reference VRP): index point of the DCM-GI support share'),
+    "options.torque": ("-", '"exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32)'),
+    "options.hold_extra_joints": ("-", "hold waist, wrists and neck with the top-priority joint PD"),
+    "options.priority": ("-", '"hierarchical" (strict priority, eq. 21) or "stacked"'),
+    "options.cop_margin": ("m", '"none" = plain DCM-GI; a number = clip each foot\'s CoP into its sole shrunk by this margin'),
+    "options.raa_damping": ("-", "relative damped-least-squares damping of the RAA level"),
+    "options.raa_axes": ("-", "weights of the RAA rows about world x, y, z (1 = on, 0 = off)"),
+    "fall.height_ratio": ("-", "fall if the torso is below this fraction of its initial height"),
+    "fall.max_tilt_deg": ("deg", "fall if the torso tilts more than this"),
+    "fall.clearance": ("m", "fall if a non-foot site comes this close to the ground"),
+    "fall.max_flight": ("s", "fall if both soles stay unloaded this long after touchdown"),
+    "fall.unloaded_force": ("N", "normal force below which a sole counts as unloaded"),
+    "fall.final_speed": ("m/s", "CoM speed bound at the end (settled)"),
+}
+
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return '"none"'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else str(v)
+    return str(v)
+
+
+def config_reference_markdown() -> str:
+    """The Markdown reference of every config key, generated from the dataclasses."""
+    cell = lambda s: str(s).replace("|", "\\|")
+    rows = [("", n, _fmt(d), u, doc) for n, _, d, u, doc in _TOP_FIELDS]
+    rows += [("sim", n, _fmt(d), u, doc) for n, _, d, u, doc in _SIM_FIELDS]
+    for sec, cls in SECTIONS.items():
+        if cls is GainSchedule:
+            rows.append((sec, "preset", _fmt(DEFAULT_PRESET), "-",
+                         "base schedule (" + ", ".join(PRESETS) + "); the keys below override it"))
+        for name, _, default in _field_specs(cls):
+            unit, doc = FIELD_DOCS[f"{sec}.{name}"]
+            rows.append((sec, name, _fmt(default), unit, doc))
+    lines = [
+        "# Configuration reference",
+        "",
+        "<!-- generated by `python -m hoap2_mjx.config_reference > docs/config_reference.md`; do not edit -->",
+        "",
+        "Run configs are TOML files (see `configs/`); every table and key is optional and",
+        "unknown keys are errors. Defaults are the obstacle with the RAA damper (Table 2).",
+        "Load one with `hoap2_mjx.config.load_config(path_or_packaged_name)`.",
+        "",
+        "| section | key | default | unit | meaning |",
+        "|---|---|---|---|---|",
+        *[f"| {cell(s) or '(top level)'} | `{cell(k)}` | `{cell(d)}` | {cell(u)} | {cell(m)} |"
+          for s, k, d, u, m in rows],
+        "",
+        "## Schedule presets",
+        "",
+        "`[controller.schedule] preset` selects the base schedule; listed are the fields that",
+        "differ from the defaults above.",
+        "",
+        "| preset | differs from the defaults |",
+        "|---|---|",
+    ]
+    base = GainSchedule()
+    for name, f in PRESETS.items():
+        diff = [f"{k} = {_fmt(getattr(f(), k))}" for k, _, _ in _field_specs(GainSchedule)
+                if getattr(f(), k) != getattr(base, k)]
+        doc = " ".join((f.__doc__ or "").split())
+        lines.append(f"| `{name}` | {', '.join(diff) or '(none)'} — {cell(doc)} |")
+    lines += ["", "## Constraints", "",
+              f"Checked after the types (dt = {DEFAULT_DT:g} s unless passed in). NaN and inf are",
+              "rejected everywhere.", "",
+              "| key | must be | why |", "|---|---|---|"]
+    for pattern, op, bound, why in CONSTRAINTS:
+        b = f"{bound} ({DERIVED[bound][0]})" if bound in DERIVED else str(bound)
+        lines.append(f"| `{cell(pattern)}` | {cell(op)} {cell(b)} | {cell(why)} |")
+    lines += ["", "Horizon: round(sim.duration / dt) steps, rounded up to a multiple of",
+              "`sim.record_every`.", ""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(config_reference_markdown(), end="")
