@@ -125,6 +125,16 @@ def _config_error(exc: Exception) -> None:
     sys.exit(EXIT_BAD_INPUT)
 
 
+def _load_or_exit(load, source: str):
+    """load(source), or exit 2 with the one-line message of a bad or missing file."""
+    from hoap2_mjx.config import ConfigError
+
+    try:
+        return load(source)
+    except (ConfigError, FileNotFoundError) as exc:
+        _config_error(exc)
+
+
 @main.command("simulate")
 @click.argument("config", default="paper_obstacle")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -138,10 +148,7 @@ def simulate_cmd(config: str, out_dir: Path | None, compare: bool, video: bool, 
     with contextlib.redirect_stdout(sys.stderr):
         from hoap2_mjx import config as config_lib
         from hoap2_mjx import simulate as sim_lib
-    try:
-        cfg = config_lib.load_config(config)
-    except (config_lib.ConfigError, FileNotFoundError) as exc:
-        _config_error(exc)
+    cfg = _load_or_exit(config_lib.load_config, config)
     out_dir = out_dir or Path("out/simulate") / cfg.name
     click.echo(f"simulating {cfg.name} ({cfg.duration} s) -> {out_dir}")
     s = sim_lib.simulate(cfg, out_dir, compare_undamped=compare, video=video,
@@ -166,10 +173,7 @@ def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool
     with contextlib.redirect_stdout(sys.stderr):
         from hoap2_mjx import config as config_lib
         from hoap2_mjx import maps, sweep
-    try:
-        sw = sweep.load_sweep(sweep_file)
-    except (config_lib.ConfigError, FileNotFoundError) as exc:
-        _config_error(exc)
+    sw = _load_or_exit(sweep.load_sweep, sweep_file)
     out_dir = out_dir or Path("out/sweep") / sw.name
     click.echo(f"sweep {sw.name}: {sw.n_cells} rollouts ({' x '.join(map(str, sw.shape))}) in "
                f"{sw.n_chunks} chunks of {sw.chunk_size} -> {out_dir}")

@@ -271,3 +271,18 @@ def test_committed_reference_is_up_to_date():
 def test_constraint_rows_match_keys_and_the_defaults_pass():
     assert config.check_constraints(config.default_config()) == []  # KeyError on a stale row
     assert ControllerOptions() == config.default_config().options
+
+
+def test_cli_rejects_bad_config_and_missing_sweep_with_exit_2(tmp_path):
+    """simulate / sweep load their file before anything is compiled: a bad key or a missing
+    file is a one-line message naming it, exit code 2."""
+    from click.testing import CliRunner
+
+    from hoap2_mjx.cli import main
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[sim]\nduration = -1.0\n')
+    r = CliRunner().invoke(main, ["simulate", str(bad)])
+    assert r.exit_code == 2 and "'sim.duration'" in r.output and r.output.count("error:") == 1, r.output
+    r = CliRunner().invoke(main, ["sweep", str(tmp_path / "nope.toml")])
+    assert r.exit_code == 2 and "nope.toml" in r.output, r.output
