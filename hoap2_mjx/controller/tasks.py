@@ -85,10 +85,10 @@ def task_damping_sq(J: ArrayLike, lam_rel: float = LAM_REL, lam_abs: float = LAM
 SOLVER = os.environ.get("HOAP2_SOLVER", "unrolled")
 
 
-def chol_solve(G: Array, R: Array) -> Array:
-    """Solve G y = R for SPD G (m, m), R (m,) or (m, k)."""
+def chol_factor(G: Array):
+    """Cholesky factor of SPD G (m, m): lower L (unrolled) or cho_factor's (c, lower) ("xla")."""
     if SOLVER == "xla":
-        return cho_solve(cho_factor(G, lower=True), R)
+        return cho_factor(G, lower=True)
     m = G.shape[0]
     L = jnp.zeros_like(G)
     rows = jnp.arange(m)
@@ -96,6 +96,14 @@ def chol_solve(G: Array, R: Array) -> Array:
         col = G[:, j] - mm(L[:, :j], L[j, :j]) if j else G[:, j]
         d = jnp.sqrt(jnp.maximum(col[j], jnp.finfo(G.dtype).tiny))
         L = L.at[:, j].set(jnp.where(rows >= j, col / d, 0.0))
+    return L
+
+
+def chol_subst(F, R: Array) -> Array:
+    """Solve G y = R from G's factor F = chol_factor(G); R (m,) or (m, k)."""
+    if SOLVER == "xla":
+        return cho_solve(F, R)
+    L, m = F, F.shape[0]
     vec = R.ndim == 1
     Y = R[:, None] if vec else R
     Z = jnp.zeros_like(Y)
@@ -107,6 +115,11 @@ def chol_solve(G: Array, R: Array) -> Array:
     return X[:, 0] if vec else X
 
 
+def chol_solve(G: Array, R: Array) -> Array:
+    """Solve G y = R for SPD G (m, m), R (m,) or (m, k)."""
+    return chol_subst(chol_factor(G), R)
+
+
 def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int) -> Array:
     """Iterated Tikhonov: y_0 = K R, y_{i+1} = K (R + λ² y_i), K = (AAᵀ + λ²I)⁻¹ (Cholesky).
 
@@ -116,12 +129,11 @@ def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int) -> Array:
     refinement) and gradients stay finite.
     """
     G = _mm(A, A.T) + lam_sq * jnp.eye(A.shape[0], dtype=A.dtype)
-    if SOLVER == "xla":
-        cf = cho_factor(G, lower=True)
-        y = cho_solve(cf, R)
-        for _ in range(refine):
-            y = cho_solve(cf, R + lam_sq * y)
-        return y
+    F = chol_factor(G)  # one factorisation serves the solve and every refinement
+    y = chol_subst(F, R)
+    for _ in range(refine):
+        y = chol_subst(F, R + lam_sq * y)
+    return y
     y = chol_solve(G, R)
     for _ in range(refine):
         y = chol_solve(G, R + lam_sq * y)

@@ -19,7 +19,6 @@ import jax.numpy as jnp
 
 from hoap2_mjx.controller.precision import solve_precision
 from hoap2_mjx.controller.tasks import chol_solve
-from jax.scipy.linalg import cho_factor, cho_solve
 
 ArrayLike = jax.typing.ArrayLike
 Array = jax.Array
