@@ -394,7 +394,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
             "before": {"label": f"base schedule ({cfg.base})", **ev["before"]},
             "after": {"label": f"tuned ({TUNED})", **ev["after"]}}
         _write_json(out / "heldout.json", heldout)
-        plot_heldout_map(json.loads((out / "heldout.json").read_text()), out / "heldout_map.png")
+        plot_heldout_map(heldout, out / "heldout_map.png")
         summary.update(heldout_survival_before=ev["before"]["survival"],
                        heldout_survival_after=ev["after"]["survival"], heldout_s=time.perf_counter() - t0)
         log(f"tune: held-out survival {ev['before']['survival']:.3f} (base) -> "
