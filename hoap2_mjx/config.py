@@ -5,7 +5,8 @@ Layout of a run config (every table and key optional; defaults = the obstacle wi
     name = "paper_obstacle"            # free text
     description = "..."                # free text
     [sim]                    duration [s], record_every [steps]
-    [scenario]               any `scenario.Scenario` field
+    [scenario]               plant = one of scenario.PLANTS, plus any `scenario.Scenario` field
+                             (an override; motor limits: a number or "none" = no limit)
     [controller.step]        any `controller.params.StepParams` field
     [controller.swing]       any `SwingGains` field
     [controller.hold]        any `HoldGains` field
@@ -34,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fnmatch
+import math
 import operator
 import re
 import sys
@@ -55,6 +57,7 @@ with contextlib.redirect_stdout(sys.stderr):
     from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
     from hoap2_mjx.controller.schedule import GainSchedule
     from hoap2_mjx.metrics import FallCriteria
+    from hoap2_mjx import scenario as _scenario
     from hoap2_mjx.scenario import Scenario
 
 DEFAULT_DT = 0.001  # s; the MJCF's <option timestep> (tests/test_config.py checks they agree)
@@ -66,12 +69,16 @@ CONSTRAINTS: tuple[tuple[str, str, float | str, str], ...] = (
     ("sim.duration", ">", 0.0, "a run lasts a positive time"),
     ("sim.record_every", ">", 0, "record every k >= 1 steps"),
     ("sim.record_every", "<=", "horizon", "at least one recorded sample"),
+    ("sim.iterations", ">=", 1, "the constraint solver runs at least one iteration"),
     ("scenario.obstacle_height", ">=", 0.0, "0 = flat ground; holes are not modelled"),
     ("scenario.obstacle_length", ">", 0.0, "a box has a positive length"),
     ("scenario.friction", ">", 0.0, "a friction coefficient is positive"),
     ("scenario.contact_timeconst", ">=", "2*dt", "MuJoCo's solref is unstable below 2 dt"),
     ("scenario.contact_dampratio", ">", 0.0, "a damping ratio is positive"),
     ("scenario.torso_mass_scale", ">", 0.0, "a mass is positive"),
+    ("scenario.torque_limit*", ">", 0.0, "a motor limit is positive (\"none\" = no limit)"),
+    ("scenario.armature", ">=", 0.0, "a rotor inertia is non-negative"),
+    ("scenario.joint_damping", ">=", 0.0, "a damping coefficient is non-negative"),
     ("controller.step.t_start", ">=", 0.0, "the step starts after t = 0"),
     ("controller.step.t_shift_start", ">=", 0.0, "the CoM pre-shift starts after t = 0"),
     ("controller.step.t_shift_start", "<=", "controller.step.t_start",
@@ -131,6 +138,8 @@ DEFAULT_PRESET = "paper_obstacle"
 _SIM_FIELDS = (
     ("duration", float, 2.5, "s", "simulated time (the horizon is rounded up to a multiple of record_every)"),
     ("record_every", int, 10, "steps", "keep the recorded signals every k steps"),
+    ("iterations", int, 1, "-", "Newton iterations of MuJoCo's constraint solver per step (the MJCF's 1; "
+     "static: another value recompiles)"),
 )
 _TOP_FIELDS = (
     ("name", str, "", "-", "free-text name of the run (default: the file's stem)"),
@@ -163,9 +172,20 @@ def _is_optional_float(tp: Any) -> bool:
         set(typing.get_args(tp)) == {float, type(None)}
 
 
+def _none_inf(v: Any) -> Any:
+    return math.inf if isinstance(v, str) and v.strip().lower() == "none" else v
+
+
+def _is_unbounded(tp: Any, default: Any) -> bool:
+    """A float field whose default is inf (a limit that may be absent): "none" = inf."""
+    return tp is float and isinstance(default, float) and math.isinf(default)
+
+
 def _annotation(tp: Any, default: Any) -> Any:
     """Pydantic annotation of a dataclass field: numbers/bools/strings strict (TOML is typed:
     "1.0" or true is not a number), an int is accepted for a float, a list for a tuple."""
+    if _is_unbounded(tp, default):  # "none" (or inf) = no limit; NaN is caught by CONSTRAINTS
+        return typing.Annotated[StrictFloat, pydantic.types.AllowInfNan(True), BeforeValidator(_none_inf)]
     if tp is float:
         return StrictFloat
     if tp is bool:
@@ -207,6 +227,9 @@ def _build_models() -> tuple[type[pydantic.BaseModel], dict[tuple[str, ...], typ
         if cls is GainSchedule:  # overrides on top of a preset: absent = the preset's value
             fields = {n: (Optional[_annotation(tp, d)], None) for n, tp, d in _field_specs(cls)}
             fields["preset"] = (Literal[tuple(PRESETS)], DEFAULT_PRESET)
+        elif cls is Scenario:  # overrides on top of a named plant: absent = the plant's value
+            fields = {n: (Optional[_annotation(tp, d)], None) for n, tp, d in _field_specs(cls)}
+            fields["plant"] = (Literal[tuple(_scenario.PLANTS)], _scenario.DEFAULT_PLANT)
         else:
             fields = {n: (_annotation(tp, d), d) for n, tp, d in _field_specs(cls)}
         section_models[sec] = model(sec, fields)
@@ -259,13 +282,15 @@ def _pydantic_message(err: dict, raw: Any) -> str:
         return f"unknown key '{_key(loc)}' (allowed: {allowed})"
     if typ == "literal_error" and loc[-1] == "preset":
         return f"'{_key(loc)}': unknown preset {_got(inp)} (allowed: {', '.join(PRESETS)})"
+    if typ == "literal_error" and loc[-1] == "plant":
+        return f"'{_key(loc)}': unknown plant {_got(inp)} (allowed: {', '.join(_scenario.PLANTS)})"
     field = _field_at(loc)
     if field is not None:
         field_loc, tp, default = field
         if isinstance(default, tuple):  # report the whole list against its length
             return (f"'{_key(field_loc)}': expected a list of {len(default)} finite numbers, "
                     f"got {_got(_lookup(raw, field_loc))}")
-        if _is_optional_float(tp) and typ in ("float_type", "float_parsing"):
+        if (_is_optional_float(tp) or _is_unbounded(tp, default)) and typ in ("float_type", "float_parsing"):
             return f"'{_key(loc)}': expected a number or \"none\", got {_got(inp)}"
     if typ in _EXPECTED:
         return f"'{_key(loc)}': expected {_EXPECTED[typ]}, got {_got(inp)}"
@@ -308,6 +333,7 @@ class RunConfig:
     description: str = ""
     duration: float = 2.5  # s
     record_every: int = 10  # steps
+    iterations: int = 1  # Newton iterations per step (static)
     scenario: Scenario = dataclasses.field(default_factory=Scenario)
     params: ControllerParams = dataclasses.field(default_factory=ControllerParams)
     options: ControllerOptions = dataclasses.field(default_factory=ControllerOptions)
@@ -324,7 +350,7 @@ class RunConfig:
         from hoap2_mjx.rollout import RolloutSpec  # lazy: no import cycle if rollout uses config
 
         return RolloutSpec(horizon=self.horizon(dt), record_every=self.record_every, remat=remat,
-                           opts=self.options)
+                           opts=self.options, iterations=self.iterations)
 
     def to_dict(self) -> dict:
         """Plain JSON- (and TOML-) able dict in the file layout; `from_dict` inverts it."""
@@ -333,9 +359,15 @@ class RunConfig:
         preset = next((n for n, f in PRESETS.items() if f() == self.params.schedule), None)
         if preset is not None:  # informative only: every schedule field is written anyway
             ctrl["schedule"] = {"preset": preset, **ctrl["schedule"]}
+        scen = _plain(self.scenario)
+        plant = next((n for n, fields in _scenario.PLANTS.items()
+                      if all(getattr(self.scenario, k) == v for k, v in fields.items())), None)
+        if plant is not None:  # informative only, as the schedule preset
+            scen = {"plant": plant, **scen}
         return {"name": self.name, "description": self.description,
-                "sim": {"duration": float(self.duration), "record_every": int(self.record_every)},
-                "scenario": _plain(self.scenario), "controller": ctrl,
+                "sim": {"duration": float(self.duration), "record_every": int(self.record_every),
+                        "iterations": int(self.iterations)},
+                "scenario": scen, "controller": ctrl,
                 "options": _plain(self.options), "fall": _plain(self.fall)}
 
     @classmethod
@@ -347,7 +379,7 @@ def _plain(obj: Any) -> dict:
     out = {}
     for name, tp, _ in _field_specs(type(obj)):
         v = getattr(obj, name)
-        if v is None:
+        if v is None or (tp is float and math.isinf(v)):
             out[name] = "none"
         elif isinstance(v, tuple):
             out[name] = [float(x) for x in v]
@@ -360,7 +392,8 @@ def _plain(obj: Any) -> dict:
 
 def _flat(cfg: RunConfig) -> dict[str, Any]:
     """"section.key" -> value of every constrained field."""
-    flat = {"sim.duration": cfg.duration, "sim.record_every": cfg.record_every}
+    flat = {"sim.duration": cfg.duration, "sim.record_every": cfg.record_every,
+            "sim.iterations": cfg.iterations}
     for sec in SECTIONS:
         parts = sec.split(".")
         obj = getattr(cfg.params, parts[1]) if parts[0] == "controller" else getattr(cfg, sec)
@@ -427,13 +460,19 @@ def parse_config(data: Mapping, source: str = "<dict>", *, dt: float = DEFAULT_D
     cfg = RunConfig(
         name=m.name if m.name is not None else default_name,
         description=m.description or "",
-        duration=float(m.sim.duration), record_every=m.sim.record_every,
-        scenario=Scenario(**m.scenario.model_dump()), params=ControllerParams(**ctrl),
+        duration=float(m.sim.duration), record_every=m.sim.record_every, iterations=m.sim.iterations,
+        scenario=_scenario_of(m.scenario.model_dump()), params=ControllerParams(**ctrl),
         options=options, fall=FallCriteria(**m.fall.model_dump()))
     msgs = check_constraints(cfg, dt)
     if msgs:
         _fail(source, msgs)
     return cfg
+
+
+def _scenario_of(values: dict) -> Scenario:
+    """The named plant with the given (non-None) field overrides."""
+    name = values.pop("plant")
+    return _scenario.plant(name, **{k: v for k, v in values.items() if v is not None})
 
 
 def packaged_configs() -> list[str]:

@@ -74,7 +74,8 @@ class ModelIndex:
     arm_joints: np.ndarray  # (8,)
     held_joints: np.ndarray  # (5,)
     joint_range: np.ndarray  # (25, 2)
-    torque_limit: np.ndarray  # (25,)
+    torque_limit: np.ndarray  # (25,) the MJCF's ctrlrange (Webots placeholder; plant: scenario)
+    joint_group: np.ndarray  # (25,) 0 = legs, 1 = arms (shoulders, elbows, wrists), 2 = torso (waist, neck)
     sole_half_extent: np.ndarray  # (2,) x, y half-size of the sphere-grid rectangle, centred on the sole site
     stand_qpos: np.ndarray  # (nq,)
 
@@ -85,6 +86,9 @@ def index(m: mujoco.MjModel) -> ModelIndex:
     hinge_names = [m.joint(j).name for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
     assert len(hinge_names) == N_JOINTS, hinge_names
     jnum = {n: k for k, n in enumerate(hinge_names)}
+    # actuator k drives hinge k (ctrl = the controller's τ in joint order; scenario limits rely on it)
+    act_joint = [m.joint(int(m.actuator_trnid[k, 0])).name for k in range(m.nu)]
+    assert act_joint == hinge_names, act_joint
     geom = lambda n: m.geom(n).id
     sole_geoms = np.array([[geom(f"{s}_sole_{c}") for c in ("hl", "hr", "tl", "tr")] for s in "lr"])
     pair_foot = np.array([0 if g in sole_geoms[0] else 1 for g in m.pair_geom2])
@@ -113,6 +117,8 @@ def index(m: mujoco.MjModel) -> ModelIndex:
         held_joints=np.array([jnum[n] for n in HELD_JOINTS]),
         joint_range=np.array([m.jnt_range[jid(n)] for n in hinge_names]),
         torque_limit=np.abs(m.actuator_ctrlrange[:, 1]).copy(),
+        joint_group=np.array([0 if n.startswith(("lleg", "rleg")) else 1 if "arm" in n else 2
+                              for n in hinge_names]),
         sole_half_extent=half,
         stand_qpos=m.key_qpos[key].copy(),
     )

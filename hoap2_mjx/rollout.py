@@ -18,13 +18,14 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from mujoco import mjx
 
 from hoap2_mjx import contacts, dynamics, metrics, support
 from hoap2_mjx import scenario as scen
 from hoap2_mjx.controller import schedule, wbc
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
-from hoap2_mjx.model import RIGHT, ModelIndex
+from hoap2_mjx.model import LEFT, RIGHT, ModelIndex
 
 Array = jax.Array
 
@@ -34,13 +35,16 @@ class RolloutSpec:
     """Static shape of a rollout (changing it recompiles).
 
     horizon: steps; record_every: keep signals every k steps (0 = none, metrics only);
-    remat: jax.checkpoint around each step (reverse mode through long horizons).
+    remat: jax.checkpoint around each step (reverse mode through long horizons);
+    iterations: Newton iterations of the constraint solver (mjx.Model.opt is static; the MJCF
+    has 1, the setting reverse mode through mjx.step needs in MJX 3.17).
     """
 
     horizon: int = 2500
     record_every: int = 0
     remat: bool = False
     opts: ControllerOptions = ControllerOptions()
+    iterations: int = 1
 
     def __post_init__(self):
         if self.horizon <= 0:
@@ -98,6 +102,74 @@ def _update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Arra
         force_prev=f)
 
 
+# Δω = J_ω θ̇ split by joint group (DESIGN §1): columns of J_ω summed over each group's joints
+DOMEGA_GROUPS = ("swing_leg", "stance_leg", "torso", "arms")
+MOTOR_GROUPS = ("legs", "arms", "torso")  # scenario.torque_limit_{group}; model.joint_group codes
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DamperDiag:
+    """Damper diagnostics (DESIGN §6.2; world frame, moments about the CoM).
+
+    captured: Δω split recorded; domega_td (4, 3): J_ω[:, G] θ̇[G] per DOMEGA_GROUPS at the first
+    control tick after the latched touchdown (they sum to Δω). In the RAA window (gate > 0):
+    window_time [s]; moment_cmd / moment_real (3,): ∫ n dt of the commanded DCM-GI wrench and of
+    the realised contact forces [N·m·s]; peak_cmd / peak_real: max |n| [N·m]; tau_peak_window
+    (3,): max |τ_raw| per MOTOR_GROUPS in the window, tau_peak (3,): over the run while upright.
+    """
+
+    captured: Array
+    domega_td: Array
+    window_time: Array
+    moment_cmd: Array
+    moment_real: Array
+    peak_cmd: Array
+    peak_real: Array
+    tau_peak_window: Array
+    tau_peak: Array
+
+
+def _init_diag(dtype) -> DamperDiag:
+    z = jnp.zeros((), dtype)
+    return DamperDiag(captured=jnp.zeros((), bool), domega_td=jnp.zeros((4, 3), dtype),
+                      window_time=z, moment_cmd=jnp.zeros(3, dtype), moment_real=jnp.zeros(3, dtype),
+                      peak_cmd=z, peak_real=z, tau_peak_window=jnp.zeros(3, dtype),
+                      tau_peak=jnp.zeros(3, dtype))
+
+
+def _group_masks(idx: ModelIndex) -> tuple[jax.Array, jax.Array]:
+    """(4, 25) Δω groups (swing leg, stance leg, torso, arms) and (3, 25) motor groups."""
+    grp = np.asarray(idx.joint_group)
+    legs = np.zeros((2, grp.size), bool)
+    for side in (0, 1):
+        legs[side, idx.leg_joints[side]] = True
+    dom = np.stack([legs[RIGHT], legs[LEFT], grp == 2, grp == 1])
+    return jnp.asarray(dom, jnp.float32), jnp.asarray(np.stack([grp == k for k in range(3)]), jnp.float32)
+
+
+def _update_diag(dg: DamperDiag, *, alive, touched, gate, dt, cmd: wbc.Command, dtheta,
+                 cf: contacts.ContactForces, dom_masks, motor_masks) -> DamperDiag:
+    c = cmd.cent
+    first = touched & ~dg.captured
+    split = jnp.einsum("ij,gj->gi", c.J_omega, dom_masks * dtheta[None])
+    F = cmd.F.reshape(2, 6)
+    n_cmd = jnp.sum(jnp.cross(cmd.feet.pos - c.com, F[:, :3]) + F[:, 3:], axis=0)
+    n_real = jnp.sum(jnp.cross(cf.pos - c.com, cf.force), axis=0)
+    win = alive & (gate > 0)
+    tau_g = jnp.max(motor_masks * jnp.abs(cmd.tau_raw)[None], axis=1)
+    return DamperDiag(
+        captured=dg.captured | first,
+        domega_td=jnp.where(first, split, dg.domega_td),
+        window_time=dg.window_time + jnp.where(win, dt, 0.0),
+        moment_cmd=dg.moment_cmd + jnp.where(win, dt * n_cmd, 0.0),
+        moment_real=dg.moment_real + jnp.where(win, dt * n_real, 0.0),
+        peak_cmd=jnp.where(win, jnp.maximum(dg.peak_cmd, jnp.linalg.norm(n_cmd)), dg.peak_cmd),
+        peak_real=jnp.where(win, jnp.maximum(dg.peak_real, jnp.linalg.norm(n_real)), dg.peak_real),
+        tau_peak_window=jnp.where(win, jnp.maximum(dg.tau_peak_window, tau_g), dg.tau_peak_window),
+        tau_peak=jnp.where(alive, jnp.maximum(dg.tau_peak, tau_g), dg.tau_peak))
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Carry:
@@ -107,7 +179,8 @@ class Carry:
     time: Array
     det: Detector
     acc: metrics.MetricsAcc
-    cost: dict  # smooth surrogate terms, time integrals (metrics.SMOOTH_TERMS)
+    diag: DamperDiag
+    cost: dict  # smooth surrogate terms, time integrals (metrics.SMOOTH_TERMS), held at a fall
 
 
 def _signals(d, cmd: wbc.Command, cf: contacts.ContactForces, det: Detector, cop: Array) -> dict:
@@ -133,6 +206,8 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
     arrays, empty when spec.record_every == 0. Pure: jit / vmap (over params, scenario) / grad.
     """
     dtype = mx.opt.timestep.dtype
+    if spec.iterations != mx.opt.iterations:
+        mx = mx.replace(opt=mx.opt.replace(iterations=spec.iterations))
     d_nom = mjx.forward(mx, mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, dtype)))
     plan = wbc.make_plan(mx, d_nom, idx, params, tables)
     plant = scen.apply_scenario(mx, scenario, idx, plan.landing_heel_x)
@@ -141,6 +216,8 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
     dt = plant.opt.timestep
     half = idx.sole_half_extent
     jr = jnp.asarray(idx.joint_range, dtype)
+    tau_lim = plant.actuator_ctrlrange[:, 1]  # the plant's motor limits (scenario)
+    dom_masks, motor_masks = _group_masks(idx)
 
     def step(carry: Carry, _):
         d = template.replace(qpos=carry.qpos, qvel=carry.qvel,
@@ -149,9 +226,7 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
         d = mjx.fwd_velocity(plant, d)
         det = carry.det
         cmd = wbc.control(plant, d, idx, tables, params, plan, det.touched, det.t_td, spec.opts)
-        # after a fall the motors go limp (the rollout has ended; no flailing, no blow-up)
-        tau = jnp.where(carry.acc.fallen, 0.0, cmd.tau)
-        d1 = mjx.fwd_actuation(plant, d.replace(ctrl=tau))
+        d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
         d1 = mjx.fwd_acceleration(plant, d1)
         d1 = mjx.solve(plant, d1)
         d2 = mjx.euler(plant, d1)
@@ -176,30 +251,39 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
             carry.acc, fall, t=d.time, dt=dt, cause_now=cause, touched=det.touched > 0.5,
             t_td=det.t_td, foot_force=cf.foot_force, l_C_norm=jnp.linalg.norm(cmd.cent.l_C),
             cop_margin=margin,
-            sat_frac=jnp.mean(jnp.abs(cmd.tau_raw) > jnp.asarray(idx.torque_limit)),
+            sat_frac=jnp.mean(jnp.abs(cmd.tau_raw) > tau_lim),
             joint_speed=jnp.max(jnp.abs(d.qvel[idx.joint_dadr])),
             range_violation=jnp.any((theta < jr[:, 0]) | (theta > jr[:, 1])),
             swing_slip=jnp.where((det.touched > 0.5) & loaded[RIGHT],
                                  jnp.linalg.norm(cmd.feet.twist[RIGHT, :2]), 0.0))
 
-        # a diverged state is frozen (marked DIVERGED above), never propagated
-        keep = lambda new, old: jnp.where(ok, new, old)
+        # The rollout ends at a fall (or divergence): from the step that detected it the state,
+        # the detector and every cost integrand are frozen at their values there, so nothing
+        # integrates a fallen robot (no limp flailing, no blow-up); the scan keeps its length.
+        alive = ~acc.fallen
+        keep = lambda new, old: jnp.where(ok & alive, new, old)
+        diag = _update_diag(carry.diag, alive=alive, touched=det.touched > 0.5, gate=cmd.gains.raa_gate,
+                            dt=dt, cmd=cmd, dtheta=d.qvel[idx.joint_dadr], cf=cf,
+                            dom_masks=dom_masks, motor_masks=motor_masks)
         terms = metrics.smooth_terms(
             fall, torso_z=torso_z, torso_z0=torso_z0, torso_Rzz=d.xmat[idx.torso_body, 2, 2],
             touched=det.touched, l_C=cmd.cent.l_C, dcm_err=cmd.r_X - cmd.r_X_des,
             cop_margin=margin, loaded=jnp.any(loaded), tau_raw=cmd.tau_raw,
-            tau_lim=jnp.asarray(idx.torque_limit, dtype),
+            tau_lim=tau_lim,
             arm_dev=(theta - plan.theta0)[idx.arm_joints])
-        cost = {k: carry.cost[k] + dt * jnp.where(finite, v, 0.0) for k, v in terms.items()}
+        cost = {k: carry.cost[k] + dt * jnp.where(finite & ~carry.acc.fallen, v, 0.0)
+                for k, v in terms.items()}
         new = Carry(qpos=keep(d2.qpos, carry.qpos), qvel=keep(d2.qvel, carry.qvel),
                     qacc_warmstart=keep(d2.qacc_warmstart, carry.qacc_warmstart),
-                    time=d2.time, det=det_new, acc=acc, cost=cost)
+                    time=d2.time, det=jax.tree.map(keep, det_new, det), acc=acc, diag=diag,
+                    cost=cost)
         sig = _signals(d, cmd, cf, det, cop) if spec.record_every else None
         return new, sig
 
     body = jax.checkpoint(step) if spec.remat else step
     carry0 = Carry(qpos=d_nom.qpos, qvel=d_nom.qvel, qacc_warmstart=d_nom.qacc_warmstart,
                    time=d_nom.time, det=_init_detector(dtype), acc=metrics.init_acc(dtype),
+                   diag=_init_diag(dtype),
                    cost={k: jnp.zeros((), dtype) for k in metrics.SMOOTH_TERMS})
     if spec.record_every:
         def outer(carry, _):
@@ -227,6 +311,17 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
     acc, det = final.acc, final.det
     settled = (speed < fall.final_speed) & (dcm_margin > 0)
     survived = ~acc.fallen & settled
+    # end-of-run state metrics of a fallen rollout are not applicable: NaN, never a number
+    end = lambda x: jnp.where(acc.fallen, jnp.nan, x)
+    dg = final.diag
+    diag = {f"domega_td_{g}_{ax}": dg.domega_td[i, k]
+            for i, g in enumerate(DOMEGA_GROUPS) for k, ax in enumerate("xyz")}
+    diag |= {f"window_moment_{w}_{ax}": v[k] for w, v in (("cmd", dg.moment_cmd), ("real", dg.moment_real))
+             for k, ax in enumerate("xyz")}
+    diag |= {f"tau_peak_window_{g}": dg.tau_peak_window[i] for i, g in enumerate(MOTOR_GROUPS)}
+    diag |= {f"tau_peak_{g}": dg.tau_peak[i] for i, g in enumerate(MOTOR_GROUPS)}
+    diag |= {"window_time": dg.window_time, "window_peak_moment_cmd": dg.peak_cmd,
+             "window_peak_moment_real": dg.peak_real}
     cause = jnp.where(acc.fallen, acc.cause,
                       jnp.where(settled, metrics.Cause.NONE, metrics.Cause.NOT_SETTLED))
     return dict(
@@ -235,9 +330,9 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
         timed_switch=det.timed_switch, impact_speed=jnp.linalg.norm(det.impact_vel),
         impact_vz=det.impact_vel[2], impact_on_obstacle=det.impact_on_obstacle,
         impact_side=det.impact_side, peak_lC=acc.peak_lC, peak_lC_pre=acc.peak_lC_pre,
-        min_cop_margin=acc.min_cop_margin, final_dcm_margin=dcm_margin, final_com_speed=speed,
+        min_cop_margin=acc.min_cop_margin, final_dcm_margin=end(dcm_margin), final_com_speed=end(speed),
         torque_saturation=acc.sat_sum / jnp.maximum(acc.n_steps, 1.0),
         max_joint_speed=acc.max_joint_speed, range_violation_time=acc.range_violation_steps * mx.opt.timestep,
         max_swing_slip=acc.max_swing_slip, peak_impact_force=acc.peak_force,
-        **{f"cost_{k}": v for k, v in final.cost.items()},
+        **{f"cost_{k}": v for k, v in final.cost.items()}, **diag,
     )

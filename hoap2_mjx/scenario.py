@@ -10,11 +10,23 @@ Varied fields:
   pair_friction         tangential friction of every sole pair
   pair_solref           contact time constant and damping ratio of every sole pair
   body_mass, body_inertia  the torso scaled by `torso_mass_scale` (plant only)
+  actuator_ctrlrange    ±(motor torque limit) per joint: min(torque_limit, its group's limit)
+  dof_armature          every hinge's rotor inertia `armature`
+  dof_damping           every hinge's viscous damping `joint_damping`
+
+Motor limits (REFERENCE §6, SOURCES item 12): the authors' Choreonoid model has no torque limit
+and their torque goes straight to the simulator, so the default plant has none (inf, written
+"none" in TOML). The ±9 N·m of the MJCF is a Webots placeholder, not a measured HOAP-2 value:
+it stays available as the named plant "webots_9Nm" (PLANTS). The controller clips its torque
+at the plant's limit (it reads `actuator_ctrlrange` of the model it is given), so the recorded
+torque is the applied one. Everything here is data: a sweep over any field, limits included,
+compiles once.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +54,12 @@ class Scenario:
     contact_timeconst: solref time constant (s); >= 2 dt for stability.
     contact_dampratio: solref damping ratio.
     torso_mass_scale:  plant torso mass (and inertia) multiplier; the controller keeps nominal.
+    torque_limit:      motor torque limit of every joint (N·m); inf = none (the authors' plant).
+    torque_limit_legs, torque_limit_arms, torque_limit_torso: per-group limits (N·m; legs =
+                       12 leg joints, arms = shoulders, elbows, wrists, torso = waist and neck);
+                       a joint's limit is min(torque_limit, its group's limit).
+    armature:          rotor inertia of every hinge (kg·m²; the MJCF's 5e-4, see its comment).
+    joint_damping:     viscous damping of every hinge (N·m·s/rad; the MJCF has none).
     """
 
     obstacle_height: float = 0.02
@@ -51,6 +69,36 @@ class Scenario:
     contact_timeconst: float = 0.005
     contact_dampratio: float = 1.0
     torso_mass_scale: float = 1.0
+    torque_limit: float = math.inf
+    torque_limit_legs: float = math.inf
+    torque_limit_arms: float = math.inf
+    torque_limit_torso: float = math.inf
+    armature: float = 5e-4
+    joint_damping: float = 0.0
+
+
+# Named plants: the scenario fields a preset sets ([scenario] plant = "..."; other keys override).
+_NO_LIMITS = {"torque_limit": math.inf, "torque_limit_legs": math.inf,
+              "torque_limit_arms": math.inf, "torque_limit_torso": math.inf}
+PLANTS: dict[str, dict[str, float]] = {
+    "choreonoid": _NO_LIMITS,  # the authors' simulator: no motor limit (default)
+    "webots_9Nm": {**_NO_LIMITS, "torque_limit": 9.0},  # the Webots model's uniform placeholder
+}
+DEFAULT_PLANT = "choreonoid"
+
+
+def plant(name: str, **overrides) -> Scenario:
+    """The Scenario of a named plant (PLANTS), with field overrides."""
+    return Scenario(**{**PLANTS[name], **overrides})
+
+
+def joint_torque_limits(scenario: Scenario, idx: ModelIndex) -> jax.Array:
+    """(25,) motor limit of each joint: min(torque_limit, limit of its group) [N·m]."""
+    groups = jnp.stack([jnp.asarray(scenario.torque_limit_legs, jnp.float32),
+                        jnp.asarray(scenario.torque_limit_arms, jnp.float32),
+                        jnp.asarray(scenario.torque_limit_torso, jnp.float32)])
+    return jnp.minimum(jnp.asarray(scenario.torque_limit, jnp.float32),
+                       groups[jnp.asarray(idx.joint_group)])
 
 
 def obstacle_top(scenario: Scenario) -> jax.Array:
@@ -92,9 +140,16 @@ def apply_scenario(mx: mjx.Model, scenario: Scenario, idx: ModelIndex,
     s = jnp.asarray(scenario.torso_mass_scale)
     body_mass = mx.body_mass.at[b].multiply(s)
     body_inertia = mx.body_inertia.at[b].multiply(s)
+    lim = joint_torque_limits(scenario, idx).astype(mx.actuator_ctrlrange.dtype)
+    ctrlrange = jnp.stack([-lim, lim], axis=-1)  # actuator k drives joint k (model.index checks)
+    jd = jnp.asarray(idx.joint_dadr)
+    dof_armature = mx.dof_armature.at[jd].set(scenario.armature)
+    dof_damping = mx.dof_damping.at[jd].set(scenario.joint_damping)
     return mx.replace(geom_pos=geom_pos, geom_size=geom_size, geom_rbound=geom_rbound,
                       pair_friction=pair_friction, pair_solref=pair_solref,
-                      body_mass=body_mass, body_inertia=body_inertia)
+                      body_mass=body_mass, body_inertia=body_inertia,
+                      actuator_ctrlrange=ctrlrange, dof_armature=dof_armature,
+                      dof_damping=dof_damping)
 
 
 def apply_scenario_mj(m, scenario: Scenario, idx: ModelIndex, landing_heel_x: float):
@@ -114,4 +169,8 @@ def apply_scenario_mj(m, scenario: Scenario, idx: ModelIndex, landing_heel_x: fl
     out.pair_solref[:, 1] = float(scenario.contact_dampratio)
     out.body_mass[idx.torso_body] *= float(scenario.torso_mass_scale)
     out.body_inertia[idx.torso_body] *= float(scenario.torso_mass_scale)
+    lim = np.asarray(joint_torque_limits(scenario, idx), dtype=float)
+    out.actuator_ctrlrange[:] = np.stack([-lim, lim], axis=-1)
+    out.dof_armature[idx.joint_dadr] = float(scenario.armature)
+    out.dof_damping[idx.joint_dadr] = float(scenario.joint_damping)
     return out

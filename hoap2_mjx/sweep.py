@@ -105,6 +105,15 @@ def _resolve_path(key: str, src: str):
     return sec, field
 
 
+def _unbounded(key: str) -> bool:
+    """The axis' field defaults to inf (a limit), so "none" = inf is a valid value."""
+    parts = key.split(".")
+    if parts[0] != "scenario" or len(parts) != 2:
+        return False
+    default = getattr(C.RunConfig().scenario, parts[1], None)
+    return isinstance(default, float) and np.isinf(default)
+
+
 def _axis_values(key, spec, src) -> tuple:
     if not isinstance(spec, dict):
         spec = {"values": spec}
@@ -124,8 +133,11 @@ def _axis_values(key, spec, src) -> tuple:
             _err(src, f"'axes.{key}.num' must be >= 1, got {num}")
         vals = np.linspace(start, stop, num).tolist()
     out = []
+    unbounded = _unbounded(key)
     for v in vals:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        if unbounded and isinstance(v, str) and v.strip().lower() == "none":
+            v = float("inf")  # a limit that is absent (scenario.torque_limit*)
+        elif isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
             _err(src, f"'axes.{key}': values must be finite numbers, got {v!r}")
         out.append(float(v))
     return tuple(out)

@@ -22,14 +22,19 @@ from hoap2_mjx.controller import params as P
 from hoap2_mjx.controller import wbc, wrench
 
 REL_ACC_TOL = 1e-4  # |error| / max|q̈_ref|: float32 solves of ~1e3-sized accelerations
+# the CRB momentum rate recomputed from the whole-body command's ω̇_B: float32 products of
+# I_C (~0.1) with accelerations of ~1e3 rad/s²
+CRB_RATE_TOL = 1e-3  # N m
 WRENCH_TOL = 1e-3  # N, N m: C_c F − (L̇ + G), 6x6 regularised solve of ~70 N loads
 DAMPER_REL_TOL = 1e-3  # |dΔω/dt + D_ω Δω| / |D_ω Δω| when the RAA row is feasible
 CASES = [(0.3, 0.0), (0.6, 0.0), (0.77, 1.0)]  # (t, touched)
-OPTS = P.ControllerOptions(cop_margin=None)  # plain DCM-GI: the identities are exact
+WINDOW = 2  # the case inside the RAA damper window
+# plain DCM-GI (the identities are exact); the whole-body reading of the momentum reference
+OPTS = P.ControllerOptions(cop_margin=None, momentum_reference="whole_body")
+OPTS_CRB = dataclasses.replace(OPTS, momentum_reference="crb")  # the authors' (the default)
 
 
-@pytest.fixture(scope="module")
-def commands(mx, idx, tables):
+def _commands(mx, idx, tables, opts):
     rng = np.random.default_rng(0)
     qpos = idx.stand_qpos.copy()
     qpos[7:] += rng.normal(0, 0.05, 25)
@@ -41,10 +46,26 @@ def commands(mx, idx, tables):
         d0 = mjx.forward(mx, mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, jnp.float32)))
         plan = wbc.make_plan(mx, d0, idx, prm, tables)
         d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos, qvel=qvel, time=t))
-        return wbc.control(mx, d, idx, tables, prm, plan, touched, jnp.where(touched > 0, 0.765, 1e3), OPTS)
+        return wbc.control(mx, d, idx, tables, prm, plan, touched, jnp.where(touched > 0, 0.765, 1e3), opts)
 
     out = [f(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32), t, tch) for t, tch in CASES]
     return qpos, qvel, [jax.tree.map(np.asarray, c) for c in out]
+
+
+@pytest.fixture(scope="module")
+def commands(mx, idx, tables):
+    return _commands(mx, idx, tables, OPTS)
+
+
+@pytest.fixture(scope="module")
+def commands_crb(mx, idx, tables):
+    return _commands(mx, idx, tables, OPTS_CRB)
+
+
+@pytest.fixture(scope="module")
+def commands_crb_no_raa(mx, idx, tables):
+    """CRB reading with every RAA axis weight 0: the damper rows vanish, the re-solve stays."""
+    return _commands(mx, idx, tables, dataclasses.replace(OPTS_CRB, raa_axes=(0.0, 0.0, 0.0)))
 
 
 def _forward_c(m, idx, qpos, qvel, tau, F):
@@ -87,9 +108,10 @@ def test_torque_reproduces_commanded_acceleration(mj_model, idx, commands, case)
         np.testing.assert_allclose(acc, 0.0, atol=REL_ACC_TOL * scale)
 
 
+@pytest.mark.parametrize("mode", ["whole_body", "crb"])
 @pytest.mark.parametrize("case", range(len(CASES)))
-def test_dcm_gi_wrench_sums_to_commanded_momentum_rate(commands, case):
-    cmd = commands[2][case]
+def test_dcm_gi_wrench_sums_to_commanded_momentum_rate(commands, commands_crb, case, mode):
+    cmd = (commands if mode == "whole_body" else commands_crb)[2][case]
     C = np.asarray(wrench.contact_map(cmd.feet.pos, cmd.cent.com))
     G = np.asarray(wrench.gravity_wrench(cmd.cent.mass))
     np.testing.assert_allclose(C @ cmd.F, cmd.Ldot + G, atol=WRENCH_TOL)
@@ -119,3 +141,83 @@ def test_damper_off_leaves_arms_free(commands):
 def test_bad_option_is_rejected():
     with pytest.raises(ValueError, match="torque"):
         P.ControllerOptions(torque="approx")
+
+
+# --------------------------------------------------------------------------------------
+# The authors' reading (options.momentum_reference = "crb", REFERENCE §5.3)
+
+
+def _qacc_M(d, Jc, cent):
+    """Realised q̈_M = (v̇_C, ω̇_B world, θ̈) from MuJoCo C's qacc (free joint: ω̇ local)."""
+    R = d.xmat[1].reshape(3, 3)
+    return np.concatenate([Jc @ d.qacc + cent.com_acc_bias, R @ d.qacc[3:6], d.qacc[6:]])
+
+
+@pytest.mark.parametrize("case", [c for c in range(len(CASES)) if c != WINDOW])
+def test_crb_reading_changes_nothing_outside_the_window(commands, commands_crb, case):
+    a, b = commands[2][case], commands_crb[2][case]
+    assert b.gains.raa_gate == 0.0
+    for name in ("tau_raw", "qacc_M", "F", "Ldot"):
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-6, atol=1e-5, err_msg=name)
+
+
+def test_crb_window_momentum_reference_is_seed_eq8(commands, commands_crb):
+    """In the window DCM-GI receives l̇_C,ref = I_C ω̇_B,ref + İ_C ω_B (seed eq. 8) with the base
+    PD's ω̇_B,ref (= the whole-body command's, which is not re-solved), and M v̇_C,ref."""
+    wb, crb = commands[2][WINDOW], commands_crb[2][WINDOW]
+    assert crb.gains.raa_gate == 1.0
+    c = crb.cent
+    expected = c.I_C @ wb.qacc_M[3:6] + c.I_C_dot @ c.omega_B
+    np.testing.assert_allclose(crb.Ldot[3:], expected, atol=CRB_RATE_TOL)
+    np.testing.assert_allclose(crb.Ldot[:3], wb.Ldot[:3], rtol=1e-5, atol=1e-4)
+    # the whole-body reading asks the feet for the damper's reaction: a very different moment
+    assert np.linalg.norm(wb.Ldot[3:] - crb.Ldot[3:]) > 10 * CRB_RATE_TOL
+
+
+def test_crb_window_command_meets_contact_and_damper_rows(mj_model, idx, commands_crb):
+    """The re-solved command still keeps both stance feet still and realises Δω̇ = −D_ω Δω."""
+    qpos, qvel, cmds = commands_crb
+    cmd = cmds[WINDOW]
+    mm = cmd.mixed
+    tdq = np.zeros(mj_model.nv)
+    tdq[:3] = -cmd.cent.com_acc_bias
+    qacc = mm.T @ cmd.qacc_M + tdq  # MuJoCo coordinates: q̈ = T q̈_M + Ṫ q̇_M
+    d, J, _ = _forward_c(mj_model, idx, qpos, qvel, cmd.tau_raw, cmd.F.reshape(2, 6))
+    scale = np.abs(cmd.qacc_M).max()
+    for k in (0, 1):
+        np.testing.assert_allclose(J[k] @ qacc + cmd.feet.bias[k], 0.0, atol=REL_ACC_TOL * scale)
+    from hoap2_mjx.dynamics import omega_dot_bias
+    dd_omega = cmd.cent.J_omega @ cmd.qacc_M[6:] + np.asarray(omega_dot_bias(cmd.cent))
+    target = -cmd.gains.D_omega * (cmd.cent.J_omega @ qvel[6:])
+    np.testing.assert_allclose(dd_omega, target, atol=DAMPER_REL_TOL * np.abs(target).max() + 1e-3)
+
+
+def test_crb_window_base_absorbs_the_damper_reaction(mj_model, idx, commands_crb):
+    """Through MuJoCo C (τ and F_ref applied): the realised motion is the command plus the base's
+    share of E = l̇_C,ref − l̇_C(q̈_M,ref), i.e. M_M (q̈*_M − q̈_M,ref) = (0, E, 0); the momentum
+    rate is the commanded CRB one (the feet do not carry the arms' reaction)."""
+    qpos, qvel, cmds = commands_crb
+    cmd = cmds[WINDOW]
+    c, mm = cmd.cent, cmd.mixed
+    d, _, Jc = _forward_c(mj_model, idx, qpos, qvel, cmd.tau_raw, cmd.F.reshape(2, 6))
+    q_real = _qacc_M(d, Jc, c)
+    E = cmd.Ldot[3:] - (c.I_C @ cmd.qacc_M[3:6] + c.H_C @ cmd.qacc_M[6:] + c.c_m)
+    residual = mm.M_M @ (q_real - cmd.qacc_M)
+    scale = np.abs(mm.M_M @ cmd.qacc_M).max()
+    np.testing.assert_allclose(residual[:3], 0.0, atol=REL_ACC_TOL * scale)
+    np.testing.assert_allclose(residual[3:6], E, atol=REL_ACC_TOL * scale)
+    np.testing.assert_allclose(residual[6:], 0.0, atol=REL_ACC_TOL * scale)
+    # non-trivial: the reaction is of the order of I_C·D_ω·Δω (tens of N m at D_ω = 100)
+    assert np.linalg.norm(E) > 0.1 * np.linalg.norm(c.I_C @ (cmd.gains.D_omega * c.delta_omega))
+
+
+def test_crb_resolve_is_consistent_with_the_crb_wrench(mj_model, idx, commands_crb_no_raa):
+    """fullBase re-solve (REFERENCE §5.3): without the damper rows, the re-solved CRB command
+    (a_C, ω̇_B,new, θ̈_cm) has exactly the CRB momentum rate DCM-GI distributes, so MuJoCo C
+    reproduces it from τ and F_ref: ω̇_B + J_ω θ̈_cm + J̇_ω θ̇ = ω̇_C,ref."""
+    qpos, qvel, cmds = commands_crb_no_raa
+    cmd = cmds[WINDOW]
+    assert cmd.gains.raa_gate == 1.0
+    d, _, Jc = _forward_c(mj_model, idx, qpos, qvel, cmd.tau_raw, cmd.F.reshape(2, 6))
+    scale = np.abs(cmd.qacc_M).max()
+    np.testing.assert_allclose(_qacc_M(d, Jc, cmd.cent), cmd.qacc_M, atol=REL_ACC_TOL * scale)

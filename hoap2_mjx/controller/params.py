@@ -88,6 +88,13 @@ class ControllerOptions:
     torque: "exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32, drops J_B2Cᵀ ṗ_ref).
     hold_extra_joints: hold waist, wrists and neck with the top-priority PD (DESIGN §6.8).
     priority: "hierarchical" (strict priority, eq. 21) or "stacked" (REFERENCE §5.2).
+    momentum_reference: the angular momentum rate DCM-GI receives in the RAA damper window.
+      "crb" (default, the authors' code: RAA_RNS + vrp_CRB, REFERENCE §5.3): the CRB term of
+      seed eq. 8, l̇_C,ref = I_C ω̇_B,ref + İ_C ω_B, with ω̇_B re-solved from the contact and
+      swing rows before the damper rows; the base, not the feet, takes the arms' reaction.
+      "whole_body" (this replica's first reading, DESIGN §6.2): A_M q̈_M,ref + Ȧ_M q̇_M of the
+      commanded motion, so the feet are asked for the damper's reaction moment (~42 N·m in the
+      first damped tick at the paper's point). Outside the window both are the whole-body rate.
     cop_margin: None = plain DCM-GI (no unilateral limit); a float [m] = clip each foot's
       CoP into its sole rectangle shrunk by this margin (REFERENCE §3's CoP limiter). The
       clipped moment is what the torque then asks of the ground; the unrealised part of the
@@ -95,6 +102,7 @@ class ControllerOptions:
     """
 
     dcm_gi_index: str = "dcm"
+    momentum_reference: str = "crb"
     torque: str = "exact"
     hold_extra_joints: bool = True
     priority: str = "hierarchical"
@@ -104,6 +112,7 @@ class ControllerOptions:
 
     def __post_init__(self):
         for name, allowed in (("dcm_gi_index", ("dcm", "vrp")), ("torque", ("exact", "paper")),
-                              ("priority", ("hierarchical", "stacked"))):
+                              ("priority", ("hierarchical", "stacked")),
+                              ("momentum_reference", ("crb", "whole_body"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"controller option {name}={getattr(self, name)!r}: expected one of {allowed}")

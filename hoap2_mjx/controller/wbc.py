@@ -8,13 +8,24 @@ Per tick, from the measured state (mjx.Data after the position and velocity stag
   4. joint accelerations by priority (eq. 21): [hold joints] → contact (stance feet do not
      accelerate) → swing foot → RAA (gated, active only in post-impact I) → joint damper
      ξ = −D_θ θ̇ (eq. 30) in the remaining null space;
-  5. momentum reference L̇_C,ref = A_M q̈_M,ref + Ȧ_M q̇_M (DESIGN §6.2) and DCM-GI (eq. 12);
-  6. torque from the joint rows of the mixed EoM (eq. 31, exact), clipped to the motor limits.
+  5. momentum reference L̇_C,ref and DCM-GI (eq. 12). Outside the damper window (and always
+     with options.momentum_reference = "whole_body") L̇_C,ref = A_M q̈_M,ref + Ȧ_M q̇_M of the
+     commanded motion (DESIGN §6.2). Inside the window the default "crb" reading is the
+     authors' (RAA_RNS + vrp_CRB, REFERENCE §5.3): DCM-GI gets the CRB rate of seed eq. 8,
+     l̇_C,ref = I_C ω̇_B,ref + İ_C ω_B, and ω̇_B is re-solved before the damper rows;
+  6. torque from the joint rows of the mixed EoM (eq. 31, exact), clipped at the plant's motor
+     limit (the model's actuator_ctrlrange, written by the scenario).
 
 Δω̇ reading (DESIGN §1, REFERENCE §12.2): the lab's, Δω̇ ≡ d/dt(J_ω θ̇), so the RAA row is
 J_ω θ̈ = Δω̇_ref − J̇_ω θ̇ and the damper gives a pure exponential decay dΔω/dt = −D_ω Δω
 (tested). The momentum reference is consistent by construction (step 5 evaluates l̇_C of the
 commanded q̈_M exactly), which equals I_C(ω̇_B,ref + Δω̇_ref) + İ_C ω_C whenever the RAA row holds.
+
+"crb" reading, what follows (tested): the feet's wrench sums to the CRB rate, not to the rate of
+the commanded motion, so the base rows of the EoM are not met by q̈_M,ref: the unactuated base
+absorbs the damper's reaction E = l̇_C,ref − l̇_C(q̈_M,ref). Without contact constraints the
+realised acceleration is q̈_M,ref + M_M⁻¹(0, E, 0): the momentum rate is the commanded CRB one,
+and Δω decays at −D_ω Δω + J_ω δθ̈ rather than exactly at −D_ω Δω.
 """
 
 from __future__ import annotations
@@ -97,6 +108,7 @@ class Command:
     gains: schedule.Gains
     cent: dynamics.Centroidal
     feet: mixed.Feet
+    mixed: mixed.Mixed  # the mixed-coordinate EoM of this tick (tests; unused outputs are DCE'd)
     right_contact: Array  # () controller's contact state of the swing foot (0/1)
     cop_clipped: Array  # (2,) the CoP limiter changed this foot's wrench
 
@@ -133,32 +145,58 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     # --- joint accelerations by priority (eq. 21); right foot: contact before the step and
     # after the latched touchdown, swing task in between (rows blended by the contact flag)
     rc = jnp.where(t < st.t_start, 1.0, touched)
-    base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot_M) + mm.h  # foot acc. from V̇_M and q̇
     J_c = jnp.concatenate([mm.J_cM[LEFT], rc * mm.J_cM[RIGHT]])
-    b_c = jnp.concatenate([-base_acc[LEFT], -rc * base_acc[RIGHT]])
     raa_axes = jnp.asarray(opts.raa_axes, dtype=theta.dtype)
-    levels = []
-    if opts.hold_extra_joints:
-        S_h = jnp.eye(n)[idx.held_joints]
-        b_h = hp.K_p * (plan.theta0 - theta)[idx.held_joints] - hp.K_d * dtheta[idx.held_joints]
-        levels.append((S_h, b_h, 1.0))
-    levels += [
-        (J_c, b_c, 1.0),
-        (mm.J_cM[RIGHT], acc_S - base_acc[RIGHT], 1.0 - rc),
-        (c.J_omega * raa_axes[:, None], (ddomega_ref - dynamics.omega_dot_bias(c)) * raa_axes,
-         gn.raa_gate, opts.raa_damping),
-    ]
+    J_raa = c.J_omega * raa_axes[:, None]
+    S_h = jnp.eye(n)[idx.held_joints]
+    b_h = hp.K_p * (plan.theta0 - theta)[idx.held_joints] - hp.K_d * dtheta[idx.held_joints]
     xi = -gn.D_theta * dtheta  # eq. 30
     # materialise the task matrices before the solves: without the barrier XLA (CPU) fuses
     # their producers into the Cholesky loops and recomputes them there (measured 33 ms vs
     # 0.7 ms per batch-8 control tick)
-    levels, xi = jax.lax.optimization_barrier((levels, xi))
+    J_c, J_R, J_raa, S_h, b_h, xi = jax.lax.optimization_barrier(
+        (J_c, mm.J_cM[RIGHT], J_raa, S_h, b_h, xi))
     solve = tasks.prioritized_solve if opts.priority == "hierarchical" else tasks.stacked_solve
-    ddtheta = solve(levels, xi) if opts.priority == "stacked" else solve(levels, xi, gate_mode="blend")
+    kw = {} if opts.priority == "stacked" else {"gate_mode": "blend"}
+
+    def motion_levels(Vdot: Array) -> list:
+        """[hold] → contact → swing levels for the CRB command V̇_M (b is affine in V̇_M)."""
+        base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot) + mm.h  # foot acc. from V̇_M and q̇
+        b_c = jnp.concatenate([-base_acc[LEFT], -rc * base_acc[RIGHT]])
+        levels = [(S_h, b_h, 1.0)] if opts.hold_extra_joints else []
+        return levels + [(J_c, b_c, 1.0), (J_R, acc_S - base_acc[RIGHT], 1.0 - rc)]
+
+    raa_level = (J_raa, (ddomega_ref - dynamics.omega_dot_bias(c)) * raa_axes, gn.raa_gate,
+                 opts.raa_damping)
+    g = gn.raa_gate
+    if opts.momentum_reference == "crb":
+        # The authors' damper (RAA_RNS + vrp_CRB, REFERENCE §5.3): in the window DCM-GI gets
+        # the CRB momentum rate of seed eq. 8, l̇_C,ref = I_C ω̇_B,ref + İ_C ω_B, and the CRB
+        # acceleration is re-solved ("fullBase") so that the contact + swing solution alone
+        # realises ω̇_C,ref = I_C⁻¹(l̇_C,ref − İ_C ω_C):  ω̇_B + J_ω θ̈_cm(ω̇_B) + J̇_ω θ̇ = ω̇_C,ref
+        # (affine in ω̇_B: one exact Newton step). v̇_C is unchanged (J_θM's linear rows are 0).
+        # The damper rows then act on top; the feet are not asked for their reaction.
+        dl_crb = c.I_C @ dw_B + c.I_C_dot @ c.omega_B
+        dw_C_ref = jnp.linalg.solve(c.I_C, dl_crb - c.I_C_dot @ c.omega_C)
+        bias_w = dynamics.omega_dot_bias(c)
+
+        def omega_C_dot(w: Array) -> Array:
+            th = solve(motion_levels(jnp.concatenate([a_C, w])), xi, **kw)
+            return w + c.J_omega @ th + bias_w
+
+        f0, Jf = omega_C_dot(dw_B), jax.jacfwd(omega_C_dot)(dw_B)
+        dw_B_crb = dw_B + jnp.linalg.solve(Jf, dw_C_ref - f0)
+        dw_B = dw_B + g * (dw_B_crb - dw_B)  # outside the window (g = 0) nothing changes
+        Vdot_M = jnp.concatenate([a_C, dw_B])
+    ddtheta = solve(motion_levels(Vdot_M) + [raa_level], xi, **kw)
     qacc_M = jnp.concatenate([Vdot_M, ddtheta])
 
     # --- momentum reference and DCM-GI (eq. 3, 12; DESIGN §6.2, §6.7)
+    # whole-body reading: l̇_C of the commanded motion, A_M q̈_M,ref + Ȧ_M q̇_M; in the damper
+    # window of the "crb" reading the CRB term of eq. 8 instead (blended by the RAA gate)
     dl_C = c.I_C @ dw_B + c.H_C @ ddtheta + c.c_m
+    if opts.momentum_reference == "crb":
+        dl_C = dl_C + g * (dl_crb - dl_C)
     Ldot = jnp.concatenate([c.mass * a_C, dl_C])
     r_I = r_X if opts.dcm_gi_index == "dcm" else r_vrp
     s = wrench.support_share(r_I[:2], ft.pos[LEFT, :2], ft.pos[RIGHT, :2])
@@ -174,7 +212,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     tau = mm.M_M[6:, :] @ qacc_M + mm.c_thetaC - jnp.einsum("kij,ki->j", mm.J_cM, F.reshape(2, 6))
     if opts.torque == "paper":
         tau = tau - c.J_com[:, idx.joint_dadr].T @ (c.mass * a_C)  # eq. 32 drops J_B2Cᵀ ṗ_ref
-    lim = jnp.asarray(idx.torque_limit)
+    lim = m.actuator_ctrlrange[:, 1]  # the plant's motor limit (scenario.apply_scenario)
     return Command(tau=jnp.clip(tau, -lim, lim), tau_raw=tau, qacc_M=qacc_M, F=F, Ldot=Ldot,
                    share=s, r_X=r_X, r_X_des=r_X_des, r_vrp=r_vrp, swing_des=p_des, gains=gn,
-                   cent=c, feet=ft, right_contact=rc, cop_clipped=cop_clipped)
+                   cent=c, feet=ft, mixed=mm, right_contact=rc, cop_clipped=cop_clipped)
