@@ -7,6 +7,7 @@
     hoap2-mjx bench [--batch N ...]              closed loop vs bare mjx.step throughput
     hoap2-mjx render DIR --select axis=value     re-run sweep cells and render a video
     hoap2-mjx tune [CONFIG] [--out DIR]          gradient tuning of the schedule (resumable)
+    hoap2-mjx fidelity [STUDY] [--out DIR]       each replica decision alone vs the paper's claims
 
 Exit codes: 0 ok; 2 usage error (click) or invalid config/sweep file (one-line message naming
 the key); 3 rendering unavailable (the other outputs are still written; the message on stderr
@@ -187,6 +188,30 @@ def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool
     if not no_plot and len(sw.axes) >= 2:
         files = maps.survival_maps(sweep.open_results(out_dir), out_dir / "maps")
         click.echo(f"wrote {len(files)} map files in {out_dir / 'maps'}")
+
+
+@main.command("fidelity")
+@click.argument("study_file", default="fidelity")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output folder (default out/fidelity/<study name>).")
+@click.option("--resume", is_flag=True, help="Continue an interrupted study in OUT.")
+def fidelity_cmd(study_file: str, out_dir: Path | None, resume: bool) -> None:
+    """Run the fidelity study STUDY_FILE (a name in sweeps/ or a TOML path): the paper's claims
+    at its point and on the 0.02 m row, with each replica decision changed alone."""
+    with contextlib.redirect_stdout(sys.stderr):
+        from hoap2_mjx import config as config_lib
+        from hoap2_mjx import fidelity
+    st = _load_or_exit(fidelity.load_study, study_file)
+    out_dir = out_dir or Path("out/fidelity") / st.name
+    n = len(fidelity.cells(st, st.variants[0]))
+    click.echo(f"fidelity {st.name}: {len(st.variants)} variants x {n} rollouts -> {out_dir}")
+    try:
+        fidelity.run_study(st, out_dir, resume=resume, log=click.echo)
+    except config_lib.ConfigError as exc:
+        _config_error(exc)
+    except KeyboardInterrupt:
+        sys.exit(130)
+    click.echo(f"wrote {out_dir / 'fidelity.md'} and fidelity.json")
 
 
 @main.command("plot")

@@ -32,6 +32,7 @@ def parse_select(items) -> dict:
         if "=" not in it:
             raise ValueError(f"--select expects axis=value, got {it!r}")
         k, v = it.split("=", 1)
+        v = "inf" if v.strip().lower() == "none" else v  # an absent limit (torque_limit=none)
         out[k.strip()] = float(v) if k.strip() != "schedule" else v.strip()
     return out
 
@@ -40,7 +41,8 @@ def reduce_to_2d(ds: xr.Dataset, x: str, y: str, select: dict) -> xr.Dataset:
     for k, v in select.items():
         if k not in ds.dims:
             raise ValueError(f"--select {k}: not an axis of this sweep (axes: {', '.join(ds.dims)})")
-        ds = ds.sel({k: v}, method=None if k == "schedule" else "nearest")
+        exact = k == "schedule" or np.isinf(v)  # nearest is undefined at inf
+        ds = ds.sel({k: v}, method=None if exact else "nearest")
     others = [d for d in ds.dims if d not in (x, y, "schedule")]
     return ds.mean(others) if others else ds
 

@@ -10,6 +10,10 @@ import pytest
 from hoap2_mjx import config as C
 from hoap2_mjx import maps, sweep
 
+# a vmapped chunk vs the single-rollout jit: XLA fuses the float32 reductions differently; the
+# stiff PDs amplify that rounding in peak torques to ~2e-4 relative over 300 steps (seen)
+BATCH_VS_SINGLE_RTOL = 1e-3
+
 TINY = {
     "name": "tiny", "base": "paper_obstacle", "chunk_size": 2, "duration": 0.3,
     "axes": {"scenario.obstacle_height": {"values": [0.0, 0.02]},
@@ -149,3 +153,49 @@ def test_schedule_file_is_found_next_to_the_sweep_file(tmp_path):
     with pytest.raises(C.ConfigError) as e:
         sweep.load_sweep(tmp_path / "sub" / "t.toml")
     assert "nope.toml" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_torque_limit_axis_compiles_once_and_limits_each_cell(tiny, tmp_path):
+    """A plant motor limit is data: one compiled function for every cell (the tiny sweep's own),
+    each cell gets its own limit ("none" = no limit), and the clip acts at that limit."""
+    sw = sweep.parse_sweep({**TINY, "axes": {"scenario.torque_limit": {"values": [1.0, "none"]}},
+                            "schedules": {"paper": {"preset": "paper_obstacle"}}}, "lim.toml")
+    _, scen = sweep.cell_inputs(sw, np.arange(sw.n_cells))
+    np.testing.assert_array_equal(scen.torque_limit, [1.0, np.inf])
+    ds = sweep.open_results(sweep.run_sweep(sw, tmp_path / "lim", progress=False).parent)
+    sat = ds["torque_saturation"].sel(schedule="paper").values
+    assert sat[0] > 0 and sat[1] == 0  # standing needs > 1 N m somewhere; nothing caps "none"
+    assert float(ds["tau_peak_legs"].sel(schedule="paper", torque_limit=np.inf)) > 1.0
+    eng = sweep.Engine.get()
+    spec = dataclasses.replace(tiny.base.spec(eng.dt), record_every=0)
+    assert eng.batched(spec)._cache_size() == 1
+
+
+def test_fidelity_study_runs_variants_in_one_compilation_and_matches_simulate(tiny, tmp_path):
+    """Data variants share the sweep's compiled function (same spec and chunk size); a study cell
+    equals `simulate.run` of the variant's config; an interrupted study resumes."""
+    from hoap2_mjx import fidelity, simulate
+
+    study = fidelity.parse_study({
+        "base": "paper_obstacle", "duration": 0.3, "chunk_size": 2, "descent": {"values": [0.09]},
+        "variants": {"default": {}, "limit_1Nm": {"scenario.torque_limit": 1.0}}}, "fid.toml")
+    table = fidelity.run_study(study, tmp_path / "fid", progress=False, log=lambda m: None)
+    assert table["compilations"] == 1 and [r["variant"] for r in table["variants"]] == ["default", "limit_1Nm"]
+    assert (tmp_path / "fid" / "fidelity.md").read_text().count("| limit_1Nm |") == 1
+    res = fidelity.run_study(study, tmp_path / "fid", resume=True, progress=False, log=lambda m: None)
+    assert res["variants"] == table["variants"]  # resumed from the saved group, same numbers
+    import json
+    saved = json.loads(next((tmp_path / "fid" / "groups").glob("*.json")).read_text())
+    v = study.variants[0]  # (the 1 N m robot is chaotic: rounding moves its trajectory)
+    cfg = dataclasses.replace(v.cfg, params=dataclasses.replace(
+        v.cfg.params, schedule=C.PRESETS["paper_obstacle"](),
+        step=dataclasses.replace(v.cfg.params.step, descent=0.09)))
+    met, _ = simulate.run(cfg)  # cell 2: the paper's point with the damper
+    for k in ("peak_lC_pre", "tau_peak_legs", "cost_dcm_err"):
+        np.testing.assert_allclose(saved["default"][k][2], float(met[k]), rtol=BATCH_VS_SINGLE_RTOL,
+                                   atol=1e-6, err_msg=k)
+    assert saved["default"]["torque_saturation"][2] == 0 < saved["limit_1Nm"]["torque_saturation"][2]
+    eng = sweep.Engine.get()
+    assert eng.batched(dataclasses.replace(tiny.base.spec(eng.dt), record_every=0))._cache_size() == 1
+    with pytest.raises(C.ConfigError, match="unknown key 'scenario.nope'"):
+        fidelity.parse_study({"variants": {"x": {"scenario.nope": 1.0}}}, "bad.toml")

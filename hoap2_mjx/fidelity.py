@@ -1,0 +1,282 @@
+"""The fidelity study: each replica decision changed alone, and what it does to the paper's claims.
+
+A study file (TOML, `sweeps/fidelity.toml`) names a base run config (the new default) and a
+table of variants, each a set of dotted run-config keys changed from that base:
+
+    name = "fidelity"
+    base = "paper_obstacle"
+    row_height = 0.02                                  # m: the map row of the paper's obstacle
+    descent = { start = 0.06, stop = 0.16, num = 20 }  # s: swing descent times on that row
+    paper_descent = 0.09                               # s: the paper's point on the row
+    [variants]
+    default = {}
+    whole_body = { "options.momentum_reference" = "whole_body" }
+    torque_9Nm = { "scenario.torque_limit" = 9.0 }
+
+For every variant it runs (with the variant's plant and options, the base's fall criteria):
+  claim 1  the flat step (paper_flat schedule, no obstacle) survives;
+  claim 2  without the damper (paper_obstacle_nodamping) the robot falls at the paper's point;
+  claim 3  with the paper's damper it survives there;
+  row      survival over the descent times at `row_height`, no damper vs damper, and the cells
+           the damper rescues (undamped falls, damped survives) or breaks (the reverse);
+  edge     the slowest impact at which the undamped robot still falls on the row (claim 2's edge).
+
+Variants that differ only in data (scenario fields, controller parameters) share one compiled
+function; a variant with other static options (options.*, sim.iterations) compiles its own.
+Each static group's results are saved as it finishes; `resume=True` skips the saved ones.
+Host-side job (impure: files, progress bar).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import tomllib
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from hoap2_mjx import config
+from hoap2_mjx.engine import Engine, provenance, stack, to_numpy, write_json
+
+_TOP_KEYS = {"name", "description", "base", "duration", "chunk_size", "row_height", "descent",
+             "paper_descent", "variants"}
+SCHEDULES = ("paper_flat", "paper_obstacle_nodamping", "paper_obstacle")
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    name: str
+    changes: dict  # dotted key -> value, as written in the study file
+    cfg: config.RunConfig  # the base with the changes (validated)
+
+    def static_key(self) -> str:
+        """What forces a compilation: options, the rollout spec, the fall criteria."""
+        c = self.cfg
+        return json.dumps([config._plain(c.options), c.horizon(), c.iterations, config._plain(c.fall)],
+                          sort_keys=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    name: str
+    base_name: str
+    row_height: float
+    descents: tuple[float, ...]
+    paper_descent: float
+    variants: tuple[Variant, ...]
+    chunk_size: int  # rollouts per compiled call (the last chunk of a group is padded)
+    text: str
+
+    def digest(self) -> str:
+        return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+
+
+def _err(src, msg):
+    raise config.ConfigError(f"{src}: {msg}")
+
+
+def _set_dotted(tree: dict, key: str, value, src: str, variant: str) -> None:
+    parts = key.split(".")
+    node = tree
+    for p in parts[:-1]:
+        if not isinstance(node.get(p), dict):
+            _err(src, f"'variants.{variant}': unknown key '{key}'")
+        node = node[p]
+    if parts[-1] not in node:
+        _err(src, f"'variants.{variant}': unknown key '{key}'")
+    node[parts[-1]] = value
+
+
+def _with_changes(base: config.RunConfig, changes: dict, src: str, variant: str) -> config.RunConfig:
+    tree = copy.deepcopy(base.to_dict())
+    tree["controller"]["schedule"].pop("preset", None)  # every field is written out
+    tree["scenario"].pop("plant", None)
+    for k, v in changes.items():
+        _set_dotted(tree, k, v, src, variant)
+    return config.parse_config(tree, f"{src} [variants.{variant}]")
+
+
+def parse_study(data: dict, src: str = "<dict>", text: str | None = None) -> Study:
+    bad = set(data) - _TOP_KEYS
+    if bad:
+        _err(src, f"unknown key '{sorted(bad)[0]}' (allowed: {', '.join(sorted(_TOP_KEYS))})")
+    base_name = data.get("base", config.DEFAULT_PRESET)
+    base = config.load_config(base_name)
+    if "duration" in data:
+        tree = base.to_dict()
+        base = config.parse_config({**tree, "sim": {**tree["sim"], "duration": data["duration"]}}, src)
+    chunk = data.get("chunk_size", 1024)
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        _err(src, f"'chunk_size' must be a positive integer, got {chunk!r}")
+    num = lambda k, d: data.get(k, d) if isinstance(data.get(k, d), (int, float)) and not isinstance(
+        data.get(k, d), bool) else _err(src, f"'{k}' must be a number")
+    row_height, paper_descent = float(num("row_height", 0.02)), float(num("paper_descent", 0.09))
+    if row_height < 0 or paper_descent <= 0:
+        _err(src, "'row_height' must be >= 0 and 'paper_descent' > 0")
+    desc = data.get("descent", {"start": 0.06, "stop": 0.16, "num": 20})
+    try:
+        descents = tuple(float(x) for x in (desc["values"] if "values" in desc else
+                                            np.linspace(float(desc["start"]), float(desc["stop"]), int(desc["num"]))))
+    except (KeyError, TypeError, ValueError):
+        _err(src, "'descent' needs 'values' or numeric 'start', 'stop' and integer 'num'")
+    if not descents or min(descents) <= 0:
+        _err(src, "'descent' values must be positive")
+    raw = data.get("variants") or {"default": {}}
+    if not isinstance(raw, dict):
+        _err(src, "'variants' must be a table")
+    variants = []
+    for name, changes in raw.items():
+        if not isinstance(changes, dict):
+            _err(src, f"'variants.{name}' must be a table of dotted keys")
+        variants.append(Variant(name=name, changes=dict(changes), cfg=_with_changes(base, changes, src, name)))
+    return Study(name=str(data.get("name", Path(src).stem)), base_name=str(base_name),
+                 row_height=row_height, descents=descents, paper_descent=paper_descent,
+                 variants=tuple(variants), chunk_size=chunk, text=text if text is not None else json.dumps(data, sort_keys=True))
+
+
+def load_study(path) -> Study:
+    p = Path(path)
+    if not p.exists():
+        packaged = Path(__file__).parent / "sweeps" / f"{path}.toml"
+        if not packaged.exists():
+            raise config.ConfigError(f"{path}: no such study file")
+        p = packaged
+    text = p.read_text()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise config.ConfigError(f"{p}: invalid TOML: {e}") from None
+    return parse_study(data, str(p), text)
+
+
+def cells(study: Study, v: Variant) -> list[tuple[str, float, float]]:
+    """(schedule preset, obstacle height, descent) of one variant's rollouts, in a fixed order:
+    the flat step, the paper's point without/with damper, then the row without/with damper."""
+    out = [("paper_flat", 0.0, v.cfg.params.step.descent),
+           ("paper_obstacle_nodamping", study.row_height, study.paper_descent),
+           ("paper_obstacle", study.row_height, study.paper_descent)]
+    for sched in ("paper_obstacle_nodamping", "paper_obstacle"):
+        out += [(sched, study.row_height, t) for t in study.descents]
+    return out
+
+
+def _inputs(study: Study, v: Variant):
+    """ControllerParams and Scenario of every cell of a variant (the variant's values, the
+    cell's schedule preset with the variant's schedule changes, height and descent)."""
+    sched_changes = {k.split(".")[-1]: val for k, val in v.changes.items()
+                     if k.startswith("controller.schedule.")}
+    ps, ss = [], []
+    for preset, h, t in cells(study, v):
+        sched = dataclasses.replace(config.PRESETS[preset](), **sched_changes)
+        step = dataclasses.replace(v.cfg.params.step, descent=t)
+        ps.append(dataclasses.replace(v.cfg.params, schedule=sched, step=step))
+        ss.append(dataclasses.replace(v.cfg.scenario, obstacle_height=h))
+    return ps, ss
+
+
+def run_study(study: Study, out_dir, *, resume: bool = False, progress: bool = True, log=print) -> dict:
+    """Run every static group of variants (one compiled call each) and write the table."""
+    from tqdm import tqdm
+
+    eng = Engine.get()
+    out = Path(out_dir)
+    (out / "groups").mkdir(parents=True, exist_ok=True)
+    meta = out / "study.json"
+    if meta.exists() and json.loads(meta.read_text()).get("digest") != study.digest():
+        raise config.ConfigError(f"{out}: holds results of a different study; use another --out")
+    if not resume and any((out / "groups").iterdir()):
+        raise config.ConfigError(f"{out}: has partial results; pass --resume to continue or use another --out")
+    write_json(meta, {"name": study.name, "digest": study.digest()})
+    (out / "study.toml").write_text(study.text)
+    groups: dict[str, list[Variant]] = {}
+    for v in study.variants:
+        groups.setdefault(v.static_key(), []).append(v)
+    results: dict[str, dict] = {}
+    bar = tqdm(total=len(groups), unit="group", disable=not progress, desc=f"fidelity {study.name}")
+    for gi, (key, vs) in enumerate(groups.items()):
+        path = out / "groups" / f"group_{hashlib.sha256(key.encode()).hexdigest()[:12]}.json"
+        if path.exists():
+            results.update(json.loads(path.read_text()))
+            bar.update(1)
+            continue
+        ps, ss = [], []
+        for v in vs:
+            p, s = _inputs(study, v)
+            ps += p
+            ss += s
+        spec = dataclasses.replace(vs[0].cfg.spec(eng.dt), record_every=0)
+        f, c = eng.batched(spec), study.chunk_size
+        parts = []
+        for i in range(0, len(ps), c):  # fixed-size chunks, the last padded with its last cell
+            ids = np.minimum(np.arange(i, i + c), len(ps) - 1)
+            got = to_numpy(f(stack([ps[j] for j in ids]), stack([ss[j] for j in ids]), vs[0].cfg.fall))
+            parts.append(jax.tree.map(lambda a: a[: min(c, len(ps) - i)], got))
+        met = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        n = len(cells(study, vs[0]))
+        got = {v.name: {k: np.asarray(a[i * n:(i + 1) * n]).tolist() for k, a in met.items()}
+               for i, v in enumerate(vs)}
+        write_json(path, got)
+        results.update(got)
+        bar.update(1)
+    bar.close()
+    table = summarize(study, results)
+    table["compilations"] = len(groups)
+    table["provenance"] = provenance()
+    write_json(out / "fidelity.json", table)
+    (out / "fidelity.md").write_text(markdown_table(table))
+    log(markdown_table(table))
+    return table
+
+
+def summarize(study: Study, results: dict[str, dict]) -> dict:
+    """Per variant: the three claims, row survival, rescued / broken, the undamped edge."""
+    rows = []
+    k = len(study.descents)
+    for v in study.variants:
+        r = results[v.name]
+        surv = np.asarray(r["survived"], bool)
+        speed = np.asarray(r["impact_speed"], float)
+        und, dam = surv[3:3 + k], surv[3 + k:]
+        falls = ~und
+        rows.append({
+            "variant": v.name, "changes": v.changes,
+            "claim1_flat_survives": bool(surv[0]),
+            "claim2_undamped_falls": bool(not surv[1]),
+            "claim3_damped_survives": bool(surv[2]),
+            "paper_point_impact_speed": float(speed[1]),
+            "row_survival_undamped": float(und.mean()), "row_survival_damped": float(dam.mean()),
+            "rescued": int(np.sum(~und & dam)), "broken": int(np.sum(und & ~dam)),
+            "undamped_edge_speed": float(speed[3:3 + k][falls].min()) if falls.any() else None,
+            "row_impact_speed": [float(x) for x in speed[3:3 + k]],
+            "row_undamped": und.tolist(), "row_damped": dam.tolist(),
+        })
+    return {"study": study.name, "base": study.base_name, "row_height": study.row_height,
+            "descents": list(study.descents), "paper_descent": study.paper_descent, "variants": rows}
+
+
+def markdown_table(table: dict) -> str:
+    yn = lambda b: "yes" if b else "no"
+    n = len(table["descents"])
+    lines = [f"Fidelity study `{table['study']}` (base `{table['base']}`; row: {table['row_height'] * 1e3:g} mm, "
+             f"{n} descent times {min(table['descents']):g}–{max(table['descents']):g} s; paper's point: "
+             f"descent {table['paper_descent']:g} s)", "",
+             "| variant | change from the default | claim 1: flat survives | claim 2: undamped falls | "
+             "claim 3: damped survives | row survival undamped / damped | rescued / broken | "
+             "undamped falls from (m/s) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in table["variants"]:
+        ch = ", ".join(f"{k.split('.', 1)[-1]} = {v}" for k, v in r["changes"].items()) or "—"
+        edge = f"{r['undamped_edge_speed']:.2f}" if r["undamped_edge_speed"] is not None else "none"
+        lines.append(f"| {r['variant']} | {ch} | {yn(r['claim1_flat_survives'])} | "
+                     f"{yn(r['claim2_undamped_falls'])} | {yn(r['claim3_damped_survives'])} | "
+                     f"{r['row_survival_undamped']:.2f} / {r['row_survival_damped']:.2f} | "
+                     f"{r['rescued']} / {r['broken']} | {edge} |")
+    if "provenance" in table:
+        p = table["provenance"]
+        lines += ["", f"Device: {p.get('device')}; {table.get('compilations', '?')} compilations; "
+                      f"git {p.get('git_revision')}."]
+    return "\n".join(lines) + "\n"
