@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from hoap2_mjx.scenario import DEFAULT_PLANT, PLANTS, Scenario
 from hoap2_mjx.config import (_SIM_FIELDS, _TOP_FIELDS, CONSTRAINTS, DEFAULT_DT, DEFAULT_PRESET, DERIVED,
                               PRESETS, SECTIONS, GainSchedule, _field_specs)
 
@@ -25,6 +26,12 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "scenario.contact_timeconst": ("s", "contact solref time constant"),
     "scenario.contact_dampratio": ("-", "contact solref damping ratio"),
     "scenario.torso_mass_scale": ("-", "plant torso mass and inertia multiplier (the controller keeps nominal)"),
+    "scenario.torque_limit": ("N m", 'motor torque limit of every joint; "none" = no limit (the authors\' Choreonoid plant)'),
+    "scenario.torque_limit_legs": ("N m", 'limit of the 12 leg motors (a joint gets min(torque_limit, its group\'s)); "none" = no limit'),
+    "scenario.torque_limit_arms": ("N m", 'limit of the shoulder, elbow and wrist motors; "none" = no limit'),
+    "scenario.torque_limit_torso": ("N m", 'limit of the waist and neck motors; "none" = no limit'),
+    "scenario.armature": ("kg m²", "rotor inertia of every hinge (the MJCF's value; plant and controller model)"),
+    "scenario.joint_damping": ("N m s/rad", "viscous damping of every hinge (plant and controller model)"),
     "controller.step.t_start": ("s", "step start"),
     "controller.step.duration": ("s", "step duration T_step"),
     "controller.step.length": ("m", "step length along +x"),
@@ -66,6 +73,7 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "options.torque": ("-", '"exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32)'),
     "options.hold_extra_joints": ("-", "hold waist, wrists and neck with the top-priority joint PD"),
     "options.priority": ("-", '"hierarchical" (strict priority, eq. 21) or "stacked"'),
+    "options.momentum_reference": ("-", '"crb" = the authors\' damper: in the RAA window DCM-GI gets the CRB rate of seed eq. 8 and ω̇_B is re-solved (REFERENCE §5.3); "whole_body" = A_M q̈_M,ref + Ȧ_M q̇_M of the commanded motion'),
     "options.cop_margin": ("m", '"none" = plain DCM-GI; a number = clip each foot\'s CoP into its sole shrunk by this margin'),
     "options.raa_damping": ("-", "relative damped-least-squares damping of the RAA level"),
     "options.raa_axes": ("-", "weights of the RAA rows about world x, y, z (1 = on, 0 = off)"),
@@ -89,7 +97,7 @@ def _fmt(v: Any) -> str:
     if isinstance(v, tuple):
         return "[" + ", ".join(_fmt(x) for x in v) + "]"
     if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else str(v)
+        return repr(v) if math.isfinite(v) else ('"none"' if v > 0 else str(v))
     return str(v)
 
 
@@ -102,6 +110,11 @@ def config_reference_markdown() -> str:
         if cls is GainSchedule:
             rows.append((sec, "preset", _fmt(DEFAULT_PRESET), "-",
                          "base schedule (" + ", ".join(PRESETS) + "); the keys below override it"))
+        if cls is Scenario:
+            rows.append((sec, "plant", _fmt(DEFAULT_PLANT), "-",
+                         "named plant (" + ", ".join(f"{n}: " + (", ".join(
+                             f"{k} = {_fmt(v)}" for k, v in f.items() if math.isfinite(v)) or "no motor limit")
+                             for n, f in PLANTS.items()) + "); the keys below override it"))
         for name, _, default in _field_specs(cls):
             unit, doc = FIELD_DOCS[f"{sec}.{name}"]
             rows.append((sec, name, _fmt(default), unit, doc))

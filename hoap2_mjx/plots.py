@@ -79,9 +79,13 @@ def _cut(signals: Mapping) -> tuple[dict, float | None]:
 
 
 def _touchdown(sig: Mapping) -> float | None:
+    """The latched touchdown time t_td (the metric's value), not the recording grid's sample."""
     touched = _np(sig, "touched")
     if touched is None or not (touched > 0.5).any():
         return None
+    t_td = _np(sig, "t_td")
+    if t_td is not None:
+        return float(np.asarray(t_td, dtype=float)[np.argmax(touched > 0.5)])
     return float(np.asarray(sig["time"], dtype=float)[np.argmax(touched > 0.5)])
 
 
@@ -296,10 +300,11 @@ def torques(signals: Mapping, joint_names: Sequence[str], torque_limit, path) ->
             ci = kinds.setdefault(kind, len(kinds))
             ls = "--" if nm.startswith("r") and g != "others" else "-"
             ax.plot(t, tau[:, j], color=f"C{ci % 10}", ls=ls, lw=1.1, label=nm)
-        for v in (np.unique(lim[members]) if members else []):
+        finite = [v for v in (np.unique(lim[members]) if members else []) if np.isfinite(v)]
+        for v in finite:  # no line for a joint without a motor limit
             ax.axhline(v, color="r", lw=1.0, ls="-.")
             ax.axhline(-v, color="r", lw=1.0, ls="-.")
-        if members:
+        if finite:
             ax.plot([], [], color="r", lw=1.0, ls="-.", label="± torque limit")
         ax.set_ylabel(f"{g}: torque (N m)")
         ax.grid(alpha=0.3)
@@ -348,6 +353,51 @@ def schedule(signals: Mapping, path) -> Path:
     for ax in axes:
         ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
     fig.suptitle(_title("Gain schedule and phase flags", t_div))
+    return _save(fig, path)
+
+
+DOMEGA_GROUPS = ("swing_leg", "stance_leg", "torso", "arms")
+MOTOR_GROUPS = ("legs", "arms", "torso")
+
+
+def damper_diagnostics(runs: Sequence[tuple[str, Mapping]], group_limits: Mapping[str, float], path) -> Path:
+    """Three panels from each run's metrics (rollout.DamperDiag): Δω at touchdown split by
+    joint group (pitch y and roll x), the ground-moment impulse over the RAA window commanded by
+    DCM-GI vs realised by the contacts, and the peak torque demand per motor group vs its limit."""
+    fig = Figure(figsize=(12, 4), layout="constrained")
+    ax = fig.subplots(1, 3)
+    w = 0.8 / max(len(runs), 1)
+    for r, (name, m) in enumerate(runs):
+        xs = np.arange(len(DOMEGA_GROUPS)) + r * w
+        ax[0].bar(xs, [float(m[f"domega_td_{g}_y"]) for g in DOMEGA_GROUPS], w * 0.5, label=f"{name}: y")
+        ax[0].bar(xs + w * 0.5, [float(m[f"domega_td_{g}_x"]) for g in DOMEGA_GROUPS], w * 0.5,
+                  label=f"{name}: x", alpha=0.6)
+        for k, (kind, hatch) in enumerate((("cmd", ""), ("real", "//"))):
+            vals = [float(m[f"window_moment_{kind}_{a}"]) for a in "xyz"]
+            ax[1].bar(np.arange(3) + r * w + k * w * 0.5, vals, w * 0.5, hatch=hatch,
+                      label=f"{name}: {'commanded' if kind == 'cmd' else 'realised'}")
+        ax[2].bar(np.arange(3) + r * w, [float(m[f"tau_peak_window_{g}"]) for g in MOTOR_GROUPS], w * 0.5,
+                  label=f"{name}: in the window")
+        ax[2].bar(np.arange(3) + r * w + w * 0.5, [float(m[f"tau_peak_{g}"]) for g in MOTOR_GROUPS], w * 0.5,
+                  label=f"{name}: whole run", alpha=0.6)
+    for i, g in enumerate(MOTOR_GROUPS):
+        lim = float(group_limits.get(g, np.inf))
+        if np.isfinite(lim):
+            ax[2].hlines(lim, i - 0.1, i + 0.9, color="r", ls="-.", label="motor limit" if i == 0 else None)
+    ax[0].set_xticks(np.arange(4) + 0.4 - w / 2, DOMEGA_GROUPS)
+    ax[0].set_ylabel("Δω share at touchdown (rad/s)")
+    ax[0].set_title("Δω = J_ω θ̇ by joint group")
+    ax[1].set_xticks(np.arange(3) + 0.4 - w / 2, ["x", "y", "z"])
+    ax[1].set_ylabel("∫ moment about the CoM dt (N m s)")
+    ax[1].set_title("Ground moment in the RAA window")
+    ax[2].set_xticks(np.arange(3) + 0.4 - w / 2, MOTOR_GROUPS)
+    ax[2].set_ylabel("peak |τ| demand (N m)")
+    ax[2].set_title("Torque demand vs limit")
+    for a in ax:
+        a.grid(alpha=0.3, axis="y")
+        a.axhline(0, color="k", lw=0.6)
+        a.legend(fontsize=7)
+    fig.suptitle("Damper diagnostics")
     return _save(fig, path)
 
 

@@ -113,7 +113,9 @@ class DamperDiag:
     """Damper diagnostics (DESIGN §6.2; world frame, moments about the CoM).
 
     captured: Δω split recorded; domega_td (4, 3): J_ω[:, G] θ̇[G] per DOMEGA_GROUPS at the first
-    control tick after the latched touchdown (they sum to Δω). In the RAA window (gate > 0):
+    control tick after the latched touchdown (they sum to Δω = ω_C − ω_B = I_C⁻¹ l_C − ω_B, kept as
+    domega_total_td, tested). In the schedule's damper window
+    [t_td + δ, t_td + δ + Δ) (measured with the damper off too):
     window_time [s]; moment_cmd / moment_real (3,): ∫ n dt of the commanded DCM-GI wrench and of
     the realised contact forces [N·m·s]; peak_cmd / peak_real: max |n| [N·m]; tau_peak_window
     (3,): max |τ_raw| per MOTOR_GROUPS in the window, tau_peak (3,): over the run while upright.
@@ -121,6 +123,7 @@ class DamperDiag:
 
     captured: Array
     domega_td: Array
+    domega_total_td: Array
     window_time: Array
     moment_cmd: Array
     moment_real: Array
@@ -133,6 +136,7 @@ class DamperDiag:
 def _init_diag(dtype) -> DamperDiag:
     z = jnp.zeros((), dtype)
     return DamperDiag(captured=jnp.zeros((), bool), domega_td=jnp.zeros((4, 3), dtype),
+                      domega_total_td=jnp.zeros(3, dtype),
                       window_time=z, moment_cmd=jnp.zeros(3, dtype), moment_real=jnp.zeros(3, dtype),
                       peak_cmd=z, peak_real=z, tau_peak_window=jnp.zeros(3, dtype),
                       tau_peak=jnp.zeros(3, dtype))
@@ -148,7 +152,7 @@ def _group_masks(idx: ModelIndex) -> tuple[jax.Array, jax.Array]:
     return jnp.asarray(dom, jnp.float32), jnp.asarray(np.stack([grp == k for k in range(3)]), jnp.float32)
 
 
-def _update_diag(dg: DamperDiag, *, alive, touched, gate, dt, cmd: wbc.Command, dtheta,
+def _update_diag(dg: DamperDiag, *, alive, touched, in_window, dt, cmd: wbc.Command, dtheta,
                  cf: contacts.ContactForces, dom_masks, motor_masks) -> DamperDiag:
     c = cmd.cent
     first = touched & ~dg.captured
@@ -156,11 +160,12 @@ def _update_diag(dg: DamperDiag, *, alive, touched, gate, dt, cmd: wbc.Command, 
     F = cmd.F.reshape(2, 6)
     n_cmd = jnp.sum(jnp.cross(cmd.feet.pos - c.com, F[:, :3]) + F[:, 3:], axis=0)
     n_real = jnp.sum(jnp.cross(cf.pos - c.com, cf.force), axis=0)
-    win = alive & (gate > 0)
+    win = alive & in_window
     tau_g = jnp.max(motor_masks * jnp.abs(cmd.tau_raw)[None], axis=1)
     return DamperDiag(
         captured=dg.captured | first,
         domega_td=jnp.where(first, split, dg.domega_td),
+        domega_total_td=jnp.where(first, c.delta_omega, dg.domega_total_td),  # ω_C − ω_B
         window_time=dg.window_time + jnp.where(win, dt, 0.0),
         moment_cmd=dg.moment_cmd + jnp.where(win, dt * n_cmd, 0.0),
         moment_real=dg.moment_real + jnp.where(win, dt * n_real, 0.0),
@@ -193,7 +198,7 @@ def _signals(d, cmd: wbc.Command, cf: contacts.ContactForces, det: Detector, cop
                 delta_omega=cmd.cent.delta_omega, cop=cop, cop_feet=cop_feet,
                 foot_force=cf.foot_force, foot_pos=cmd.feet.pos, swing_des=cmd.swing_des,
                 tau=cmd.tau, F_ref=cmd.F, share=cmd.share, K_X=cmd.gains.K_X, K_oB=cmd.gains.K_oB,
-                K_wB=cmd.gains.K_wB, raa_gate=cmd.gains.raa_gate, touched=det.touched)
+                K_wB=cmd.gains.K_wB, raa_gate=cmd.gains.raa_gate, touched=det.touched, t_td=det.t_td)
 
 
 def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
@@ -262,7 +267,12 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
         # integrates a fallen robot (no limp flailing, no blow-up); the scan keeps its length.
         alive = ~acc.fallen
         keep = lambda new, old: jnp.where(ok & alive, new, old)
-        diag = _update_diag(carry.diag, alive=alive, touched=det.touched > 0.5, gate=cmd.gains.raa_gate,
+        # the schedule's damper window [t_td + δ, t_td + δ + Δ), also when the damper is off, so
+        # that a run without the damper is measured over the same interval
+        sc = params.schedule
+        t_w = det.t_td + sc.damper_delay
+        in_window = (det.touched > 0.5) & (d.time >= t_w) & (d.time < t_w + sc.damper_duration)
+        diag = _update_diag(carry.diag, alive=alive, touched=det.touched > 0.5, in_window=in_window,
                             dt=dt, cmd=cmd, dtheta=d.qvel[idx.joint_dadr], cf=cf,
                             dom_masks=dom_masks, motor_masks=motor_masks)
         terms = metrics.smooth_terms(
@@ -316,6 +326,7 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
     dg = final.diag
     diag = {f"domega_td_{g}_{ax}": dg.domega_td[i, k]
             for i, g in enumerate(DOMEGA_GROUPS) for k, ax in enumerate("xyz")}
+    diag |= {f"domega_td_total_{ax}": dg.domega_total_td[k] for k, ax in enumerate("xyz")}
     diag |= {f"window_moment_{w}_{ax}": v[k] for w, v in (("cmd", dg.moment_cmd), ("real", dg.moment_real))
              for k, ax in enumerate("xyz")}
     diag |= {f"tau_peak_window_{g}": dg.tau_peak_window[i] for i, g in enumerate(MOTOR_GROUPS)}

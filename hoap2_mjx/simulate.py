@@ -38,6 +38,24 @@ def plant_model(cfg: RunConfig, eng: Engine, signals: dict):
     return scen.apply_scenario_mj(eng.mj_model, cfg.scenario, eng.idx, heel)
 
 
+def diagnostics(met: dict, group_limits: dict) -> dict:
+    """The damper diagnostics of one rollout's metrics, grouped for summary.json (DamperDiag)."""
+    from hoap2_mjx.rollout import DOMEGA_GROUPS, MOTOR_GROUPS
+
+    vec = lambda f: [float(met[f.format(a)]) for a in "xyz"]
+    return {
+        "delta_omega_at_touchdown_rad_s": {g: vec(f"domega_td_{g}_{{}}") for g in DOMEGA_GROUPS},
+        "damper_window_s": float(met["window_time"]),
+        "window_ground_moment_impulse_Nms": {"commanded": vec("window_moment_cmd_{}"),
+                                             "realised": vec("window_moment_real_{}")},
+        "window_peak_ground_moment_Nm": {"commanded": float(met["window_peak_moment_cmd"]),
+                                         "realised": float(met["window_peak_moment_real"])},
+        "peak_torque_demand_Nm": {g: {"window": float(met[f"tau_peak_window_{g}"]),
+                                      "run": float(met[f"tau_peak_{g}"]), "limit": group_limits[g]}
+                                  for g in MOTOR_GROUPS},
+    }
+
+
 def simulate(cfg: RunConfig, out_dir, *, compare_undamped: bool = False, video: bool = False,
              snapshots: bool = True, log=print) -> dict:
     eng = Engine.get()
@@ -54,10 +72,16 @@ def simulate(cfg: RunConfig, out_dir, *, compare_undamped: bool = False, video: 
     attrs = {"config": cfg.to_dict(), **prov}
     joint_names = [eng.mj_model.joint(i).name for i in range(1, eng.mj_model.njnt)]
     signals_io.write_signals(out / "signals.nc", sig, met, attrs, joint_names=joint_names)
-    summary = {"metrics": met, **({"comparison": extra} if extra else {}), "config": cfg.to_dict(),
+    limits = np.asarray(scen.joint_torque_limits(cfg.scenario, eng.idx))
+    group_limits = {g: min(float(getattr(cfg.scenario, f"torque_limit_{g}")), float(cfg.scenario.torque_limit))
+                    for g in ("legs", "arms", "torso")}
+    summary = {"metrics": met, **({"comparison": extra} if extra else {}),
+               "damper_diagnostics": diagnostics(met, group_limits), "config": cfg.to_dict(),
                "provenance": prov}
     write_json(out / "summary.json", summary)
-    files = plots.paper_figures(runs, eng.idx.sole_half_extent, joint_names, eng.idx.torque_limit, out)
+    files = plots.paper_figures(runs, eng.idx.sole_half_extent, joint_names, limits, out)
+    diag_runs = [(cfg.name, met)] + ([("no damping", extra["no_damping"])] if extra else [])
+    files.append(plots.damper_diagnostics(diag_runs, group_limits, out / "damper_diagnostics.png"))
     if snapshots or video:
         try:
             m_plant = plant_model(cfg, eng, sig)

@@ -102,3 +102,45 @@ def test_grad_wrt_damping_is_finite_on_short_horizon(mx, idx, tables):
     assert bool(touched)  # the impact and the damper window are inside the horizon
     assert np.isfinite(val) and np.isfinite(g)
     assert g != 0.0
+
+
+# one control tick: the window [t_td + δ, t_td + δ + Δ) is counted in whole steps of 1 ms
+WINDOW_TIME_TOL = 1.5e-3  # s
+SPLIT_SUM_TOL = 1e-4  # rad/s: float32 sums of J_ω columns vs I_C⁻¹ l_C − ω_B
+
+
+def test_paper_damper_survives_the_paper_point(paper_runs):
+    """Claim 3 of the paper at its own point, with the authors' reading and plant (the defaults)."""
+    assert paper_runs["survived"][2], {k: v[2] for k, v in paper_runs.items()}
+
+
+def test_damper_diagnostics(paper_runs):
+    """Δω at touchdown split by joint group sums to ω_C − ω_B; the damper window is measured
+    over the schedule's 30 ms with the damper on and off (damper off: same interval)."""
+    for k in (1, 2):
+        total = sum(paper_runs[f"domega_td_{g}_y"][k] for g in R.DOMEGA_GROUPS)
+        np.testing.assert_allclose(total, paper_runs["domega_td_total_y"][k], atol=SPLIT_SUM_TOL)
+        for ax in "xz":
+            np.testing.assert_allclose(sum(paper_runs[f"domega_td_{g}_{ax}"][k] for g in R.DOMEGA_GROUPS),
+                                       paper_runs[f"domega_td_total_{ax}"][k], atol=SPLIT_SUM_TOL)
+        assert abs(paper_runs["window_time"][k] - Sch.paper_obstacle().damper_duration) <= WINDOW_TIME_TOL
+        assert paper_runs["window_peak_moment_real"][k] > 0 and paper_runs["tau_peak_window_arms"][k] > 0
+    assert abs(paper_runs["domega_td_total_y"][2]) > 1.0  # the ~4 rad/s pitch Δω the damper meets
+
+
+def test_fallen_rollout_is_frozen_at_the_fall(batch_rollout):
+    """A fall ends the rollout: the state and every cost integrand are held from the fall on (the
+    scan keeps its length), end-of-run metrics are NaN (not applicable), nothing diverges."""
+    params = _stack([P.ControllerParams()] * 3)
+    scen = _stack([S.Scenario(obstacle_height=0.02, torque_limit=2.0),  # too weak: falls after impact
+                   S.Scenario(obstacle_height=0.02), S.Scenario(obstacle_height=0.0)])
+    out = jax.tree.map(np.asarray, batch_rollout(params, scen))
+    assert out["fallen"][0] and not out["diverged"][0] and out["t_td"][0] < out["t_fall"][0] < 2.5
+    assert np.isnan(out["final_com_speed"][0]) and np.isnan(out["final_dcm_margin"][0])
+    assert np.isfinite(out["final_com_speed"][1]) and np.isfinite(out["final_dcm_margin"][1])
+    # |l_C|² integrated only while upright: bounded by its peak over [t_td, t_fall] (+ one step)
+    bound = out["peak_lC"][0] ** 2 * (out["t_fall"][0] - out["t_td"][0] + 1e-3)
+    assert 0 < out["cost_lC_post"][0] <= bound
+    for k, v in out.items():
+        if v.dtype.kind == "f" and not k.startswith("final_") and k != "t_fall":
+            assert np.all(np.isfinite(v)), k
