@@ -19,7 +19,8 @@ For every variant it runs (with the variant's plant and options, the base's fall
   claim 3  with the paper's damper it survives there;
   row      survival over the descent times at `row_height`, no damper vs damper, and the cells
            the damper rescues (undamped falls, damped survives) or breaks (the reverse);
-  edge     the slowest impact at which the undamped robot still falls on the row (claim 2's edge).
+  edge     the slowest impact at which the undamped robot falls after landing on the row (claim
+           2's edge; falls before touchdown are counted apart).
 
 Variants that differ only in data (scenario fields, controller parameters) share one compiled
 function; a variant with other static options (options.*, sim.iterations) compiles its own.
@@ -241,7 +242,9 @@ def summarize(study: Study, results: dict[str, dict]) -> dict:
         surv = np.asarray(r["survived"], bool)
         speed = np.asarray(r["impact_speed"], float)
         und, dam = surv[3:3 + k], surv[3 + k:]
-        falls = ~und
+        # an undamped fall after a detected landing (a fall before touchdown has no impact speed)
+        landed = np.asarray(r["touched"], bool)[3:3 + k] & ~np.asarray(r["timed_switch"], bool)[3:3 + k]
+        falls = ~und & landed
         rows.append({
             "variant": v.name, "changes": v.changes,
             "claim1_flat_survives": bool(surv[0]),
@@ -251,6 +254,7 @@ def summarize(study: Study, results: dict[str, dict]) -> dict:
             "row_survival_undamped": float(und.mean()), "row_survival_damped": float(dam.mean()),
             "rescued": int(np.sum(~und & dam)), "broken": int(np.sum(und & ~dam)),
             "undamped_edge_speed": float(speed[3:3 + k][falls].min()) if falls.any() else None,
+            "undamped_falls_before_touchdown": int(np.sum(~und & ~landed)),
             "row_impact_speed": [float(x) for x in speed[3:3 + k]],
             "row_undamped": und.tolist(), "row_damped": dam.tolist(),
         })
@@ -266,11 +270,13 @@ def markdown_table(table: dict) -> str:
              f"descent {table['paper_descent']:g} s)", "",
              "| variant | change from the default | claim 1: flat survives | claim 2: undamped falls | "
              "claim 3: damped survives | row survival undamped / damped | rescued / broken | "
-             "undamped falls from (m/s) |",
+             "slowest undamped fall (m/s) |",
              "|---|---|---|---|---|---|---|---|"]
     for r in table["variants"]:
         ch = ", ".join(f"{k.split('.', 1)[-1]} = {v}" for k, v in r["changes"].items()) or "—"
         edge = f"{r['undamped_edge_speed']:.2f}" if r["undamped_edge_speed"] is not None else "none"
+        if r.get("undamped_falls_before_touchdown"):
+            edge += f" ({r['undamped_falls_before_touchdown']} fell before touchdown)"
         lines.append(f"| {r['variant']} | {ch} | {yn(r['claim1_flat_survives'])} | "
                      f"{yn(r['claim2_undamped_falls'])} | {yn(r['claim3_damped_survives'])} | "
                      f"{r['row_survival_undamped']:.2f} / {r['row_survival_damped']:.2f} | "
