@@ -51,7 +51,8 @@ def diagnostics(met: dict, group_limits: dict) -> dict:
         "window_peak_ground_moment_Nm": {"commanded": float(met["window_peak_moment_cmd"]),
                                          "realised": float(met["window_peak_moment_real"])},
         "peak_torque_demand_Nm": {g: {"window": float(met[f"tau_peak_window_{g}"]),
-                                      "run": float(met[f"tau_peak_{g}"]), "limit": group_limits[g]}
+                                      "run": float(met[f"tau_peak_{g}"]),
+                                      "limit": group_limits[g] if np.isfinite(group_limits[g]) else None}
                                   for g in MOTOR_GROUPS},
     }
 
