@@ -149,3 +149,26 @@ def test_schedule_file_is_found_next_to_the_sweep_file(tmp_path):
     with pytest.raises(C.ConfigError) as e:
         sweep.load_sweep(tmp_path / "sub" / "t.toml")
     assert "nope.toml" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_fall_axis_is_refused_with_the_reason():
+    """A `fall.*` key passed validation and then crashed in cell_inputs: the fall criteria are
+    one static block of the compiled call, so an axis over them is refused, saying why."""
+    with pytest.raises(C.ConfigError) as e:
+        sweep.parse_sweep({**TINY, "axes": {"fall.max_tilt_deg": {"values": [30.0, 45.0]}}}, "fall.toml")
+    msg = str(e.value)
+    assert "fall.max_tilt_deg" in msg and "recompile" in msg and "\n" not in msg
+
+
+def test_axes_with_the_same_last_key_part_get_distinct_dimensions(tmp_path):
+    """controller.swing.K_p and controller.hold.K_p collided as one dimension "K_p": ambiguous
+    last parts take the full key as the dimension name; each axis reaches its own leaf."""
+    data = {**TINY, "axes": {"controller.swing.K_p": {"values": [900.0, 1000.0]},
+                             "controller.hold.K_p": {"values": [300.0, 400.0, 500.0]}}}
+    sw = sweep.parse_sweep(data, "kp.toml")
+    names = [a.name for a in sw.axes]
+    assert names == ["controller.swing.K_p", "controller.hold.K_p"]
+    params, _ = sweep.cell_inputs(sw, np.arange(sw.n_cells))
+    multi = np.unravel_index(np.arange(sw.n_cells), sw.shape)
+    np.testing.assert_array_equal(np.asarray(params.swing.K_p), np.float32([900.0, 1000.0])[multi[1]])
+    np.testing.assert_array_equal(np.asarray(params.hold.K_p), np.float32([300.0, 400.0, 500.0])[multi[2]])

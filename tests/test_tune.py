@@ -205,3 +205,12 @@ def test_tune_config_rejects_unknown_and_bad_keys(cfg_path):
         msg = str(e.value)
         assert key in msg and "\n" not in msg, (key, msg)
     assert T.load_tune_config(cfg_path).n_train == 1
+
+
+def test_packaged_tune_configs_load_from_any_folder(tmp_path, monkeypatch):
+    """`hoap2-mjx tune tune_default` worked only from the repository root: the tune configs are
+    packaged like the run configs and load by bare name from anywhere."""
+    monkeypatch.chdir(tmp_path)
+    for name in ("tune_default", "tune_gpu"):
+        cfg = T.load_tune_config(name)
+        assert cfg.name == name and cfg.run.name == "paper_obstacle"
