@@ -9,9 +9,18 @@ Module map (one concept each):
 """
 
 import contextlib as _contextlib
+import io as _io
 import sys as _sys
 
-with _contextlib.redirect_stdout(_sys.stderr):  # mjx prints "Failed to import warp" on stdout
+# mujoco.mjx print()s "Failed to import warp" / "Failed to import mujoco_warp" to stdout on
+# import when the optional warp-lang backend is absent (a normal install: this package runs
+# impl="jax"). A new user reads it as an error, so it is dropped here, the package's one import
+# point of mujoco.mjx; any other output of the import is passed on unchanged.
+_WARP_MESSAGES = ("Failed to import warp", "Failed to import mujoco_warp")
+with _contextlib.redirect_stdout(_io.StringIO()) as _buf:
     import mujoco.mjx  # noqa: F401
+for _line in _buf.getvalue().splitlines(keepends=True):
+    if not _line.startswith(_WARP_MESSAGES):
+        _sys.stdout.write(_line)
 
 __version__ = "0.1.0"

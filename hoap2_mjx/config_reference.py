@@ -12,8 +12,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from hoap2_mjx.config import (_SIM_FIELDS, _TOP_FIELDS, CONSTRAINTS, DEFAULT_DT, DEFAULT_PRESET, DERIVED,
-                              PRESETS, SECTIONS, GainSchedule, _field_specs)
+from hoap2_mjx.config import (CONSTRAINTS, DEFAULT_DT, DEFAULT_PRESET, DERIVED, PRESETS, SECTIONS, SIM_FIELDS,
+                              TOP_FIELDS, GainSchedule)
+from hoap2_mjx.schema import field_specs
 
 # Units and meanings of the dataclass fields, keyed "section.key". A test fails if a field has
 # no entry or an entry has no field, so this table cannot drift from the dataclasses.
@@ -96,13 +97,13 @@ def _fmt(v: Any) -> str:
 def config_reference_markdown() -> str:
     """The Markdown reference of every config key, generated from the dataclasses."""
     cell = lambda s: str(s).replace("|", "\\|")
-    rows = [("", n, _fmt(d), u, doc) for n, _, d, u, doc in _TOP_FIELDS]
-    rows += [("sim", n, _fmt(d), u, doc) for n, _, d, u, doc in _SIM_FIELDS]
+    rows = [("", n, _fmt(d), u, doc) for n, _, d, u, doc in TOP_FIELDS]
+    rows += [("sim", n, _fmt(d), u, doc) for n, _, d, u, doc in SIM_FIELDS]
     for sec, cls in SECTIONS.items():
         if cls is GainSchedule:
             rows.append((sec, "preset", _fmt(DEFAULT_PRESET), "-",
                          "base schedule (" + ", ".join(PRESETS) + "); the keys below override it"))
-        for name, _, default in _field_specs(cls):
+        for name, _, default in field_specs(cls):
             unit, doc = FIELD_DOCS[f"{sec}.{name}"]
             rows.append((sec, name, _fmt(default), unit, doc))
     lines = [
@@ -129,7 +130,7 @@ def config_reference_markdown() -> str:
     ]
     base = GainSchedule()
     for name, f in PRESETS.items():
-        diff = [f"{k} = {_fmt(getattr(f(), k))}" for k, _, _ in _field_specs(GainSchedule)
+        diff = [f"{k} = {_fmt(getattr(f(), k))}" for k, _, _ in field_specs(GainSchedule)
                 if getattr(f(), k) != getattr(base, k)]
         doc = " ".join((f.__doc__ or "").split())
         lines.append(f"| `{name}` | {', '.join(diff) or '(none)'} — {cell(doc)} |")

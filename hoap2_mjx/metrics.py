@@ -1,8 +1,8 @@
 """Fall criterion, survival and per-rollout metrics (DESIGN §6.6, §6.13).
 
 Thresholds live in one frozen block (`FallCriteria`), are written next to every result and are
-never tuned to get an answer. Metrics accumulate in the scan carry (`MetricsAcc`); `finalize`
-turns the accumulator and the final state into a flat dict of per-rollout values.
+never tuned to get an answer. Metrics accumulate in the scan carry (`MetricsAcc`);
+`rollout.summarize` turns the accumulator and the final state into a flat dict of per-rollout values.
 """
 
 from __future__ import annotations

@@ -134,10 +134,6 @@ def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int) -> Array:
     for _ in range(refine):
         y = chol_subst(F, R + lam_sq * y)
     return y
-    y = chol_solve(G, R)
-    for _ in range(refine):
-        y = chol_solve(G, R + lam_sq * y)
-    return y
 
 
 def damped_pinv(J: ArrayLike, lam: ArrayLike) -> Array:
