@@ -54,7 +54,7 @@ def is_optional(tp: Any, inner: Any = float) -> bool:
 def annotation(tp: Any, default: Any) -> Any:
     """Pydantic annotation of a dataclass field: numbers/bools/strings strict (TOML is typed:
     "1.0" or true is not a number), an int is accepted for a float, a list for a tuple, "none"
-    for an optional float; Literal, Mapping and Any pass through."""
+    for an optional float; `X | None` optional; Literal, Mapping and Any pass through."""
     if tp is float:
         return StrictFloat
     if tp is bool:
@@ -65,9 +65,12 @@ def annotation(tp: Any, default: Any) -> Any:
         return StrictStr
     if is_optional(tp, float):
         return typing.Annotated[Optional[StrictFloat], BeforeValidator(none_string)]
-    for inner, strict in ((int, StrictInt), (str, StrictStr)):
-        if is_optional(tp, inner):
-            return Optional[strict]
+    if typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in typing.get_args(tp):
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(inner) == 1:
+            return Optional[annotation(inner[0], None)]
+    if typing.get_origin(tp) is list and typing.get_args(tp) == (float,):
+        return list[StrictFloat]
     if tp is tuple and isinstance(default, tuple) and all(isinstance(x, float) for x in default):
         return tuple[(StrictFloat,) * len(default)]  # length from the default
     if typing.get_origin(tp) is typing.Literal or tp is Any or typing.get_origin(tp) in (dict, Mapping):
@@ -133,36 +136,41 @@ class Schema:
         s.root = s.model((), s.dataclass_fields((), file_cls))
         return s
 
-    def validate(self, data: Any, source: str) -> pydantic.BaseModel:
-        """Types and unknown keys; raises a one-line ConfigError naming the first bad key."""
+    def validate(self, data: Any, source: str, prefix: tuple[str, ...] = ()) -> pydantic.BaseModel:
+        """Types and unknown keys; raises a one-line ConfigError naming the first bad key
+        (`prefix`: where this table sits in the file, for the key in the message)."""
         if not isinstance(data, Mapping):
-            fail(source, [f"expected a table at the top level, got {got(data)}"])
+            where = f"'{key_text(prefix)}': expected" if prefix else "expected"
+            fail(source, [f"{where} a table{'' if prefix else ' at the top level'}, got {got(data)}"])
         try:
             return self.root.model_validate(dict(data))
         except pydantic.ValidationError as e:
-            fail(source, [self.message(err, data) for err in e.errors()])
+            fail(source, [self.message(err, data, prefix) for err in e.errors()])
 
-    def message(self, err: dict, raw: Any) -> str:
+    def message(self, err: dict, raw: Any, prefix: tuple[str, ...] = ()) -> str:
         loc, typ, inp = tuple(err["loc"]), err["type"], err.get("input")
+        key = lambda loc: key_text(prefix + tuple(loc))
         if typ == "extra_forbidden":
             allowed = ", ".join(sorted(self.models[tuple(map(str, loc[:-1]))].model_fields))
-            return f"unknown key '{key_text(loc)}' (allowed: {allowed})"
+            return f"unknown key '{key(loc)}' (allowed: {allowed})"
         if typ == "literal_error":
-            return f"'{key_text(loc)}': unknown {loc[-1]} {got(inp)} (allowed: {err['ctx']['expected']})"
+            return f"'{key(loc)}': unknown {loc[-1]} {got(inp)} (allowed: {err['ctx']['expected']})"
         for n in range(len(loc), 0, -1):  # the dataclass leaf this error points into
             leaf = self.leaves.get(tuple(map(str, loc[:n])))
             if leaf is None:
                 continue
             tp, default = leaf
             if isinstance(default, tuple):  # report the whole list against its length
-                return (f"'{key_text(loc[:n])}': expected a list of {len(default)} finite numbers, "
+                return (f"'{key(loc[:n])}': expected a list of {len(default)} finite numbers, "
                         f"got {got(lookup(raw, loc[:n]))}")
+            if "list[float]" in str(tp):
+                return f"'{key(loc[:n])}': expected a list of finite numbers, got {got(lookup(raw, loc[:n]))}"
             if is_optional(tp) and typ in ("float_type", "float_parsing"):
-                return f"'{key_text(loc)}': expected a number or \"none\", got {got(inp)}"
+                return f"'{key(loc)}': expected a number or \"none\", got {got(inp)}"
             break
         if typ in EXPECTED:
-            return f"'{key_text(loc)}': expected {EXPECTED[typ]}, got {got(inp)}"
-        return f"'{key_text(loc)}': {err['msg']}, got {got(inp)}"
+            return f"'{key(loc)}': expected {EXPECTED[typ]}, got {got(inp)}"
+        return f"'{key(loc)}': {err['msg']}, got {got(inp)}"
 
 
 def build(section_cls: type, values: Mapping) -> Any:

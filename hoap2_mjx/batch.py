@@ -1,0 +1,61 @@
+"""The one padded chunk evaluator: N cases through one compiled batched rollout, chunk by chunk.
+
+Every chunk has the same shape (the last one is padded with copies of the last case), so one
+compiled function serves them all; the batch axis is sharded over the local devices when the
+chunk size divides evenly. Sweeps (chunks written as they finish, resumable) and the held-out
+evaluation of tuning (chunks concatenated) both iterate `map_chunks`.
+
+Host side: the loop, the padding and the device transfers are impure; the compiled function is
+`Engine.batched(spec)` (pure).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from hoap2_mjx.engine import Engine
+from hoap2_mjx.rollout import RolloutSpec
+
+
+def evaluator(spec: RolloutSpec, fall, eng: Engine | None = None) -> Callable:
+    """run(params[C], scenario[C]) -> metrics[C] (NumPy): the compiled forward rollout, the
+    batch axis sharded over the local devices when C is a multiple of their number."""
+    eng = eng or Engine.get()
+    f = eng.batched(spec)
+    devices = jax.local_devices()
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+
+    def run(params, scen):
+        c = int(np.shape(jax.tree.leaves(scen)[0])[0])
+        if c % len(devices) == 0:
+            params, scen = jax.device_put(params, sharding), jax.device_put(scen, sharding)
+        return jax.tree.map(np.asarray, f(params, scen, fall))
+
+    return run
+
+
+def chunk_ids(k: int, chunk: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(ids padded to `chunk` with the last case, valid mask) of chunk k of n cases."""
+    ids = np.arange(k * chunk, (k + 1) * chunk)
+    valid = ids < n
+    return np.where(valid, ids, n - 1), valid
+
+
+def map_chunks(run: Callable, inputs: Callable, n: int, chunk: int,
+               chunks: Iterable[int] | None = None) -> Iterator[tuple[int, np.ndarray, dict]]:
+    """Yield (k, ids, metrics) for each chunk k (default all): `inputs(ids) -> (params, scen)`
+    builds the padded chunk, `run` evaluates it; ids and metrics cover the valid cases only."""
+    for k in (range(-(-n // chunk)) if chunks is None else chunks):
+        ids, valid = chunk_ids(k, chunk, n)
+        met = run(*inputs(ids))
+        yield k, ids[valid], {m: v[valid] for m, v in met.items()}
+
+
+def evaluate(run: Callable, inputs: Callable, n: int, chunk: int) -> dict[str, np.ndarray]:
+    """Metrics of all n cases, chunk by chunk, concatenated."""
+    parts = [m for _, _, m in map_chunks(run, inputs, n, chunk)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

@@ -1,0 +1,191 @@
+"""Sweep files: TOML validated into a `SweepSpec` through the one config mechanism (`schema`).
+
+    name = "default"
+    base = "paper_obstacle"        # run config (name or path) the cells start from
+    chunk_size = 64                # rollouts per compiled call (a multiple of the devices)
+    duration = 2.5                 # optional: overrides the base config's sim.duration [s]
+    [axes]                         # case keys (`hoap2_mjx.cases`): values or a range
+    "scenario.obstacle_height" = { start = 0.0, stop = 0.04, num = 9 }
+    "controller.step.descent"  = { values = [0.07, 0.09, 0.11] }    # or just [0.07, 0.09, 0.11]
+    [schedules]                    # compared side by side (a "schedule" axis)
+    no_damping = { preset = "paper_obstacle_nodamping" }
+    paper      = { preset = "paper_obstacle" }
+    tuned      = { file = "runs/tune/tuned_schedule.toml", D_omega = 50.0 }   # + overrides
+                 # (a relative file is looked up next to the sweep file, then in the working folder)
+
+Axis keys are case keys: any float leaf of the controller parameters or the scenario (a key
+that would need a recompile, options.* / fall.* / sim.*, is refused with the reason). Axis
+values are checked against the run-config constraints at both ends. Dimension names are the
+last key part, or the full key where two axes share it (`cases.dim_names`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+import numpy as np
+from pydantic import StrictStr
+
+from hoap2_mjx import cases, constraints, schema
+from hoap2_mjx.config import DEFAULT_DT, DEFAULT_PRESET, PRESETS, RunConfig, check_constraints, load_config, parse_config
+from hoap2_mjx.controller.schedule import GainSchedule
+from hoap2_mjx.schema import ConfigError, fail
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepFile:
+    """The top level of a sweep file ([axes] and [schedules] are checked per entry below)."""
+
+    name: str | None = None
+    description: str = ""
+    base: str = DEFAULT_PRESET
+    chunk_size: int = 64
+    duration: float | None = None
+    axes: dict[str, Any] = dataclasses.field(default_factory=dict)
+    schedules: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass(frozen=True)
+class AxisTable:
+    """One [axes] entry: `values`, or `start`, `stop` and `num` (np.linspace)."""
+
+    values: list[float] | None = None
+    start: float | None = None
+    stop: float | None = None
+    num: int | None = None
+
+
+def _schedule_schema() -> schema.Schema:
+    """A [schedules] entry: preset or file, plus any GainSchedule field as an override."""
+    s = schema.Schema()
+    fields = s.dataclass_fields((), GainSchedule, overrides=True)
+    fields["preset"] = (Optional[Literal[tuple(PRESETS)]], None)
+    fields["file"] = (Optional[StrictStr], None)
+    s.root = s.model((), fields)
+    return s
+
+
+FILE_SCHEMA = schema.Schema.of(SweepFile)
+AXIS_SCHEMA = schema.Schema.of(AxisTable)
+SCHEDULE_SCHEMA = _schedule_schema()
+
+
+@dataclasses.dataclass(frozen=True)
+class Axis:
+    key: str  # full dotted case key, e.g. "scenario.obstacle_height"
+    values: tuple
+    name: str = ""  # dimension name (SweepSpec sets it: unique over the axes)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    name: str
+    base: RunConfig
+    axes: tuple[Axis, ...]
+    schedules: tuple[tuple[str, GainSchedule], ...]
+    chunk_size: int
+    text: str  # the sweep file, kept with the results
+
+    def __post_init__(self):
+        names = cases.dim_names([a.key for a in self.axes])
+        object.__setattr__(self, "axes", tuple(dataclasses.replace(a, name=n) for a, n in zip(self.axes, names)))
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self.schedules),) + tuple(len(a.values) for a in self.axes)
+
+    @property
+    def n_cells(self) -> int:
+        return int(np.prod(self.shape))
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n_cells // self.chunk_size)
+
+    def digest(self) -> str:
+        return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+
+
+def _probe(base: RunConfig, dt: float):
+    """probe(key, value) -> run-constraint messages of the base config with one case value."""
+    def probe(key, value):
+        params, scen = cases.apply(base.params, base.scenario, {key: value})
+        return check_constraints(dataclasses.replace(base, params=params, scenario=scen), dt)
+    return probe
+
+
+def _axis(key: str, raw: Any, base: RunConfig, src: str, dt: float) -> tuple[Axis, int]:
+    try:
+        full = cases.resolve(key)
+    except cases.CaseKeyError as e:
+        fail(src, f"axis {e}")
+    table = AXIS_SCHEMA.validate(raw if isinstance(raw, dict) else {"values": raw}, src, ("axes", key))
+    if table.values is not None:
+        vals = list(table.values)
+    elif None in (table.start, table.stop, table.num):
+        fail(src, f"'axes.{key}' needs 'values' or 'start', 'stop' and 'num'")
+    else:
+        vals = np.linspace(table.start, table.stop, max(table.num, 0)).tolist()
+    msgs = cases.check_values(_probe(base, dt), full, vals) if vals else []
+    if msgs:
+        fail(src, [f"'axes.{key}': {m}" for m in msgs])
+    return Axis(key=full, values=tuple(float(v) for v in vals)), len(vals)
+
+
+def _schedule(name: str, raw: Any, base: RunConfig, src: str, dt: float) -> GainSchedule:
+    table = SCHEDULE_SCHEMA.validate(raw, src, ("schedules", name)).model_dump()
+    file, preset = table.pop("file"), table.pop("preset")
+    if file is not None:  # relative paths: next to the sweep file first, then the working folder
+        f = Path(file)
+        if not f.is_absolute() and (Path(src).parent / f).is_file():
+            f = Path(src).parent / f
+        sched = load_config(f, dt=dt).params.schedule
+    elif preset is not None:
+        sched = PRESETS[preset]()
+    else:
+        sched = base.params.schedule
+    sched = dataclasses.replace(sched, **{k: v for k, v in table.items() if v is not None})
+    # validated through the run-config checks (negative durations etc.)
+    parse_config({**base.to_dict(), "controller": {**base.to_dict()["controller"],
+                  "schedule": schema.plain(sched)}}, f"{src} [schedules.{name}]", dt=dt)
+    return sched
+
+
+def parse_sweep(data: dict, src: str = "<dict>", text: str | None = None, *, dt: float = DEFAULT_DT) -> SweepSpec:
+    """Validate a sweep-file dict into a `SweepSpec` (raises a one-line `ConfigError`)."""
+    top = schema.build(SweepFile, FILE_SCHEMA.validate(data, src).model_dump())
+    base = load_config(top.base, dt=dt)
+    if top.duration is not None:
+        base = parse_config(schema.merge(base.to_dict(), {"sim": {"duration": top.duration}}), src, dt=dt)
+    axes, flat = [], schema.flatten(top)
+    for key, raw in top.axes.items():
+        ax, num = _axis(key, raw, base, src, dt)
+        axes.append(ax)
+        flat[f"axes.{key}.num"] = num
+    msgs = schema.check_rules(constraints.rows("sweep"), flat, constraints.DERIVED, dt)
+    if msgs:
+        fail(src, msgs)
+    seen = {}
+    for ax, key in zip(axes, top.axes):
+        if ax.key in seen:
+            fail(src, f"'axes.{key}': the same key as 'axes.{seen[ax.key]}'")
+        seen[ax.key] = key
+    scheds = top.schedules or {"base": {}}
+    schedules = tuple((n, _schedule(n, s, base, src, dt)) for n, s in scheds.items())
+    return SweepSpec(name=top.name if top.name is not None else Path(src).stem, base=base, axes=tuple(axes),
+                     schedules=schedules, chunk_size=top.chunk_size,
+                     text=text if text is not None else json.dumps(data, sort_keys=True))
+
+
+def load_sweep(path, *, dt: float = DEFAULT_DT) -> SweepSpec:
+    """Load a sweep file from a path, or a packaged one by bare name ("default")."""
+    p = schema.resolve(path, "sweeps", "sweep")
+    text = p.read_text(encoding="utf-8")
+    return parse_sweep(schema.read_toml(p, str(p)), str(p), text, dt=dt)
+
+
+__all__ = ["Axis", "ConfigError", "SweepSpec", "load_sweep", "parse_sweep"]
