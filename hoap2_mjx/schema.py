@@ -305,7 +305,7 @@ def resolve(path: str | Path, folder: str, kind: str, rel_to: Path | None = None
     p = Path(path)
     if rel_to is not None and not p.is_absolute():
         for cand in (rel_to / p, rel_to / f"{p}.toml"):
-            if cand.is_file() and (cand.suffix == ".toml" or cand == rel_to / p):
+            if cand.is_file():
                 return cand
     if p.is_file():
         return p

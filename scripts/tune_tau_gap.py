@@ -11,7 +11,7 @@ N = int(sys.argv[1])
 h = json.load(open('docs/figures/tune_gpu/history.json'))
 u_sel = h['selected']['u']; u0 = h['history'][0]['u']
 U = {n: jnp.asarray([u0[n], u_sel[n]], jnp.float32) for n in cfg.params.names}
-spec = cfg.forward_spec(T._engine().dt)
+spec = cfg.forward_spec(T.engine().dt)
 f = T.population_fn(spec)
 sets = {'train': T.training_set(cfg).take(np.arange(N)), 'heldout': T.heldout_set(cfg).take(np.arange(N))}
 res = {}

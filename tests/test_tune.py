@@ -123,8 +123,8 @@ def test_nan_gradient_is_skipped_and_counted(cfg, ctx):
     u0 = {k: float(v) for k, v in state.u.items()}
     opt0 = [np.asarray(x) for x in jax.tree.leaves(state.opt_state)]
     good = T.training_set(cfg)
-    bad = dataclasses.replace(good, scenario=dataclasses.replace(
-        good.scenario, friction=jnp.full_like(good.scenario.friction, jnp.nan)))  # poisons the solver
+    bad = dataclasses.replace(good, values={**good.values, "scenario.friction": jnp.full_like(
+        good.values["scenario.friction"], jnp.nan)})  # poisons the solver
     rec = T.train_step(cfg, state, bad, ctx)
     assert rec["skipped"] and state.nan_skips == 1
     assert rec["grad_norm"] is None or not math.isfinite(rec["grad_norm"])
@@ -176,7 +176,7 @@ def test_annealed_tau_follows_the_schedule_without_recompiling(cfg, tmp_path):
                                "optimizer": {**cfg.raw["optimizer"], "select": "last"}}, "ann.toml",
                               rel_to=Path(cfg.source).parent)
     assert ann.digest() != cfg.digest()  # a checkpoint of the constant-tau run does not resume here
-    assert [ann.tau_at(k) for k in range(ann.steps)] == pytest.approx([0.005, 0.003], rel=1e-6)
+    assert [ann.tau_at(k) for k in range(ann.optimizer.steps)] == pytest.approx([0.005, 0.003], rel=1e-6)
     vg = T.value_and_grad_fn(T.make_context(cfg).spec)
     T.train(cfg, tmp_path / "warm", progress=False, max_new_steps=1)  # traced here at the latest
     traces0 = T.TRACE_COUNT.get(vg.trace_key, 0)
@@ -204,7 +204,7 @@ def test_tune_config_rejects_unknown_and_bad_keys(cfg_path):
             T.parse_tune_config(data, "t.toml")
         msg = str(e.value)
         assert key in msg and "\n" not in msg, (key, msg)
-    assert T.load_tune_config(cfg_path).n_train == 1
+    assert T.load_tune_config(cfg_path).train.n == 1
 
 
 def test_packaged_tune_configs_load_from_any_folder(tmp_path, monkeypatch):

@@ -10,14 +10,17 @@ boundaries are smoothed with the gate temperature ``tau`` (≥ 3 dt). The binary
 differentiated: it is reported on the training batch and, at the end, on held-out scenarios
 (another seed) at ``tau = 0`` with the binary fall criterion, before (base schedule) and after.
 
-Modules (every name below is re-exported here, use ``tune.X``):
+Modules (the public names below are re-exported here, use ``tune.X``; private helpers stay in
+their modules):
 
-    config     TuneConfig, ParamSpec, DEFAULT_BOUNDS; parse_tune_config, load_tune_config
+    config     TuneConfig, its section dataclasses, ParamSpec, DEFAULT_BOUNDS; parse_tune_config,
+               load_tune_config (through the one config mechanism, `hoap2_mjx.schema`)
     params     the bounded sigmoid reparameterisation: init_params, bounded, apply, to/from_vector
-    objective  Batch, scenario sampling, Context, objective, objective_value_and_grad, the compiled
-               value_and_grad_fn / population_fn and TRACE_COUNT
+    objective  training_set / heldout_set (`hoap2_mjx.cases` sampled from [scenarios]), Context,
+               objective, objective_value_and_grad, the compiled value_and_grad_fn / population_fn
+               and TRACE_COUNT
     train      optimizer, TrainState, train_step, checkpoints, select_params, tuned-schedule TOML,
-               evaluate (held-out), train
+               evaluate (held-out, through `hoap2_mjx.batch`), train
     figures    learning curves, held-out survival map, comparison plot
     baselines  cma_search, random_search, compare (equal rollout budget)
     checks     gradient_check (finite differences), bench_grad_step (timing, rollout-cost factor)
@@ -35,8 +38,11 @@ Layout of a tune config (TOML; unknown keys are errors, messages are one line na
                                   # (needs optimizer.select = "last"; baselines score at tau_final)
     duration = 1.0                # training horizon [s] (default: the base config's duration)
     [base_override]               # optional tables merged into the base run config
-    [scenarios]                   # the distribution, [lo, hi] uniform (lo = hi: fixed)
-    obstacle_height = [0.005, 0.04]   # m
+    [scenarios]                   # case keys (hoap2_mjx.cases) -> [lo, hi] uniform (lo = hi: fixed);
+                                  # any float leaf of the scenario or the controller parameters,
+                                  # written in full or by an unambiguous last part; absent table:
+                                  # tune.DEFAULT_SCENARIOS; keys not listed keep the base value
+    obstacle_height = [0.005, 0.04]   # m   (scenario.obstacle_height)
     obstacle_offset = [-0.02, -0.005] # m
     descent = [0.07, 0.12]            # s (controller.step.descent, sets the impact speed)
     friction = [0.8, 1.2]
@@ -80,47 +86,36 @@ candidate evaluated on the n training scenarios costs n rollouts.
 
 from __future__ import annotations
 
-from hoap2_mjx.tune.config import (DEFAULT_BOUNDS, DEFAULT_WEIGHTS, MIN_TAU_STEPS, NOT_TUNABLE, TRANSFORMS,
-                                   ParamSpec, TuneConfig, load_tune_config, parse_tune_config)
-from hoap2_mjx.tune.params import INIT_MARGIN, Array, apply, bounded, from_vector, init_params, to_vector
-from hoap2_mjx.tune.objective import (TRACE_COUNT, Batch, Context, batch_to_dict, heldout_set, make_context,
-                                      objective, objective_value_and_grad, population_fn, sample_scenarios,
-                                      scenario_loss, scenario_metrics, training_set, value_and_grad_fn,
-                                      weighted_cost)
-from hoap2_mjx.tune.figures import plot_heldout_map, plot_learning_curves
+from hoap2_mjx.tune.config import (DEFAULT_BOUNDS, DEFAULT_SCENARIOS, DEFAULT_WEIGHTS, MIN_TAU_STEPS,
+                                   NOT_TUNABLE, TRANSFORMS, ParamSpec, TuneConfig, TuneFile, as_config,
+                                   load_tune_config, parse_tune_config)
+from hoap2_mjx.tune.params import INIT_MARGIN, apply, bounded, from_vector, init_params, to_vector
+from hoap2_mjx.tune.objective import (TRACE_COUNT, Context, engine, heldout_set, make_context, objective,
+                                      objective_value_and_grad, population_fn, scenario_loss, scenario_metrics,
+                                      training_set, value_and_grad_fn, weighted_cost)
+from hoap2_mjx.tune.figures import plot_compare, plot_heldout_map, plot_learning_curves
 from hoap2_mjx.tune.train import (CHECKPOINT, TUNED, TrainState, evaluate, init_state, load_checkpoint,
                                   make_optimizer, save_checkpoint, select_params, toml_dumps, train,
                                   train_step, tuned_run_config, write_tuned_schedule)
 from hoap2_mjx.tune.baselines import cma_search, compare, random_search
 from hoap2_mjx.tune.checks import bench_grad_step, gradient_check
 
-# private helpers of the former single module, still reachable as tune._x (tests, notebooks)
-from hoap2_mjx.tune.config import (_SCEN_KEYS, _SECTIONS, _as_config, _fail, _merge,  # noqa: F401
-                                   _range, _resolve_base, _section, _typed)
-from hoap2_mjx.tune.params import _bounds  # noqa: F401
-from hoap2_mjx.tune.objective import (_aux, _cache_size, _engine, _f32_tree, _masked_mean,  # noqa: F401
-                                      _traces)
-from hoap2_mjx.tune.figures import _plot_compare  # noqa: F401
-from hoap2_mjx.tune.train import (_float, _global_norm, _minibatch, _toml_key, _toml_value,  # noqa: F401
-                                  _update_fn, _write_json)
-from hoap2_mjx.tune.baselines import _at_budget, _population_losses, _track  # noqa: F401
-
 __all__ = [
     # config
-    "DEFAULT_BOUNDS", "DEFAULT_WEIGHTS", "MIN_TAU_STEPS", "NOT_TUNABLE", "TRANSFORMS", "ParamSpec",
-    "TuneConfig", "load_tune_config", "parse_tune_config",
+    "DEFAULT_BOUNDS", "DEFAULT_SCENARIOS", "DEFAULT_WEIGHTS", "MIN_TAU_STEPS", "NOT_TUNABLE", "TRANSFORMS",
+    "ParamSpec", "TuneConfig", "TuneFile", "as_config", "load_tune_config", "parse_tune_config",
     # params
-    "INIT_MARGIN", "Array", "apply", "bounded", "from_vector", "init_params", "to_vector",
+    "INIT_MARGIN", "apply", "bounded", "from_vector", "init_params", "to_vector",
     # objective
-    "TRACE_COUNT", "Batch", "Context", "batch_to_dict", "heldout_set", "make_context", "objective",
-    "objective_value_and_grad", "population_fn", "sample_scenarios", "scenario_loss", "scenario_metrics",
+    "TRACE_COUNT", "Context", "engine", "heldout_set", "make_context", "objective",
+    "objective_value_and_grad", "population_fn", "scenario_loss", "scenario_metrics",
     "training_set", "value_and_grad_fn", "weighted_cost",
     # train
     "CHECKPOINT", "TUNED", "TrainState", "evaluate", "init_state", "load_checkpoint", "make_optimizer",
     "save_checkpoint", "select_params", "toml_dumps", "train", "train_step", "tuned_run_config",
     "write_tuned_schedule",
     # figures
-    "plot_heldout_map", "plot_learning_curves",
+    "plot_compare", "plot_heldout_map", "plot_learning_curves",
     # baselines
     "cma_search", "compare", "random_search",
     # checks

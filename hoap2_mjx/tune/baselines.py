@@ -16,15 +16,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from hoap2_mjx.config import ConfigError
-from hoap2_mjx.tune.config import TuneConfig, _as_config
-from hoap2_mjx.tune.figures import _plot_compare
-from hoap2_mjx.tune.objective import (Batch, Context, _engine, heldout_set, make_context, population_fn,
+from hoap2_mjx.tune.config import TuneConfig, as_config
+from hoap2_mjx.cases import Cases
+from hoap2_mjx.tune.figures import plot_compare
+from hoap2_mjx.tune.objective import (Context, engine, heldout_set, make_context, population_fn,
                                       training_set)
 from hoap2_mjx.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
-from hoap2_mjx.tune.train import _float, _write_json, evaluate, train
+from hoap2_mjx.tune.train import evaluate, finite_or_none, train, write_json_clean
 
 
-def _population_losses(cfg, U: np.ndarray, batch: Batch, ctx: Context) -> np.ndarray:
+def _population_losses(cfg, U: np.ndarray, batch: Cases, ctx: Context) -> np.ndarray:
     """Losses of candidates U[λ, d] (u-space) on the batch; non-finite -> +inf (host side)."""
     f = population_fn(ctx.spec)
     Uj = {n: jnp.asarray(U[:, i], jnp.float32) for i, n in enumerate(cfg.params.names)}
@@ -40,45 +41,45 @@ def _track(best, U, losses, spent):
     best["trace"].append({"rollouts": spent, "best_loss": best["loss"], "x": best["x"].tolist()})
 
 
-def cma_search(cfg: TuneConfig, budget_rollouts: float, batch: Batch | None = None,
+def cma_search(cfg: TuneConfig, budget_rollouts: float, batch: Cases | None = None,
                ctx: Context | None = None) -> dict:
     """CMA-ES (pycma) in u-space from the base schedule, candidates scored on the full
     training set; stops when the next generation would exceed the rollout budget (host side)."""
     import cma
 
-    cfg = _as_config(cfg)
+    cfg = as_config(cfg)
     batch = batch if batch is not None else training_set(cfg)
-    ctx = ctx or make_context(cfg, cfg.forward_spec(_engine().dt), tau=cfg.tau_final)
+    ctx = ctx or make_context(cfg, cfg.forward_spec(engine().dt), tau=cfg.tau_final)
     x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
-    es = cma.CMAEvolutionStrategy(x0, cfg.sigma0, {"popsize": cfg.popsize, "seed": cfg.seed_baseline + 1,
+    es = cma.CMAEvolutionStrategy(x0, cfg.baseline.sigma0, {"popsize": cfg.baseline.popsize, "seed": cfg.baseline.seed + 1,
                                                    "verbose": -9})
     n = len(batch)
     spent = 0.0
     best = {"loss": np.inf, "x": x0, "trace": []}
     wall, timed = 0.0, 0.0
-    while spent + cfg.popsize * n <= budget_rollouts + 1e-9:
+    while spent + cfg.baseline.popsize * n <= budget_rollouts + 1e-9:
         U = np.asarray(es.ask())
         t0 = time.perf_counter()
         losses = _population_losses(cfg, U, batch, ctx)
         if spent > 0:  # the first generation includes the compile
-            wall, timed = wall + time.perf_counter() - t0, timed + cfg.popsize * n
+            wall, timed = wall + time.perf_counter() - t0, timed + cfg.baseline.popsize * n
         es.tell(list(U), [float(x) if np.isfinite(x) else 1e30 for x in losses])
-        spent += cfg.popsize * n
+        spent += cfg.baseline.popsize * n
         _track(best, U, losses, spent)
     return {"method": "cma", "budget": budget_rollouts, "spent": spent, **best, "x": best["x"].tolist(),
             "wall_s": wall, "wall_rollouts": timed}
 
 
-def random_search(cfg: TuneConfig, budget_rollouts: float, batch: Batch | None = None,
+def random_search(cfg: TuneConfig, budget_rollouts: float, batch: Cases | None = None,
                   ctx: Context | None = None) -> dict:
     """Uniform random search in the bounded box (first candidate: the base schedule), in groups
     of `baseline.popsize` (one compiled function with CMA-ES), within the budget (host side)."""
-    cfg = _as_config(cfg)
+    cfg = as_config(cfg)
     batch = batch if batch is not None else training_set(cfg)
-    ctx = ctx or make_context(cfg, cfg.forward_spec(_engine().dt), tau=cfg.tau_final)
-    rng = np.random.default_rng(cfg.seed_baseline)
+    ctx = ctx or make_context(cfg, cfg.forward_spec(engine().dt), tau=cfg.tau_final)
+    rng = np.random.default_rng(cfg.baseline.seed)
     x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
-    n, lam = len(batch), cfg.popsize
+    n, lam = len(batch), cfg.baseline.popsize
     spent, first = 0.0, True
     best = {"loss": np.inf, "x": x0, "trace": []}
     while spent + lam * n <= budget_rollouts + 1e-9:
@@ -108,19 +109,19 @@ def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress:
     `measured_factor` (from `bench_grad_step` on the device that ran `train`) is recorded next
     to the configured `baseline.grad_rollout_factor`, which sets the budget.
     """
-    cfg = _as_config(cfg_path)
+    cfg = as_config(cfg_path)
     out = Path(out_dir)
     if not (out / "history.json").is_file():
         train(cfg, out, progress=progress, log=log)
     hist = json.loads((out / "history.json").read_text())["history"]
-    if cfg.n_heldout < 1:
+    if cfg.heldout.n < 1:
         raise ConfigError(f"{cfg.source}: 'heldout.n' must be >= 1 for compare")
-    budget = len(hist) * cfg.batch * cfg.grad_rollout_factor
-    eng = _engine()
+    budget = len(hist) * cfg.train.batch * cfg.baseline.grad_rollout_factor
+    eng = engine()
     fctx = make_context(cfg, cfg.forward_spec(eng.dt), tau=cfg.tau_final)  # the final objective
     train_b = training_set(cfg)
-    log(f"compare: budget {budget:g} rollouts ({len(hist)} steps x {cfg.batch} x factor "
-        f"{cfg.grad_rollout_factor:g})")
+    log(f"compare: budget {budget:g} rollouts ({len(hist)} steps x {cfg.train.batch} x factor "
+        f"{cfg.baseline.grad_rollout_factor:g})")
     t0 = time.perf_counter()
     res = {"cma": cma_search(cfg, budget, train_b, fctx), "random": random_search(cfg, budget, train_b, fctx)}
     search_s = time.perf_counter() - t0
@@ -128,7 +129,7 @@ def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress:
     # (with an annealed tau: the current iterate, as optimizer.select = "last")
     best, gtrace = np.inf, []
     for r in hist:
-        spent = (r["step"] + 1) * cfg.batch * cfg.grad_rollout_factor  # scoring u_k = step k's call
+        spent = (r["step"] + 1) * cfg.train.batch * cfg.baseline.grad_rollout_factor  # scoring u_k = step k's call
         annealed = cfg.tau_final != cfg.tau  # losses at different tau: follow the iterate ("last")
         if r["loss"] is not None and (annealed or r["loss"] < best):
             best, x = r["loss"], [r["u"][n] for n in cfg.params.names]
@@ -137,7 +138,7 @@ def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress:
     res["gradient"] = {"method": "gradient", "budget": budget, "spent": budget, "trace": gtrace,
                        "loss": best, "x": gtrace[-1]["x"] if gtrace else None}
 
-    fracs = [(k + 1) / cfg.eval_points for k in range(cfg.eval_points)]
+    fracs = [(k + 1) / cfg.baseline.eval_points for k in range(cfg.baseline.eval_points)]
     ho = heldout_set(cfg)
     base = cfg.run.params.schedule
     to_sched = lambda x: jax.tree.map(float, apply(from_vector(x, cfg.params), base, cfg.params))
@@ -153,23 +154,23 @@ def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress:
             pts.append({"rollouts": f * budget, "heldout_survival": s, "best_loss": t["best_loss"],
                         "params": {n: float(getattr(to_sched(t["x"]), n)) for n in cfg.params.names}})
         curves[m] = pts
-    table = [{"method": m, "rollouts": budget, "spent": res[m]["spent"], "best_train_loss": _float(res[m]["loss"]),
+    table = [{"method": m, "rollouts": budget, "spent": res[m]["spent"], "best_train_loss": finite_or_none(res[m]["loss"]),
               "heldout_survival": curves[m][-1]["heldout_survival"],
               "params": curves[m][-1].get("params")} for m in ("gradient", "cma", "random")]
-    result = {"budget_rollouts": budget, "grad_rollout_factor_used": cfg.grad_rollout_factor,
-              "grad_rollout_factor_measured": measured_factor, "heldout_n": cfg.n_heldout,
+    result = {"budget_rollouts": budget, "grad_rollout_factor_used": cfg.baseline.grad_rollout_factor,
+              "grad_rollout_factor_measured": measured_factor, "heldout_n": cfg.heldout.n,
               "heldout_survival_base": ev_base, "table": table, "curves": curves, "search_s": search_s}
-    _write_json(out / "compare.json", result)
+    write_json_clean(out / "compare.json", result)
     md = ["| method | rollouts spent | best training loss | held-out survival |", "|---|---|---|---|",
           f"| base schedule | 0 | - | {ev_base:.3f} |"]
     fmt = lambda x: "-" if x is None else format(x, ".4g")
     md += [f"| {r['method']} | {r['spent']:g} | {fmt(r['best_train_loss'])} | {r['heldout_survival']:.3f} |"
            for r in table]
     md += ["", f"Budget: {budget:g} rollouts (1 rollout = 1 forward simulation of one training scenario "
-               f"over {cfg.duration:g} s; a gradient step over B scenarios = B x {cfg.grad_rollout_factor:g}"
+               f"over {cfg.duration:g} s; a gradient step over B scenarios = B x {cfg.baseline.grad_rollout_factor:g}"
                + (f"; measured: {measured_factor:.2f}" if measured_factor else "")
-               + f"). Held-out: {cfg.n_heldout} scenarios (seed "
-               f"{cfg.seed_heldout}), {cfg.heldout_duration:g} s, tau = 0, binary survival."]
+               + f"). Held-out: {cfg.heldout.n} scenarios (seed "
+               f"{cfg.heldout.seed}), {cfg.heldout.duration:g} s, tau = 0, binary survival."]
     (out / "compare.md").write_text("\n".join(md) + "\n")
-    _plot_compare(curves, ev_base, out / "compare.png")
+    plot_compare(curves, ev_base, out / "compare.png")
     return result

@@ -15,13 +15,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hoap2_mjx.tune.config import TuneConfig, _as_config
-from hoap2_mjx.tune.objective import (Batch, Context, _engine, make_context, population_fn,
-                                      sample_scenarios, training_set, value_and_grad_fn)
+from hoap2_mjx.tune.config import TuneConfig, as_config
+from hoap2_mjx import cases
+from hoap2_mjx.cases import Cases
+from hoap2_mjx.tune.objective import Context, engine, make_context, population_fn, training_set, value_and_grad_fn
 from hoap2_mjx.tune.params import init_params
 
 
-def gradient_check(cfg: TuneConfig | str | Path, points: Sequence[Mapping], batch: Batch | None = None,
+def gradient_check(cfg: TuneConfig | str | Path, points: Sequence[Mapping], batch: Cases | None = None,
                    *, h: float = 1e-2, directions: str | Sequence[Mapping] = "random", seed: int = 0,
                    ctx: Context | None = None) -> list[dict]:
     """Central finite differences vs jax.grad (host side).
@@ -33,7 +34,7 @@ def gradient_check(cfg: TuneConfig | str | Path, points: Sequence[Mapping], batc
     rel_err = |fd − ad| / max(|fd|, |ad|, 1e-12), err_over_grad_norm = |fd − ad| / (‖∇L‖‖d‖)
     (robust when d happens to be nearly orthogonal to ∇L) and the loss values.
     """
-    cfg = _as_config(cfg)
+    cfg = as_config(cfg)
     ctx = ctx or make_context(cfg)
     batch = batch if batch is not None else training_set(cfg)
     vg = value_and_grad_fn(ctx.spec)
@@ -79,10 +80,10 @@ def bench_grad_step(cfg_path: TuneConfig | str | Path, batch: int | None = None,
     for a forward-only call on the same batch, their ratio (the gradient-rollout factor) and the
     peak device memory (jax memory_stats where the backend has it; None on CPU).
     """
-    cfg = _as_config(cfg_path)
-    eng = _engine()
-    B = batch or cfg.batch
-    b = sample_scenarios(cfg, B, cfg.seed_train)
+    cfg = as_config(cfg_path)
+    eng = engine()
+    B = batch or cfg.train.batch
+    b = cases.sample(cfg.scenarios, B, cfg.train.seed)
     u = init_params(cfg.run.params.schedule, cfg.params)
     ctx = make_context(cfg, cfg.train_spec(eng.dt))
     fctx = make_context(cfg, cfg.forward_spec(eng.dt))

@@ -1,7 +1,10 @@
-"""Tune config: the file layout's schema, validation and loading (`TuneConfig`, `ParamSpec`).
+"""Tune files: TOML validated into a `TuneConfig` through the one config mechanism (`schema`).
 
-Pure host-side parsing (no JAX tracing): TOML/dict -> validated, frozen `TuneConfig`; every
-error is a one-line `ConfigError` naming the key. The layout is documented in `hoap2_mjx.tune`.
+Pure host-side parsing (no JAX tracing). The file's tables are the section dataclasses below
+(the pydantic models are generated from them); ranges and relationships are rows of
+`constraints.CONSTRAINTS` ("tune"); the [scenarios] keys are case keys (`hoap2_mjx.cases`:
+any float leaf of the scenario or the controller parameters), checked against the run-config
+constraints at both ends of their range. The layout is documented in `hoap2_mjx.tune`.
 """
 
 from __future__ import annotations
@@ -9,17 +12,17 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from hoap2_mjx import config as C
-from hoap2_mjx import metrics as Mt
-from hoap2_mjx import rollout as R
-from hoap2_mjx.config import ConfigError
+from hoap2_mjx import cases, constraints, schema
+from hoap2_mjx import config as run_config
+from hoap2_mjx import metrics
+from hoap2_mjx.config import DEFAULT_DT, ConfigError, RunConfig
 from hoap2_mjx.controller.schedule import GainSchedule
+from hoap2_mjx.rollout import RolloutSpec
+from hoap2_mjx.schema import fail
 
 # Default bounds of the tunable schedule fields (a config may give its own, inside the
 # physical constraints of config.CONSTRAINTS).
@@ -35,8 +38,14 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "D_theta": (0.0, 300.0),            # 1/s
 }
 NOT_TUNABLE = ("tau",)  # the gate temperature is set by the tune config, not learnt
-MIN_TAU_STEPS = 3  # tuning uses tau >= 3 dt (DESIGN §6.12)
+MIN_TAU_STEPS = 3  # tuning uses tau >= 3 dt (DESIGN §6.12; constraints row "3*dt")
 TRANSFORMS = ("none", "log1p")  # φ of each case's weighted cost ([objective] transform)
+DEFAULT_WEIGHTS = {"tilt": 1.0, "height": 1.0, "lC_post": 1.0, "dcm_err": 10.0, "cop": 10.0,
+                   "torque": 1e-5, "arm": 0.01}
+# [scenarios] when the table is absent: case key -> [lo, hi] (lo = hi: fixed)
+DEFAULT_SCENARIOS: dict[str, tuple[float, float]] = {
+    "scenario.obstacle_height": (0.005, 0.04), "scenario.obstacle_offset": (-0.01, -0.01),
+    "controller.step.descent": (0.07, 0.12), "scenario.friction": (1.0, 1.0)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,74 +68,136 @@ class ParamSpec:
                          and n != "D_theta"))
 
 
+# --------------------------------------------------------------------------- the file's tables
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainSection:
+    n: int = 8            # training scenarios
+    seed: int = 0
+    batch: int = 0        # minibatch per step (0 = all n)
+
+
+@dataclasses.dataclass(frozen=True)
+class HeldoutSection:
+    n: int = 16                    # held-out scenarios (0 = skip)
+    seed: int = 1                  # != train.seed
+    duration: float | None = None  # s (default: the base config's)
+    chunk: int = 1024              # rollouts per compiled call
+
+
+WeightsSection = dataclasses.make_dataclass(  # one weight per smooth cost term (absent = 0)
+    "WeightsSection", [(k, float, 0.0) for k in metrics.SMOOTH_TERMS], frozen=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectiveSection:
+    transform: Literal["none", "log1p"] = "none"  # φ of each case's weighted cost
+    mask_nonfinite: bool = True     # leave non-finite cases out of the mean and its gradient
+    case_clip_norm: float = 0.0     # > 0: per-case gradient-norm clip before the mean (0 = off)
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerSection:
+    lr: float = 0.1
+    clip_norm: float = 1.0
+    steps: int = 20
+    select: Literal["best", "last"] = "best"
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointSection:
+    every: int = 5        # steps (0 = only at the end)
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineSection:
+    popsize: int = 8
+    sigma0: float = 1.0
+    seed: int = 2
+    grad_rollout_factor: float = 3.0
+    eval_points: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneFile:
+    """The top level of a tune file ([scenarios], [params] and [base_override] are maps
+    checked per entry: case keys, schedule fields, a run config)."""
+
+    name: str | None = None
+    description: str = ""
+    base: str = "paper_obstacle"
+    tau: float = 0.005                 # s, gate temperature of the training rollouts
+    tau_final: float | None = None     # s, anneal geometrically to this (default: tau)
+    duration: float | None = None      # s, training horizon (default: the base config's)
+    base_override: dict[str, Any] = dataclasses.field(default_factory=dict)
+    scenarios: dict[str, Any] | None = None
+    train: TrainSection = dataclasses.field(default_factory=TrainSection)
+    heldout: HeldoutSection = dataclasses.field(default_factory=HeldoutSection)
+    weights: WeightsSection | None = None  # absent: DEFAULT_WEIGHTS  # type: ignore[valid-type]
+    objective: ObjectiveSection = dataclasses.field(default_factory=ObjectiveSection)
+    params: dict[str, Any] | None = None
+    optimizer: OptimizerSection = dataclasses.field(default_factory=OptimizerSection)
+    checkpoint: CheckpointSection = dataclasses.field(default_factory=CheckpointSection)
+    baseline: BaselineSection = dataclasses.field(default_factory=BaselineSection)
+
+
+FILE_SCHEMA = schema.Schema.of(TuneFile)
+RANGE_SCHEMA = schema.Schema.of(dataclasses.make_dataclass(  # one [lo, hi] entry
+    "Range", [("range", tuple, (0.0, 0.0))], frozen=True))
+
+
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
-    """A validated tune config (see the `hoap2_mjx.tune` docstring for the file layout)."""
+    """A validated tune file: its sections, with the defaults resolved (see `TuneFile`)."""
 
     name: str
     description: str
     base: str                       # as written (resolved path in base_path)
     base_path: str
-    base_override: Mapping
-    run: C.RunConfig                # the base run config with base_override applied
+    run: RunConfig                  # the base run config with base_override applied
     tau: float                      # gate temperature of the first training step [s]
     tau_final: float                # ... of the last step: geometric annealing (= tau: constant)
     duration: float                 # training horizon [s]
-    obstacle_height: tuple[float, float]
-    obstacle_offset: tuple[float, float]
-    descent: tuple[float, float]
-    friction: tuple[float, float]
-    n_train: int
-    seed_train: int
-    batch: int                      # minibatch per step (= n_train: full batch)
-    n_heldout: int
-    seed_heldout: int
-    heldout_duration: float
-    heldout_chunk: int
+    scenarios: Mapping[str, tuple[float, float]]  # case key -> [lo, hi], in file order
+    train: TrainSection             # batch resolved (0 -> n)
+    heldout: HeldoutSection         # duration resolved
     weights: Mapping[str, float]    # every metrics.SMOOTH_TERMS key
-    transform: str                  # φ of each case's weighted cost: "none" | "log1p"
-    mask_nonfinite: bool            # leave non-finite cases out of the mean and its gradient
-    case_clip_norm: float           # > 0: per-case gradient-norm clip before the mean (0 = off)
+    objective: ObjectiveSection
     params: ParamSpec
-    lr: float
-    clip_norm: float
-    steps: int
-    select: str
-    checkpoint_every: int
-    popsize: int
-    sigma0: float
-    seed_baseline: int
-    grad_rollout_factor: float
-    eval_points: int
+    optimizer: OptimizerSection
+    checkpoint: CheckpointSection
+    baseline: BaselineSection
     source: str = "<dict>"
     raw: Mapping = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
-    def horizon(self, dt: float = C.DEFAULT_DT) -> int:
+    def horizon(self, dt: float = DEFAULT_DT) -> int:
         return max(round(self.duration / dt), 1)
 
-    def heldout_horizon(self, dt: float = C.DEFAULT_DT) -> int:
-        return max(round(self.heldout_duration / dt), 1)
+    def heldout_horizon(self, dt: float = DEFAULT_DT) -> int:
+        return max(round(self.heldout.duration / dt), 1)
 
-    def train_spec(self, dt: float = C.DEFAULT_DT) -> R.RolloutSpec:
+    def train_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
         """Reverse mode over the training horizon: remat on, no recorded signals."""
-        return R.RolloutSpec(horizon=self.horizon(dt), record_every=0, remat=True, opts=self.run.options)
+        return RolloutSpec(horizon=self.horizon(dt), record_every=0, remat=True, opts=self.run.options)
 
-    def forward_spec(self, dt: float = C.DEFAULT_DT) -> R.RolloutSpec:
+    def forward_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
         """The same horizon, forward only (baselines, the rollout-cost factor)."""
-        return R.RolloutSpec(horizon=self.horizon(dt), record_every=0, remat=False, opts=self.run.options)
+        return RolloutSpec(horizon=self.horizon(dt), record_every=0, remat=False, opts=self.run.options)
 
-    def heldout_spec(self, dt: float = C.DEFAULT_DT) -> R.RolloutSpec:
-        return R.RolloutSpec(horizon=self.heldout_horizon(dt), record_every=0, remat=False,
+    def heldout_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
+        return RolloutSpec(horizon=self.heldout_horizon(dt), record_every=0, remat=False,
                              opts=self.run.options)
 
     def tau_at(self, step: int) -> float:
         """Gate temperature of training step k: τ_k = τ (τ_final / τ)^(k / (steps − 1)), geometric
         from `tau` to `tau_final` (constant when they are equal). τ is data in the compiled
         objective, so annealing never recompiles."""
-        if self.tau_final == self.tau or self.steps < 2:
+        steps = self.optimizer.steps
+        if self.tau_final == self.tau or steps < 2:
             return self.tau
-        k = min(max(step, 0), self.steps - 1)
-        return float(self.tau * (self.tau_final / self.tau) ** (k / (self.steps - 1)))
+        k = min(max(step, 0), steps - 1)
+        return float(self.tau * (self.tau_final / self.tau) ** (k / (steps - 1)))
 
     def digest(self) -> str:
         """Hash of what a checkpoint depends on (not steps/checkpoint/heldout/baseline/names)."""
@@ -142,263 +213,125 @@ class TuneConfig:
         return hashlib.sha256(json.dumps(keep, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-_SCEN_KEYS = ("obstacle_height", "obstacle_offset", "descent", "friction")
-_SECTIONS: dict[str, dict[str, tuple[type, Any]]] = {
-    "": {"name": (str, None), "description": (str, ""), "base": (str, "paper_obstacle"),
-         "tau": (float, 0.005), "tau_final": (float, None), "duration": (float, None), "base_override": (dict, None),
-         "scenarios": (dict, None), "train": (dict, None), "heldout": (dict, None),
-         "objective": (dict, None),
-         "weights": (dict, None), "params": (dict, None), "optimizer": (dict, None),
-         "checkpoint": (dict, None), "baseline": (dict, None)},
-    "scenarios": {"obstacle_height": (list, [0.005, 0.04]), "obstacle_offset": (list, [-0.01, -0.01]),
-                  "descent": (list, [0.07, 0.12]), "friction": (list, [1.0, 1.0])},
-    "train": {"n": (int, 8), "seed": (int, 0), "batch": (int, 0)},
-    "heldout": {"n": (int, 16), "seed": (int, 1), "duration": (float, None), "chunk": (int, 1024)},
-    "weights": {k: (float, 0.0) for k in Mt.SMOOTH_TERMS},
-    "objective": {"transform": (str, "none"), "mask_nonfinite": (bool, True),
-                  "case_clip_norm": (float, 0.0)},
-    "optimizer": {"lr": (float, 0.1), "clip_norm": (float, 1.0), "steps": (int, 20),
-                  "select": (str, "best")},
-    "checkpoint": {"every": (int, 5)},
-    "baseline": {"popsize": (int, 8), "sigma0": (float, 1.0), "seed": (int, 2),
-                 "grad_rollout_factor": (float, 3.0), "eval_points": (int, 4)},
-}
-DEFAULT_WEIGHTS = {"tilt": 1.0, "height": 1.0, "lC_post": 1.0, "dcm_err": 10.0, "cop": 10.0,
-                   "torque": 1e-5, "arm": 0.01}
-
-
-def _fail(source: str, msg: str):
-    raise ConfigError(f"{source}: {msg}".replace("\n", " "))
-
-
-def _typed(source: str, key: str, v: Any, tp: type) -> Any:
-    """TOML values are typed: an int is accepted for a float, a bool is never a number."""
-    if tp is float:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            _fail(source, f"'{key}': expected a number, got {C._got(v)}")
-        if not math.isfinite(v):
-            _fail(source, f"'{key}': expected a finite number, got {C._got(v)}")
-        return float(v)
-    if tp is int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            _fail(source, f"'{key}': expected an integer, got {C._got(v)}")
-        return v
-    if tp is bool and not isinstance(v, bool):
-        _fail(source, f"'{key}': expected true or false, got {C._got(v)}")
-    if tp is str and not isinstance(v, str):
-        _fail(source, f"'{key}': expected a string, got {C._got(v)}")
-    if tp is dict and not isinstance(v, Mapping):
-        _fail(source, f"'{key}': expected a table, got {C._got(v)}")
-    if tp is list and not isinstance(v, list):
-        _fail(source, f"'{key}': expected a list [lo, hi], got {C._got(v)}")
-    return v
-
-
-def _section(source: str, data: Mapping, sec: str) -> dict:
-    schema = _SECTIONS[sec]
-    for k in data:
-        if k not in schema:
-            full = f"{sec}.{k}" if sec else k
-            _fail(source, f"unknown key '{full}' (allowed: {', '.join(sorted(schema))})")
-    out = {}
-    for k, (tp, default) in schema.items():
-        full = f"{sec}.{k}" if sec else k
-        out[k] = _typed(source, full, data[k], tp) if k in data else default
-    return out
-
-
 def _range(source: str, key: str, v: Any) -> tuple[float, float]:
+    """A [lo, hi] entry (types through the schema; lo <= hi)."""
     if not isinstance(v, list) or len(v) != 2:
-        _fail(source, f"'{key}': expected a list [lo, hi] of 2 finite numbers, got {C._got(v)}")
-    lo, hi = (_typed(source, key, x, float) for x in v)
+        fail(source, f"'{key}': expected a list [lo, hi] of 2 finite numbers, got {schema.got(v)}")
+    lo, hi = RANGE_SCHEMA.validate({"range": v}, source, (key,)).range
     if lo > hi:
-        _fail(source, f"'{key}': lo = {lo:g} must be <= hi = {hi:g}")
-    return lo, hi
+        fail(source, f"'{key}': lo = {lo:g} must be <= hi = {hi:g}")
+    return float(lo), float(hi)
 
 
-def _merge(a: Mapping, b: Mapping) -> dict:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+def _probe(run: RunConfig, dt: float):
+    def probe(key, value):
+        params, scen = cases.apply(run.params, run.scenario, {key: value})
+        return run_config.check_constraints(dataclasses.replace(run, params=params, scenario=scen), dt)
+    return probe
+
+
+def _scenarios(source: str, table: Mapping | None, run: RunConfig, dt: float) -> dict:
+    """[scenarios]: case key -> [lo, hi] (keys resolved by `cases`, ranges inside the run constraints)."""
+    if table is None:
+        return dict(DEFAULT_SCENARIOS)
+    if not table:
+        fail(source, "'scenarios': give at least one case key = [lo, hi]")
+    out = {}
+    for key, v in table.items():
+        try:
+            full = cases.resolve(key)
+        except cases.CaseKeyError as e:
+            fail(source, f"scenarios: {e}")
+        if full in out:
+            fail(source, f"'scenarios.{key}': {full} is given twice")
+        out[full] = _range(source, f"scenarios.{key}", v)
+        msgs = cases.check_values(_probe(run, dt), full, out[full])
+        if msgs:
+            fail(source, [f"'scenarios.{key}': {m}" for m in msgs])
     return out
 
 
-def _resolve_base(base: str, rel_to: Path | None) -> Path:
-    if rel_to is not None and not Path(base).is_absolute():
-        cand = rel_to / base
-        if cand.is_file():
-            return cand
-        if Path(base).suffix == "" and (rel_to / f"{base}.toml").is_file():
-            return rel_to / f"{base}.toml"
-    return C._resolve(base)
-
-
-# (section, key, op, bound, note): scalar ranges of the optimizer / checkpoint / baseline tables
-_RANGE_CHECKS = (
-    ("optimizer", "lr", ">", 0, ""),
-    ("optimizer", "clip_norm", ">", 0, ""),
-    ("optimizer", "steps", ">=", 0, ""),
-    ("checkpoint", "every", ">=", 0, " (0 = only at the end)"),
-    ("baseline", "popsize", ">=", 2, ""),
-    ("baseline", "sigma0", ">", 0, ""),
-    ("baseline", "grad_rollout_factor", ">", 0, ""),
-    ("baseline", "eval_points", ">=", 1, ""),
-)
+def _params(source: str, table: Mapping | None, run: RunConfig, dt: float) -> ParamSpec:
+    """[params]: tuned schedule field -> [lo, hi] or true (DEFAULT_BOUNDS)."""
+    if table is None:
+        return ParamSpec.default()
+    if not table:
+        fail(source, "'params': tune at least one schedule field")
+    fields = {f.name for f in dataclasses.fields(GainSchedule)} - set(NOT_TUNABLE)
+    entries = []
+    for name, v in table.items():
+        key = f"params.{name}"
+        if name not in fields:
+            fail(source, f"unknown key '{key}' (allowed: {', '.join(sorted(fields))})")
+        if v is True:
+            if name not in DEFAULT_BOUNDS:
+                fail(source, f"'{key}': no default bounds, give [lo, hi]")
+            lo, hi = DEFAULT_BOUNDS[name]
+        elif isinstance(v, list):
+            lo, hi = _range(source, key, v)
+        else:
+            fail(source, f"'{key}': expected [lo, hi] or true (default bounds), got {schema.got(v)}")
+        if not lo < hi:
+            fail(source, f"'{key}': lo = {lo:g} must be < hi = {hi:g}")
+        # the bounds must keep every tuned schedule physically valid (config.CONSTRAINTS)
+        msgs = cases.check_values(_probe(run, dt), f"controller.schedule.{name}", (lo, hi))
+        if msgs:
+            fail(source, f"'{key}': bound {msgs[0].removeprefix('value ')}")
+        entries.append((name, float(lo), float(hi)))
+    return ParamSpec(tuple(entries))
 
 
 def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | None = None,
-                      default_name: str = "tune", dt: float = C.DEFAULT_DT) -> TuneConfig:
+                      default_name: str = "tune", dt: float = DEFAULT_DT) -> TuneConfig:
     """Validate a tune-config dict (file layout) into a `TuneConfig` (raises `ConfigError`)."""
-    if not isinstance(data, Mapping):
-        _fail(source, f"expected a table at the top level, got {C._got(data)}")
-    top = _section(source, data, "")
-    sec = {s: _section(source, top[s] or {}, s) for s in _SECTIONS if s}
+    top = schema.build(TuneFile, FILE_SCHEMA.validate(data, source).model_dump())
 
     # base run config (+ overrides), validated by the run-config parser
     try:
-        base_path = _resolve_base(top["base"], rel_to)
+        base_path = run_config.resolve(top.base, rel_to)
     except ConfigError as e:
-        _fail(source, f"'base': {e}")
-    try:
-        base_data = tomllib.loads(base_path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as e:
-        _fail(source, f"'base': invalid TOML in {base_path}: {e}")
-    override = top["base_override"] or {}
-    try:
-        run = C.parse_config(_merge(base_data, override), f"{source} (base {top['base']} + base_override)",
-                             dt=dt, default_name=base_path.stem)
-    except ConfigError as e:
-        raise ConfigError(str(e)) from None
+        fail(source, f"'base': {e}")
+    base_data = schema.read_toml(base_path, f"{source} ('base' {base_path})")
+    run = run_config.parse_config(schema.merge(base_data, top.base_override),
+                                  f"{source} (base {top.base} + base_override)", dt=dt,
+                                  default_name=base_path.stem)
 
-    tau = top["tau"]
-    if tau < MIN_TAU_STEPS * dt - 1e-12:
-        _fail(source, f"'tau' must be >= {MIN_TAU_STEPS} dt = {MIN_TAU_STEPS * dt:g} s "
-                      f"(smooth phase boundaries for the gradient, DESIGN §6.12), got {tau:g}")
-    tau_final = top["tau_final"] if top["tau_final"] is not None else tau
-    if tau_final < MIN_TAU_STEPS * dt - 1e-12:
-        _fail(source, f"'tau_final' must be >= {MIN_TAU_STEPS} dt = {MIN_TAU_STEPS * dt:g} s "
-                      f"(smooth phase boundaries for the gradient, DESIGN §6.12), got {tau_final:g}")
-    duration = top["duration"] if top["duration"] is not None else run.duration
-    if duration <= 0:
-        _fail(source, f"'duration' must be > 0 s, got {duration:g}")
+    weights = dict(DEFAULT_WEIGHTS) if top.weights is None else schema.plain(top.weights)
+    resolved = dataclasses.replace(
+        top, tau_final=top.tau if top.tau_final is None else top.tau_final,
+        duration=run.duration if top.duration is None else top.duration,
+        train=dataclasses.replace(top.train, batch=top.train.batch or top.train.n),
+        heldout=dataclasses.replace(top.heldout, duration=run.duration if top.heldout.duration is None
+                                    else top.heldout.duration))
+    flat = schema.flatten(resolved)
+    flat["train.batch"] = top.train.batch  # as written (0 = all): checked in [0, train.n]
+    flat.update({f"weights.{k}": w for k, w in weights.items()})
+    flat["sum of weights"] = sum(weights.values())
+    msgs = schema.check_rules(constraints.rows("tune"), flat, constraints.DERIVED, dt)
+    if msgs:
+        fail(source, msgs)
 
-    rng = {k: _range(source, f"scenarios.{k}", sec["scenarios"][k]) for k in _SCEN_KEYS}
-    if rng["obstacle_height"][0] < 0:
-        _fail(source, "'scenarios.obstacle_height' must be >= 0 (0 = flat ground)")
-    if rng["friction"][0] <= 0:
-        _fail(source, "'scenarios.friction' must be > 0")
-    T = run.params.step.duration
-    if rng["descent"][0] <= 0 or rng["descent"][1] > T:
-        _fail(source, f"'scenarios.descent' must lie in (0, controller.step.duration = {T:g}] s")
-
-    tr, ho, opt, ck, bl = sec["train"], sec["heldout"], sec["optimizer"], sec["checkpoint"], sec["baseline"]
-    if tr["n"] < 1:
-        _fail(source, f"'train.n' must be >= 1, got {tr['n']}")
-    batch = tr["batch"] or tr["n"]
-    if not 1 <= batch <= tr["n"]:
-        _fail(source, f"'train.batch' must be in [1, train.n = {tr['n']}] (0 = all), got {tr['batch']}")
-    if ho["n"] < 0:
-        _fail(source, f"'heldout.n' must be >= 0 (0 = skip), got {ho['n']}")
-    if ho["seed"] == tr["seed"]:
-        _fail(source, f"'heldout.seed' must differ from train.seed = {tr['seed']} (held-out scenarios "
-                      "are drawn with a different seed)")
-    ho_dur = ho["duration"] if ho["duration"] is not None else run.duration
-    if ho_dur <= 0:
-        _fail(source, f"'heldout.duration' must be > 0 s, got {ho_dur:g}")
-    if ho["chunk"] < 1:
-        _fail(source, f"'heldout.chunk' must be >= 1, got {ho['chunk']}")
-
-    weights = {k: sec["weights"][k] for k in Mt.SMOOTH_TERMS}
-    if top["weights"] is None:
-        weights = dict(DEFAULT_WEIGHTS)
-    for k, w in weights.items():
-        if w < 0:
-            _fail(source, f"'weights.{k}' must be >= 0, got {w:g}")
-    if not any(w > 0 for w in weights.values()):
-        _fail(source, "'weights': at least one weight must be > 0")
-    ob = sec["objective"]
-    if ob["case_clip_norm"] < 0:
-        _fail(source, f"'objective.case_clip_norm' must be >= 0 (0 = off), got {ob['case_clip_norm']:g}")
-    if ob["transform"] not in TRANSFORMS:
-        _fail(source, f"'objective.transform' must be one of {', '.join(TRANSFORMS)}, "
-                      f"got {C._got(ob['transform'])}")
-
-    # tuned parameters
-    fields = {f.name for f in dataclasses.fields(GainSchedule)} - set(NOT_TUNABLE)
-    praw = top["params"]
-    if praw is None:
-        pspec = ParamSpec.default()
-    else:
-        if not praw:
-            _fail(source, "'params': tune at least one schedule field")
-        entries = []
-        for name, v in praw.items():
-            key = f"params.{name}"
-            if name not in fields:
-                _fail(source, f"unknown key '{key}' (allowed: {', '.join(sorted(fields))})")
-            if v is True:
-                if name not in DEFAULT_BOUNDS:
-                    _fail(source, f"'{key}': no default bounds, give [lo, hi]")
-                lo, hi = DEFAULT_BOUNDS[name]
-            elif isinstance(v, list):
-                lo, hi = _range(source, key, v)
-            else:
-                _fail(source, f"'{key}': expected [lo, hi] or true (default bounds), got {C._got(v)}")
-            if not lo < hi:
-                _fail(source, f"'{key}': lo = {lo:g} must be < hi = {hi:g}")
-            entries.append((name, float(lo), float(hi)))
-        pspec = ParamSpec(tuple(entries))
-    # the bounds must keep every tuned schedule physically valid (config.CONSTRAINTS)
-    for name, lo, hi in pspec.entries:
-        for v in (lo, hi):
-            probe = dataclasses.replace(run, params=dataclasses.replace(
-                run.params, schedule=dataclasses.replace(run.params.schedule, **{name: v})))
-            msgs = [m for m in C.check_constraints(probe, dt) if f"controller.schedule.{name}'" in m]
-            if msgs:
-                _fail(source, f"'params.{name}': bound {v:g} is invalid: {msgs[0]}")
-
-    sections = {"optimizer": opt, "checkpoint": ck, "baseline": bl}
-    for sec, key, op, bound, note in _RANGE_CHECKS:
-        v = sections[sec][key]
-        if not C._OPS[op](v, bound):
-            _fail(source, f"'{sec}.{key}' must be {op} {bound:g}{note}, got {v:g}")
-    if opt["select"] not in ("best", "last"):
-        _fail(source, f"'optimizer.select' must be \"best\" or \"last\", got {C._got(opt['select'])}")
-    if tau_final != tau and opt["select"] == "best":
-        _fail(source, "'optimizer.select' must be \"last\" when 'tau_final' != 'tau' (losses at "
-                      "different gate temperatures are not comparable)")
-
+    scenarios = _scenarios(source, top.scenarios, run, dt)
+    pspec = _params(source, top.params, run, dt)
+    tuned_and_sampled = [n for n in pspec.names if f"controller.schedule.{n}" in scenarios]
+    if tuned_and_sampled:
+        fail(source, f"'scenarios.{tuned_and_sampled[0]}': a tuned field cannot also be a sampled case key")
     return TuneConfig(
-        name=top["name"] if top["name"] is not None else default_name, description=top["description"],
-        base=top["base"], base_path=str(base_path), base_override=override, run=run, tau=tau,
-        tau_final=float(tau_final),
-        duration=float(duration), n_train=tr["n"], seed_train=tr["seed"], batch=batch,
-        n_heldout=ho["n"], seed_heldout=ho["seed"], heldout_duration=float(ho_dur),
-        heldout_chunk=ho["chunk"], weights=weights, transform=ob["transform"],
-        mask_nonfinite=ob["mask_nonfinite"], case_clip_norm=ob["case_clip_norm"], params=pspec,
-        lr=opt["lr"], clip_norm=opt["clip_norm"], steps=opt["steps"], select=opt["select"],
-        checkpoint_every=ck["every"], popsize=bl["popsize"], sigma0=bl["sigma0"],
-        seed_baseline=bl["seed"], grad_rollout_factor=bl["grad_rollout_factor"],
-        eval_points=bl["eval_points"], source=source, raw=json.loads(json.dumps(dict(data))),
-        **{k: rng[k] for k in _SCEN_KEYS})
+        name=top.name if top.name is not None else default_name, description=top.description,
+        base=top.base, base_path=str(base_path), run=run, tau=resolved.tau,
+        tau_final=float(resolved.tau_final), duration=float(resolved.duration), scenarios=scenarios,
+        train=resolved.train, heldout=resolved.heldout, weights=weights, objective=top.objective,
+        params=pspec, optimizer=top.optimizer, checkpoint=top.checkpoint, baseline=top.baseline,
+        source=source, raw=json.loads(json.dumps(dict(data))))
 
 
-def load_tune_config(path: str | Path, *, dt: float = C.DEFAULT_DT) -> TuneConfig:
-    """Load a tune config from a path (or a bare name in ./configs/)."""
-    p = Path(path)
-    if not p.is_file() and p.suffix == "" and len(p.parts) == 1:
-        for cand in (Path("configs") / f"{path}.toml", Path(__file__).parent.parent / "configs" / f"{path}.toml"):
-            if cand.is_file():
-                p = cand
-                break
-    if not p.is_file():
-        raise ConfigError(f"{path}: no such tune config file")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: invalid TOML: {e}".replace("\n", " ")) from None
-    return parse_tune_config(data, str(path), rel_to=p.parent, default_name=p.stem, dt=dt)
+def load_tune_config(path: str | Path, *, dt: float = DEFAULT_DT) -> TuneConfig:
+    """Load a tune config from a path, or a packaged one by bare name ("tune_default")."""
+    p = schema.resolve(path, "tune_configs", "tune config")
+    return parse_tune_config(schema.read_toml(p, str(path)), str(path), rel_to=p.parent,
+                             default_name=p.stem, dt=dt)
 
 
-def _as_config(cfg: TuneConfig | str | Path) -> TuneConfig:
+def as_config(cfg: TuneConfig | str | Path) -> TuneConfig:
+    """A TuneConfig as is, or loaded from a path / packaged name."""
     return cfg if isinstance(cfg, TuneConfig) else load_tune_config(cfg)

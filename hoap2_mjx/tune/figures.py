@@ -91,7 +91,7 @@ def plot_heldout_map(heldout: Mapping, path: str | Path, bins: tuple[int, int] =
     return path
 
 
-def _plot_compare(curves: Mapping, base: float, path: Path) -> Path:
+def plot_compare(curves: Mapping, base: float, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")

@@ -17,12 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hoap2_mjx import metrics as Mt
-from hoap2_mjx import rollout as R
-from hoap2_mjx import scenario as S
+from hoap2_mjx import cases, metrics, rollout
+from hoap2_mjx.cases import Cases
 from hoap2_mjx.controller.params import ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
-from hoap2_mjx.tune.config import _SCEN_KEYS, TuneConfig
+from hoap2_mjx.scenario import Scenario
+from hoap2_mjx.tune.config import TuneConfig
 from hoap2_mjx.tune.params import apply
 
 Array = jax.Array
@@ -31,45 +31,14 @@ Array = jax.Array
 # =========================================================================== scenarios (pure)
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class Batch:
-    """A batch of training/held-out cases: a Scenario of (N,) arrays and the swing descent (N,)."""
-
-    scenario: S.Scenario
-    descent: Array
-
-    def __len__(self) -> int:
-        return int(np.shape(self.descent)[0])
-
-    def take(self, ids) -> "Batch":
-        return jax.tree.map(lambda x: x[np.asarray(ids)], self)
+def training_set(cfg: TuneConfig) -> Cases:
+    """cfg.train.n cases drawn from the [scenarios] ranges (seed train.seed)."""
+    return cases.sample(cfg.scenarios, cfg.train.n, cfg.train.seed)
 
 
-def sample_scenarios(cfg: TuneConfig, n: int, seed: int) -> Batch:
-    """n cases drawn uniformly from the config's ranges (other fields: the base scenario)."""
-    rng = np.random.default_rng(seed)
-    draw = {k: rng.uniform(*getattr(cfg, k), size=n) for k in _SCEN_KEYS}
-    base = cfg.run.scenario
-    fields = {f.name: np.full(n, getattr(base, f.name)) for f in dataclasses.fields(S.Scenario)}
-    fields.update({k: draw[k] for k in ("obstacle_height", "obstacle_offset", "friction")})
-    f32 = lambda x: jnp.asarray(x, jnp.float32)
-    return Batch(scenario=S.Scenario(**{k: f32(v) for k, v in fields.items()}), descent=f32(draw["descent"]))
-
-
-def training_set(cfg: TuneConfig) -> Batch:
-    return sample_scenarios(cfg, cfg.n_train, cfg.seed_train)
-
-
-def heldout_set(cfg: TuneConfig) -> Batch:
-    return sample_scenarios(cfg, cfg.n_heldout, cfg.seed_heldout)
-
-
-def batch_to_dict(b: Batch) -> dict:
-    return {"obstacle_height": np.asarray(b.scenario.obstacle_height).tolist(),
-            "obstacle_offset": np.asarray(b.scenario.obstacle_offset).tolist(),
-            "friction": np.asarray(b.scenario.friction).tolist(),
-            "descent": np.asarray(b.descent).tolist()}
+def heldout_set(cfg: TuneConfig) -> Cases:
+    """cfg.heldout.n cases from the same ranges, another seed (heldout.seed)."""
+    return cases.sample(cfg.scenarios, cfg.heldout.n, cfg.heldout.seed)
 
 
 # =========================================================================== objective (pure)
@@ -82,34 +51,38 @@ class Context:
     rollout spec, the transform and the masking switch are static."""
 
     base: ControllerParams          # schedule.tau = the training tau
-    fall: Mt.FallCriteria
+    scenario: Scenario              # the base scenario (cases overwrite their keys)
+    fall: metrics.FallCriteria
     weights: dict                   # term -> f32 weight (every SMOOTH_TERMS key)
     bounds: dict                    # name -> (lo, hi) f32
-    spec: R.RolloutSpec
+    spec: rollout.RolloutSpec
     transform: str = "none"         # φ of each case's cost: "none" | "log1p"
     mask_nonfinite: bool = True
     case_clip_norm: float = 0.0     # > 0: clip each case's gradient norm before the mean
 
 
-jax.tree_util.register_dataclass(Context, data_fields=["base", "fall", "weights", "bounds"],
+jax.tree_util.register_dataclass(Context, data_fields=["base", "scenario", "fall", "weights", "bounds"],
                                  meta_fields=["spec", "transform", "mask_nonfinite", "case_clip_norm"])
 
 
-def _f32_tree(tree):
+def f32_tree(tree):
+    """Every leaf as a float32 array (traced data of the compiled functions)."""
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
 
 
-def make_context(cfg: TuneConfig, spec: R.RolloutSpec | None = None, tau: float | None = None) -> Context:
+def make_context(cfg: TuneConfig, spec: rollout.RolloutSpec | None = None, tau: float | None = None) -> Context:
     base = cfg.run.params
     sched = dataclasses.replace(base.schedule, tau=cfg.tau if tau is None else tau)
-    return Context(base=_f32_tree(dataclasses.replace(base, schedule=sched)), fall=_f32_tree(cfg.run.fall),
-                   weights={k: jnp.float32(cfg.weights[k]) for k in Mt.SMOOTH_TERMS},
+    ob = cfg.objective
+    return Context(base=f32_tree(dataclasses.replace(base, schedule=sched)), scenario=f32_tree(cfg.run.scenario),
+                   fall=f32_tree(cfg.run.fall),
+                   weights={k: jnp.float32(cfg.weights[k]) for k in metrics.SMOOTH_TERMS},
                    bounds={n: (jnp.float32(lo), jnp.float32(hi)) for n, lo, hi in cfg.params.entries},
-                   spec=spec if spec is not None else cfg.train_spec(), transform=cfg.transform,
-                   mask_nonfinite=cfg.mask_nonfinite, case_clip_norm=cfg.case_clip_norm)
+                   spec=spec if spec is not None else cfg.train_spec(), transform=ob.transform,
+                   mask_nonfinite=ob.mask_nonfinite, case_clip_norm=ob.case_clip_norm)
 
 
-def _engine():
+def engine():
     """The process-wide `Engine` (model, index, mjx.Model, tables). Safe to call first inside a
     trace: the model is built eagerly (no tracer is cached)."""
     from hoap2_mjx.engine import Engine
@@ -118,27 +91,26 @@ def _engine():
         return Engine.get()
 
 
-def scenario_metrics(schedule: GainSchedule, descent: Array, scenario: S.Scenario, ctx: Context) -> dict:
-    """One rollout's metrics with the schedule and this case's swing descent (pure)."""
-    eng = _engine()
-    p = dataclasses.replace(ctx.base, schedule=schedule,
-                            step=dataclasses.replace(ctx.base.step, descent=descent))
-    return R.rollout(eng.mx, eng.idx, eng.tables, p, scenario, ctx.fall, ctx.spec)[0]
+def scenario_metrics(schedule: GainSchedule, case: Cases, ctx: Context) -> dict:
+    """One rollout's metrics with the schedule and this case's values (pure)."""
+    eng = engine()
+    p, sc = cases.apply(dataclasses.replace(ctx.base, schedule=schedule), ctx.scenario, case.values)
+    return rollout.rollout(eng.mx, eng.idx, eng.tables, p, sc, ctx.fall, ctx.spec)[0]
 
 
 def weighted_cost(m: Mapping, weights: Mapping) -> Array:
     """Σ_k w_k cost_k per rollout (pure)."""
-    return sum(weights[k] * m[f"cost_{k}"] for k in Mt.SMOOTH_TERMS)
+    return sum(weights[k] * m[f"cost_{k}"] for k in metrics.SMOOTH_TERMS)
 
 
-def scenario_loss(u: Mapping[str, Array], descent: Array, scenario: S.Scenario, ctx: Context):
+def scenario_loss(u: Mapping[str, Array], case: Cases, ctx: Context):
     """ℓ_i = φ(Σ_k w_k cost_k,i) of one case, φ = identity ("none") or log1p -> (ℓ_i, metrics)."""
-    m = scenario_metrics(apply(u, ctx.base.schedule, ctx.bounds), descent, scenario, ctx)
+    m = scenario_metrics(apply(u, ctx.base.schedule, ctx.bounds), case, ctx)
     c = weighted_cost(m, ctx.weights)
     return (jnp.log1p(c) if ctx.transform == "log1p" else c), m
 
 
-def _masked_mean(x: Array, ok: Array) -> Array:
+def masked_mean(x: Array, ok: Array) -> Array:
     """Mean of x over ok (NaN when nothing is ok, so the host skips the step)."""
     n = jnp.sum(ok)
     return jnp.where(n > 0, jnp.sum(jnp.where(ok, x, 0.0)) / jnp.maximum(n, 1), jnp.nan)
@@ -149,13 +121,13 @@ def _aux(per: Array, m: Mapping, ok: Array) -> dict:
             # not fallen within the horizon: the informative rate when the training horizon is
             # too short to settle (survival needs the robot settled at the end, DESIGN §6.6)
             "upright": jnp.mean(~jax.lax.stop_gradient(m["fallen"])).astype(jnp.float32),
-            "terms": {k: _masked_mean(m[f"cost_{k}"], ok) for k in Mt.SMOOTH_TERMS},
+            "terms": {k: masked_mean(m[f"cost_{k}"], ok) for k in metrics.SMOOTH_TERMS},
             "per_scenario": per,
             "masked": jnp.sum(~ok).astype(jnp.int32),
             "diverged": jnp.sum(m["diverged"].astype(jnp.int32))}
 
 
-def objective(u: Mapping[str, Array], batch: Batch, ctx: Context) -> tuple[Array, dict]:
+def objective(u: Mapping[str, Array], batch: Cases, ctx: Context) -> tuple[Array, dict]:
     """L(u) = mean over the batch of ℓ_i = φ(Σ_k w_k cost_k,i) -> (L, aux)   (pure).
 
     The cost terms are the smooth surrogate's time integrals (metrics.smooth_terms); φ is the
@@ -167,12 +139,12 @@ def objective(u: Mapping[str, Array], batch: Batch, ctx: Context) -> tuple[Array
     Use `value_and_grad_fn` for the gradient: it also masks cases whose gradient is not finite
     (a where() in front of a NaN rollout does not stop NaN in its backward pass).
     """
-    per, m = jax.vmap(scenario_loss, in_axes=(None, 0, 0, None))(u, batch.descent, batch.scenario, ctx)
+    per, m = jax.vmap(scenario_loss, in_axes=(None, 0, None))(u, batch, ctx)
     ok = jnp.isfinite(per) if ctx.mask_nonfinite else jnp.ones(per.shape, bool)
-    return _masked_mean(per, ok), _aux(per, m, ok)
+    return masked_mean(per, ok), _aux(per, m, ok)
 
 
-def objective_value_and_grad(u: Mapping[str, Array], batch: Batch, ctx: Context):
+def objective_value_and_grad(u: Mapping[str, Array], batch: Cases, ctx: Context):
     """((L, aux), ∇_u L) with per-case gradients (vmap of value_and_grad over the batch; the same
     reverse pass as grad of the mean). With mask_nonfinite, a case whose ℓ_i or ∇ℓ_i is not
     finite is left out of both the mean and its gradient (counted in aux["masked"]). With
@@ -180,7 +152,7 @@ def objective_value_and_grad(u: Mapping[str, Array], batch: Batch, ctx: Context)
     through contact a few chaotic cases carry gradients 10³–10⁶ × the others). aux adds
     case_grad_norm (N,) (pure)."""
     vg1 = jax.value_and_grad(scenario_loss, has_aux=True)
-    (per, m), g = jax.vmap(vg1, in_axes=(None, 0, 0, None))(u, batch.descent, batch.scenario, ctx)
+    (per, m), g = jax.vmap(vg1, in_axes=(None, 0, None))(u, batch, ctx)
     ok = jnp.isfinite(per)
     for leaf in jax.tree.leaves(g):
         ok = ok & jnp.isfinite(leaf)
@@ -190,10 +162,10 @@ def objective_value_and_grad(u: Mapping[str, Array], batch: Batch, ctx: Context)
     if ctx.case_clip_norm > 0:  # each case's gradient clipped before the mean (one chaotic case
         scale = jnp.minimum(1.0, ctx.case_clip_norm / jnp.maximum(norms, 1e-30))  # cannot dominate)
         g = jax.tree.map(lambda x: jnp.where(ok, x * scale, 0.0), g)
-    grads = jax.tree.map(lambda x: _masked_mean(x, ok), g)
+    grads = jax.tree.map(lambda x: masked_mean(x, ok), g)
     aux = _aux(per, m, ok)
     aux["case_grad_norm"] = norms
-    return (_masked_mean(per, ok), aux), grads
+    return (masked_mean(per, ok), aux), grads
 
 
 # =========================================================================== compiled functions
@@ -203,7 +175,7 @@ TRACE_COUNT: dict[str, int] = {}  # name -> times traced (recompilation check; t
 
 
 @functools.cache
-def value_and_grad_fn(spec: R.RolloutSpec) -> Callable:
+def value_and_grad_fn(spec: rollout.RolloutSpec) -> Callable:
     """jit(objective_value_and_grad): (u, batch, ctx) -> ((loss, aux), grads). One per spec."""
     key = f"value_and_grad:{hash(spec)}"
 
@@ -217,16 +189,18 @@ def value_and_grad_fn(spec: R.RolloutSpec) -> Callable:
 
 
 @functools.cache
-def population_fn(spec: R.RolloutSpec) -> Callable:
+def population_fn(spec: rollout.RolloutSpec) -> Callable:
     """jit(vmap over candidates of objective): (U[λ], batch, ctx) -> (loss[λ], aux[λ])."""
     return jax.jit(jax.vmap(objective, in_axes=(0, None, None)))
 
 
-def _traces(fn) -> int:
+def traces(fn) -> int:
+    """Times `fn` (a value_and_grad_fn) was traced (host-side counter)."""
     return TRACE_COUNT.get(fn.trace_key, 0)
 
 
-def _cache_size(fn) -> int | None:
+def cache_size(fn) -> int | None:
+    """Entries in `fn`'s jit cache, or None where JAX does not say."""
     try:
         return int(fn._cache_size())
     except Exception:  # noqa: BLE001  (private API; absent in some JAX versions)

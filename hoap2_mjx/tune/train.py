@@ -23,14 +23,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hoap2_mjx import config as C
-from hoap2_mjx import rollout as R
-from hoap2_mjx.config import ConfigError
+from hoap2_mjx import batch as chunked
+from hoap2_mjx.cases import Cases
+from hoap2_mjx.config import ConfigError, load_config, parse_config
+from hoap2_mjx.rollout import RolloutSpec
 from hoap2_mjx.controller.schedule import GainSchedule
-from hoap2_mjx.tune.config import TuneConfig, _as_config
+from hoap2_mjx.tune.config import TuneConfig, as_config
 from hoap2_mjx.tune.figures import plot_heldout_map, plot_learning_curves
-from hoap2_mjx.tune.objective import (Batch, Context, _cache_size, _engine, _f32_tree, _traces,
-                                      batch_to_dict, heldout_set, make_context, training_set,
+from hoap2_mjx.tune.objective import (Context, cache_size, engine, f32_tree, heldout_set, make_context, traces,
+                                      training_set,
                                       value_and_grad_fn)
 from hoap2_mjx.tune.params import apply, bounded, init_params
 
@@ -57,7 +58,7 @@ def _update_fn(lr: float, clip_norm: float):
 
 def make_optimizer(cfg: TuneConfig):
     """optax.chain(clip_by_global_norm(clip_norm), adam(lr)) and its jitted update."""
-    return _update_fn(float(cfg.lr), float(cfg.clip_norm))
+    return _update_fn(float(cfg.optimizer.lr), float(cfg.optimizer.clip_norm))
 
 
 # =========================================================================== training (host side, impure)
@@ -76,10 +77,11 @@ class TrainState:
 def init_state(cfg: TuneConfig) -> TrainState:
     u = init_params(cfg.run.params.schedule, cfg.params)
     opt, _ = make_optimizer(cfg)
-    return TrainState(u=u, opt_state=opt.init(u), rng=np.random.default_rng([cfg.seed_train, 7919]))
+    return TrainState(u=u, opt_state=opt.init(u), rng=np.random.default_rng([cfg.train.seed, 7919]))
 
 
-def _float(x) -> float | None:
+def finite_or_none(x) -> float | None:
+    """float(x), or None where it is not finite (JSON has no NaN)."""
     x = float(x)
     return x if math.isfinite(x) else None
 
@@ -88,7 +90,7 @@ def _global_norm(tree) -> float:
     return float(np.sqrt(sum(float(np.sum(np.square(np.asarray(x, np.float64)))) for x in jax.tree.leaves(tree))))
 
 
-def train_step(cfg: TuneConfig, state: TrainState, batch: Batch, ctx: Context | None = None) -> dict:
+def train_step(cfg: TuneConfig, state: TrainState, batch: Cases, ctx: Context | None = None) -> dict:
     """One Adam step on `batch` (host side, impure: mutates `state`). Returns the history record.
 
     A non-finite loss or gradient is detected on the host, the update is skipped (params and
@@ -109,16 +111,16 @@ def train_step(cfg: TuneConfig, state: TrainState, batch: Batch, ctx: Context | 
         state.u, state.opt_state = update(grads, state.opt_state, state.u)
     else:
         state.nan_skips += 1
-    rec = {"step": state.step, "loss": _float(loss), "grad_norm": _float(gnorm),
+    rec = {"step": state.step, "loss": finite_or_none(loss), "grad_norm": finite_or_none(gnorm),
            "train_survival": float(aux["survival"]), "train_upright": float(aux["upright"]),
            "tau": float(ctx.base.schedule.tau),
            "skipped": not finite,
            "diverged": int(aux["diverged"]), "masked": int(aux["masked"]),
-           "case_grad_norm": [_float(x) for x in np.asarray(aux["case_grad_norm"])],
-           "terms": {k: _float(v) for k, v in aux["terms"].items()},
+           "case_grad_norm": [finite_or_none(x) for x in np.asarray(aux["case_grad_norm"])],
+           "terms": {k: finite_or_none(v) for k, v in aux["terms"].items()},
            "u": u_before, "params": {n: float(v) for n, v in bounded(u_before, cfg.params).items()},
-           "grad": {n: _float(g) for n, g in grads.items()}, "wall_s": wall,
-           "rollouts": (state.step + 1) * len(batch) * cfg.grad_rollout_factor}
+           "grad": {n: finite_or_none(g) for n, g in grads.items()}, "wall_s": wall,
+           "rollouts": (state.step + 1) * len(batch) * cfg.baseline.grad_rollout_factor}
     state.step += 1
     state.history.append(rec)
     return rec
@@ -160,10 +162,10 @@ def load_checkpoint(path: str | Path, cfg: TuneConfig) -> TrainState:
                       nan_skips=int(meta["nan_skips"]), rng=rng, history=list(meta["history"]))
 
 
-def _minibatch(cfg: TuneConfig, train: Batch, state: TrainState) -> Batch:
-    if cfg.batch >= len(train):
+def _minibatch(cfg: TuneConfig, train: Cases, state: TrainState) -> Cases:
+    if cfg.train.batch >= len(train):
         return train
-    return train.take(np.sort(state.rng.choice(len(train), size=cfg.batch, replace=False)))
+    return train.take(np.sort(state.rng.choice(len(train), size=cfg.train.batch, replace=False)))
 
 
 def select_params(cfg: TuneConfig, state: TrainState) -> tuple[dict, int]:
@@ -172,7 +174,7 @@ def select_params(cfg: TuneConfig, state: TrainState) -> tuple[dict, int]:
     "best" compares the loss recorded at each iterate (with minibatches: a noisy estimate); the
     final iterate u_K has no recorded loss and is chosen only by "last".
     """
-    if cfg.select == "last" or not state.history:
+    if cfg.optimizer.select == "last" or not state.history:
         return state.u, state.step
     ok = [r for r in state.history if r["loss"] is not None]
     if not ok:
@@ -238,12 +240,13 @@ def write_tuned_schedule(path: str | Path, cfg: TuneConfig, u: Mapping, note: st
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
-    C.parse_config(tomllib.loads(text), str(path))  # never write a file load_config would refuse
+    parse_config(tomllib.loads(text), str(path))  # never write a file load_config would refuse
     os.replace(tmp, path)
     return path
 
 
-def _write_json(path: Path, obj) -> Path:
+def write_json_clean(path: Path, obj) -> Path:
+    """JSON of obj with non-finite floats as null, written atomically (tmp + rename)."""
     from hoap2_mjx.engine import json_default
 
     def clean(o):
@@ -264,31 +267,23 @@ def _write_json(path: Path, obj) -> Path:
 # --------------------------------------------------------------------------- held-out evaluation
 
 
-def evaluate(cfg: TuneConfig, schedules: Mapping[str, GainSchedule], batch: Batch,
-             spec: R.RolloutSpec | None = None) -> dict:
-    """Binary survival of each schedule on `batch` at tau = 0 (host side: chunked, padded).
+def evaluate(cfg: TuneConfig, schedules: Mapping[str, GainSchedule], batch: Cases,
+             spec: RolloutSpec | None = None) -> dict:
+    """Binary survival of each schedule on the cases at tau = 0 (host side).
 
-    Uses the shared `Engine.batched(spec)` (the sweep's compiled forward rollout), spec =
-    cfg.heldout_spec() by default. Returns name -> {survival, survived[N], t_fall[N], ...}.
+    The cases run through the shared padded chunk evaluator (`batch.map_chunks`, the sweep's
+    compiled forward rollout), spec = cfg.heldout_spec() by default. Returns name ->
+    {survival, survived[N], t_fall[N], ...}.
     """
-    eng = _engine()
-    spec = spec or cfg.heldout_spec(eng.dt)
-    f = eng.batched(spec)
+    eng = engine()
+    run = chunked.evaluator(spec or cfg.heldout_spec(eng.dt), f32_tree(cfg.run.fall), eng)
     n = len(batch)
-    chunk = min(cfg.heldout_chunk, n)
     out = {}
     for name, sched in schedules.items():
         sched = dataclasses.replace(jax.tree.map(float, sched), tau=0.0)
-        res = []
-        for s in range(0, n, chunk):
-            ids = np.arange(s, s + chunk) % n  # pad the last chunk: one shape, one compile
-            b = batch.take(ids)
-            params = jax.tree.map(lambda x: jnp.full((chunk,), x, jnp.float32),
-                                  dataclasses.replace(cfg.run.params, schedule=sched))
-            params = dataclasses.replace(params, step=dataclasses.replace(params.step, descent=b.descent))
-            m = jax.tree.map(np.asarray, f(params, b.scenario, _f32_tree(cfg.run.fall)))
-            res.append({k: v[: min(chunk, n - s)] for k, v in m.items()})
-        m = {k: np.concatenate([r[k] for r in res]) for k in res[0]}
+        params = dataclasses.replace(cfg.run.params, schedule=sched)
+        m = chunked.evaluate(run, lambda ids: batch.take(ids).inputs(params, cfg.run.scenario), n,
+                             min(cfg.heldout.chunk, n))
         out[name] = {"survival": float(np.mean(m["survived"])), "survived": m["survived"].tolist(),
                      "cause": m["cause"].tolist(), "t_fall": m["t_fall"].tolist(),
                      "peak_lC": m["peak_lC"].tolist(), "impact_speed": m["impact_speed"].tolist(),
@@ -312,11 +307,11 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
     """
     from tqdm import tqdm
 
-    cfg = _as_config(cfg_path)
+    cfg = as_config(cfg_path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ck = out / CHECKPOINT
-    eng = _engine()
+    eng = engine()
     ctx = make_context(cfg, cfg.train_spec(eng.dt))
     train_b = training_set(cfg)
     resumed_from = None
@@ -327,22 +322,22 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
     else:
         state = init_state(cfg)
     vg = value_and_grad_fn(ctx.spec)
-    traces0 = _traces(vg)
+    traces0 = traces(vg)
     t_start = time.perf_counter()
     compile_s = None
-    bar = tqdm(total=cfg.steps, initial=min(state.step, cfg.steps), unit="step", disable=not progress,
+    bar = tqdm(total=cfg.optimizer.steps, initial=min(state.step, cfg.optimizer.steps), unit="step", disable=not progress,
                desc=f"tune {cfg.name}")
     new = 0
     try:
-        while state.step < cfg.steps and (max_new_steps is None or new < max_new_steps):
+        while state.step < cfg.optimizer.steps and (max_new_steps is None or new < max_new_steps):
             t0 = time.perf_counter()
             if cfg.tau_final != cfg.tau:  # annealed gate temperature: new data, same compile
                 ctx = make_context(cfg, ctx.spec, tau=cfg.tau_at(state.step))
             rec = train_step(cfg, state, _minibatch(cfg, train_b, state), ctx)
             if compile_s is None:
                 compile_s = time.perf_counter() - t0
-                traces1, cache1 = _traces(vg), _cache_size(vg)
-            elif _traces(vg) != traces1:
+                traces1, cache1 = traces(vg), cache_size(vg)
+            elif traces(vg) != traces1:
                 raise RuntimeError("tune: the value-and-grad function was recompiled between steps")
             new += 1
             bar.update(1)
@@ -351,58 +346,58 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
                             surv=f"{rec['train_survival']:.2f}", up=f"{rec['train_upright']:.2f}",
                             gnorm=f"{rec['grad_norm'] if rec['grad_norm'] is not None else nan:.3g}",
                             skipped=state.nan_skips, masked=rec["masked"])
-            if cfg.checkpoint_every and state.step % cfg.checkpoint_every == 0:
+            if cfg.checkpoint.every and state.step % cfg.checkpoint.every == 0:
                 save_checkpoint(ck, state, cfg)
     finally:
         bar.close()
     if new > 1:  # no recompilation across steps (also checked after every step above)
-        assert _traces(vg) == traces1, "value_and_grad recompiled across steps"
-        c = _cache_size(vg)
+        assert traces(vg) == traces1, "value_and_grad recompiled across steps"
+        c = cache_size(vg)
         assert c is None or cache1 is None or c == cache1, "value_and_grad recompiled across steps"
     save_checkpoint(ck, state, cfg)
     summary = {"name": cfg.name, "out_dir": str(out), "steps": state.step, "new_steps": new,
                "resumed_from": resumed_from, "nan_skips": state.nan_skips,
                "first_call_s": compile_s, "wall_s": time.perf_counter() - t_start,
-               "traces": _traces(vg) - traces0, "checkpoint": str(ck)}
-    if max_new_steps is not None and state.step < cfg.steps:
+               "traces": traces(vg) - traces0, "checkpoint": str(ck)}
+    if max_new_steps is not None and state.step < cfg.optimizer.steps:
         summary["interrupted"] = True
         return summary
 
     u_sel, step_sel = select_params(cfg, state)
-    _write_json(out / "history.json", {"config": cfg.raw, "digest": cfg.digest(),
-                                       "grad_rollout_factor": cfg.grad_rollout_factor,
+    write_json_clean(out / "history.json", {"config": cfg.raw, "digest": cfg.digest(),
+                                       "grad_rollout_factor": cfg.baseline.grad_rollout_factor,
                                        "nan_skips": state.nan_skips, "history": state.history,
                                        "final_u": {n: float(v) for n, v in state.u.items()},
-                                       "selected": {"step": step_sel, "rule": cfg.select,
+                                       "selected": {"step": step_sel, "rule": cfg.optimizer.select,
                                                     "u": {n: float(v) for n, v in u_sel.items()}}})
     if state.history:
         plot_learning_curves(state.history, out / "learning_curves.png")
-    write_tuned_schedule(out / TUNED, cfg, u_sel, note=f" (step {step_sel}, rule {cfg.select})")
-    tuned = C.load_config(out / TUNED).params.schedule
+    write_tuned_schedule(out / TUNED, cfg, u_sel, note=f" (step {step_sel}, rule {cfg.optimizer.select})")
+    tuned = load_config(out / TUNED).params.schedule
     summary.update(tuned_schedule=str(out / TUNED),
                    tuned={n: float(getattr(tuned, n)) for n in cfg.params.names},
                    selected_step=step_sel,
                    final_loss=state.history[-1]["loss"] if state.history else None)
-    if cfg.n_heldout > 0:
+    if cfg.heldout.n > 0:
         t0 = time.perf_counter()
         ho = heldout_set(cfg)
         ev = evaluate(cfg, {"before": cfg.run.params.schedule, "after": tuned}, ho)
         heldout = {
-            "n": cfg.n_heldout, "seed": cfg.seed_heldout, "duration_s": cfg.heldout_duration, "tau": 0.0,
+            "n": cfg.heldout.n, "seed": cfg.heldout.seed, "duration_s": cfg.heldout.duration, "tau": 0.0,
             "criterion": "binary survival (metrics.FallCriteria, DESIGN §6.6)",
-            "fall": dataclasses.asdict(cfg.run.fall), "scenarios": batch_to_dict(ho),
+            "fall": dataclasses.asdict(cfg.run.fall), "scenarios": ho.to_dict(),
             "before": {"label": f"base schedule ({cfg.base})", **ev["before"]},
             "after": {"label": f"tuned ({TUNED})", **ev["after"]}}
-        _write_json(out / "heldout.json", heldout)
+        write_json_clean(out / "heldout.json", heldout)
         plot_heldout_map(heldout, out / "heldout_map.png")
         summary.update(heldout_survival_before=ev["before"]["survival"],
                        heldout_survival_after=ev["after"]["survival"], heldout_s=time.perf_counter() - t0)
         log(f"tune: held-out survival {ev['before']['survival']:.3f} (base) -> "
-            f"{ev['after']['survival']:.3f} (tuned) on {cfg.n_heldout} scenarios")
+            f"{ev['after']['survival']:.3f} (tuned) on {cfg.heldout.n} scenarios")
     else:
-        _write_json(out / "heldout.json", {"n": 0, "skipped": "heldout.n = 0"})
+        write_json_clean(out / "heldout.json", {"n": 0, "skipped": "heldout.n = 0"})
     from hoap2_mjx.engine import provenance
 
     summary["provenance"] = provenance()
-    _write_json(out / "summary.json", summary)
+    write_json_clean(out / "summary.json", summary)
     return summary
