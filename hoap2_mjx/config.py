@@ -5,7 +5,8 @@ Layout of a run config (every table and key optional; defaults = the obstacle wi
     name = "paper_obstacle"            # free text
     description = "..."                # free text
     [sim]                    duration [s], record_every [steps]
-    [scenario]               any `scenario.Scenario` field
+    [scenario]               plant = one of scenario.PLANTS, plus any `scenario.Scenario` field
+                             (an override; motor limits: a number or "none" = no limit)
     [controller.step]        any `controller.params.StepParams` field
     [controller.swing]       any `SwingGains` field
     [controller.hold]        any `HoldGains` field
@@ -46,7 +47,7 @@ from hoap2_mjx.controller import schedule
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.metrics import FallCriteria
-from hoap2_mjx.scenario import Scenario
+from hoap2_mjx.scenario import DEFAULT_PLANT, PLANTS, Scenario, plant
 from hoap2_mjx.schema import ConfigError, fail, field_specs
 
 DEFAULT_DT = 0.001  # s; the MJCF's <option timestep> (tests/test_config.py checks they agree)
@@ -67,6 +68,8 @@ DEFAULT_PRESET = "paper_obstacle"
 SIM_FIELDS = (
     ("duration", float, 2.5, "s", "simulated time (the horizon is rounded up to a multiple of record_every)"),
     ("record_every", int, 10, "steps", "keep the recorded signals every k steps"),
+    ("iterations", int, 1, "-", "Newton iterations of MuJoCo's constraint solver per step (the MJCF's 1; "
+     "static: another value recompiles)"),
 )
 TOP_FIELDS = (
     ("name", str, "", "-", "free-text name of the run (default: the file's stem)"),
@@ -95,6 +98,9 @@ def _build_schema() -> schema.Schema:
         if cls is GainSchedule:  # overrides on top of a preset: absent = the preset's value
             fields = s.dataclass_fields(path, cls, overrides=True)
             fields["preset"] = (Literal[tuple(PRESETS)], DEFAULT_PRESET)
+        elif cls is Scenario:  # overrides on top of a named plant: absent = the plant's value
+            fields = s.dataclass_fields(path, cls, overrides=True)
+            fields["plant"] = (Literal[tuple(PLANTS)], DEFAULT_PLANT)
         else:
             fields = s.dataclass_fields(path, cls)
         section_models[sec] = s.model(path, fields)
@@ -127,6 +133,7 @@ class RunConfig:
     description: str = ""
     duration: float = 2.5  # s
     record_every: int = 10  # steps
+    iterations: int = 1  # Newton iterations per step (static)
     scenario: Scenario = dataclasses.field(default_factory=Scenario)
     params: ControllerParams = dataclasses.field(default_factory=ControllerParams)
     options: ControllerOptions = dataclasses.field(default_factory=ControllerOptions)
@@ -143,7 +150,7 @@ class RunConfig:
         from hoap2_mjx.rollout import RolloutSpec  # lazy: no import cycle if rollout uses config
 
         return RolloutSpec(horizon=self.horizon(dt), record_every=self.record_every, remat=remat,
-                           opts=self.options)
+                           opts=self.options, iterations=self.iterations)
 
     def to_dict(self) -> dict:
         """Plain JSON- (and TOML-) able dict in the file layout; `from_dict` inverts it."""
@@ -152,9 +159,15 @@ class RunConfig:
         preset = next((n for n, f in PRESETS.items() if f() == self.params.schedule), None)
         if preset is not None:  # informative only: every schedule field is written anyway
             ctrl["schedule"] = {"preset": preset, **ctrl["schedule"]}
+        scen = schema.plain(self.scenario)
+        plant_name = next((n for n, fields in PLANTS.items()
+                           if all(getattr(self.scenario, k) == v for k, v in fields.items())), None)
+        if plant_name is not None:  # informative only, as the schedule preset
+            scen = {"plant": plant_name, **scen}
         return {"name": self.name, "description": self.description,
-                "sim": {"duration": float(self.duration), "record_every": int(self.record_every)},
-                "scenario": schema.plain(self.scenario), "controller": ctrl,
+                "sim": {"duration": float(self.duration), "record_every": int(self.record_every),
+                        "iterations": int(self.iterations)},
+                "scenario": scen, "controller": ctrl,
                 "options": schema.plain(self.options), "fall": schema.plain(self.fall)}
 
     @classmethod
@@ -164,7 +177,8 @@ class RunConfig:
 
 def _flat(cfg: RunConfig) -> dict[str, Any]:
     """"section.key" -> value of every constrained field."""
-    flat = {"sim.duration": cfg.duration, "sim.record_every": cfg.record_every}
+    flat = {"sim.duration": cfg.duration, "sim.record_every": cfg.record_every,
+            "sim.iterations": cfg.iterations}
     for sec in SECTIONS:
         parts = sec.split(".")
         obj = getattr(cfg.params, parts[1]) if parts[0] == "controller" else getattr(cfg, sec)
@@ -210,13 +224,19 @@ def parse_config(data: Mapping, source: str = "<dict>", *, dt: float = DEFAULT_D
     cfg = RunConfig(
         name=m.name if m.name is not None else default_name,
         description=m.description or "",
-        duration=float(m.sim.duration), record_every=m.sim.record_every,
-        scenario=Scenario(**m.scenario.model_dump()), params=ControllerParams(**ctrl),
+        duration=float(m.sim.duration), record_every=m.sim.record_every, iterations=m.sim.iterations,
+        scenario=_scenario_of(m.scenario.model_dump()), params=ControllerParams(**ctrl),
         options=options, fall=FallCriteria(**m.fall.model_dump()))
     msgs = check_constraints(cfg, dt)
     if msgs:
         fail(source, msgs)
     return cfg
+
+
+def _scenario_of(values: dict) -> Scenario:
+    """The named plant with the given (non-None) field overrides."""
+    name = values.pop("plant")
+    return plant(name, **{k: v for k, v in values.items() if v is not None})
 
 
 def packaged_configs() -> list[str]:

@@ -14,6 +14,7 @@ from typing import Any
 
 from hoap2_mjx.config import (CONSTRAINTS, DEFAULT_DT, DEFAULT_PRESET, DERIVED, PRESETS, SECTIONS, SIM_FIELDS,
                               TOP_FIELDS, GainSchedule)
+from hoap2_mjx.scenario import DEFAULT_PLANT, PLANTS, Scenario
 from hoap2_mjx.schema import field_specs
 
 # Units and meanings of the dataclass fields, keyed "section.key". A test fails if a field has
@@ -26,6 +27,12 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "scenario.contact_timeconst": ("s", "contact solref time constant"),
     "scenario.contact_dampratio": ("-", "contact solref damping ratio"),
     "scenario.torso_mass_scale": ("-", "plant torso mass and inertia multiplier (the controller keeps nominal)"),
+    "scenario.torque_limit": ("N m", 'motor torque limit of every joint; "none" = no limit (the authors\' plant)'),
+    "scenario.torque_limit_legs": ("N m", 'motor limit of the 12 leg joints (min with torque_limit); "none" = no limit'),
+    "scenario.torque_limit_arms": ("N m", 'motor limit of shoulders, elbows, wrists (min with torque_limit); "none" = no limit'),
+    "scenario.torque_limit_torso": ("N m", 'motor limit of waist and neck (min with torque_limit); "none" = no limit'),
+    "scenario.armature": ("kg m²", "rotor inertia of every hinge (the MJCF's 5e-4)"),
+    "scenario.joint_damping": ("N m s/rad", "viscous damping of every hinge (the MJCF has none)"),
     "controller.step.t_start": ("s", "step start"),
     "controller.step.duration": ("s", "step duration T_step"),
     "controller.step.length": ("m", "step length along +x"),
@@ -64,6 +71,7 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "controller.schedule.D_theta": ("1/s", "joint velocity damping D_θ of the null space (eq. 30)"),
     "controller.schedule.tau": ("s", "phase gate temperature; 0 = exact phase boundaries"),
     "options.dcm_gi_index": ("-", '"dcm" (measured DCM) or "vrp" (reference VRP): index point of the DCM-GI support share'),
+    "options.momentum_reference": ("-", '"crb" (the authors\' CRB rate, seed eq. 8) or "whole_body": angular momentum rate DCM-GI receives in the damper window'),
     "options.torque": ("-", '"exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32)'),
     "options.hold_extra_joints": ("-", "hold waist, wrists and neck with the top-priority joint PD"),
     "options.priority": ("-", '"hierarchical" (strict priority, eq. 21) or "stacked"'),
@@ -103,6 +111,9 @@ def config_reference_markdown() -> str:
         if cls is GainSchedule:
             rows.append((sec, "preset", _fmt(DEFAULT_PRESET), "-",
                          "base schedule (" + ", ".join(PRESETS) + "); the keys below override it"))
+        if cls is Scenario:
+            rows.append((sec, "plant", _fmt(DEFAULT_PLANT), "-",
+                         "named plant (" + ", ".join(PLANTS) + "); the keys below override it"))
         for name, _, default in field_specs(cls):
             unit, doc = FIELD_DOCS[f"{sec}.{name}"]
             rows.append((sec, name, _fmt(default), unit, doc))

@@ -46,6 +46,20 @@ def none_string(v: Any) -> Any:
     return None if isinstance(v, str) and v.strip().lower() == "none" else v
 
 
+def none_inf(v: Any) -> Any:
+    return math.inf if isinstance(v, str) and v.strip().lower() == "none" else v
+
+
+def is_unbounded(tp: Any, default: Any) -> bool:
+    """A float field whose default is inf (a limit that may be absent): "none" = inf."""
+    return tp is float and isinstance(default, float) and math.isinf(default)
+
+
+# a float that may be inf, written "none" (a limit that is absent); NaN is caught by the rows
+UNBOUNDED = typing.Annotated[StrictFloat, pydantic.types.AllowInfNan(True), BeforeValidator(none_inf)]
+Limit = typing.NewType("Limit", float)  # a field type: such a float ("none" = inf), e.g. in lists
+
+
 def is_optional(tp: Any, inner: Any = float) -> bool:
     return typing.get_origin(tp) in (typing.Union, types.UnionType) and \
         set(typing.get_args(tp)) == {inner, type(None)}
@@ -55,6 +69,8 @@ def annotation(tp: Any, default: Any) -> Any:
     """Pydantic annotation of a dataclass field: numbers/bools/strings strict (TOML is typed:
     "1.0" or true is not a number), an int is accepted for a float, a list for a tuple, "none"
     for an optional float; `X | None` optional; Literal, Mapping and Any pass through."""
+    if is_unbounded(tp, default):
+        return UNBOUNDED
     if tp is float:
         return StrictFloat
     if tp is bool:
@@ -69,8 +85,10 @@ def annotation(tp: Any, default: Any) -> Any:
         inner = [a for a in typing.get_args(tp) if a is not type(None)]
         if len(inner) == 1:
             return Optional[annotation(inner[0], None)]
-    if typing.get_origin(tp) is list and typing.get_args(tp) == (float,):
-        return list[StrictFloat]
+    if tp is Limit:
+        return UNBOUNDED
+    if typing.get_origin(tp) is list and typing.get_args(tp) in ((float,), (Limit,)):
+        return list[annotation(typing.get_args(tp)[0], None)]
     if tp is tuple and isinstance(default, tuple) and all(isinstance(x, float) for x in default):
         return tuple[(StrictFloat,) * len(default)]  # length from the default
     if typing.get_origin(tp) is typing.Literal or tp is Any or typing.get_origin(tp) in (dict, Mapping):
@@ -163,9 +181,9 @@ class Schema:
             if isinstance(default, tuple):  # report the whole list against its length
                 return (f"'{key(loc[:n])}': expected a list of {len(default)} finite numbers, "
                         f"got {got(lookup(raw, loc[:n]))}")
-            if "list[float]" in str(tp):
+            if "list[" in str(tp):
                 return f"'{key(loc[:n])}': expected a list of finite numbers, got {got(lookup(raw, loc[:n]))}"
-            if is_optional(tp) and typ in ("float_type", "float_parsing"):
+            if (is_optional(tp) or is_unbounded(tp, default)) and typ in ("float_type", "float_parsing"):
                 return f"'{key(loc)}': expected a number or \"none\", got {got(inp)}"
             break
         if typ in EXPECTED:
@@ -333,7 +351,7 @@ def plain(obj: Any) -> dict:
         v = getattr(obj, name)
         if dataclasses.is_dataclass(v):
             out[name] = plain(v)
-        elif v is None:
+        elif v is None or (tp is float and math.isinf(v)):
             out[name] = "none"
         elif isinstance(v, tuple):
             out[name] = [float(x) for x in v]

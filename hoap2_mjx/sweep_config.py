@@ -32,7 +32,9 @@ from pydantic import StrictStr
 
 from hoap2_mjx import cases, constraints, schema
 from hoap2_mjx.config import DEFAULT_DT, DEFAULT_PRESET, PRESETS, RunConfig, check_constraints, load_config, parse_config
+from hoap2_mjx.controller.params import ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
+from hoap2_mjx.scenario import Scenario
 from hoap2_mjx.schema import ConfigError, fail
 
 
@@ -71,6 +73,14 @@ def _schedule_schema() -> schema.Schema:
 
 FILE_SCHEMA = schema.Schema.of(SweepFile)
 AXIS_SCHEMA = schema.Schema.of(AxisTable)
+@dataclasses.dataclass(frozen=True)
+class LimitAxisTable(AxisTable):
+    """An [axes] entry of a limit (a field whose default is inf): "none" = no limit."""
+
+    values: list[schema.Limit] | None = None
+
+
+LIMIT_AXIS_SCHEMA = schema.Schema.of(LimitAxisTable)
 SCHEDULE_SCHEMA = _schedule_schema()
 
 
@@ -123,7 +133,12 @@ def _axis(key: str, raw: Any, base: RunConfig, src: str, dt: float) -> tuple[Axi
         full = cases.resolve(key)
     except cases.CaseKeyError as e:
         fail(src, f"axis {e}")
-    table = AXIS_SCHEMA.validate(raw if isinstance(raw, dict) else {"values": raw}, src, ("axes", key))
+    unbounded = np.isinf(cases.base_value(base.params, base.scenario, full)) or \
+        np.isinf(cases.base_value(ControllerParams(), Scenario(), full))
+    table = (LIMIT_AXIS_SCHEMA if unbounded else AXIS_SCHEMA).validate(
+        raw if isinstance(raw, dict) else {"values": raw}, src, ("axes", key))
+    if table.values is not None and any(np.isnan(v) for v in table.values):
+        fail(src, f"'axes.{key}.values': expected a list of finite numbers, got {schema.got(table.values)}")
     if table.values is not None:
         vals = list(table.values)
     elif None in (table.start, table.stop, table.num):
