@@ -4,6 +4,7 @@ Both run the same model, contacts and solver settings in the same process, batch
 inside a `lax.scan`; the bare step applies a joint PD (a few flops) so that it is a standing
 robot, not a free fall. Reports steps/s (= batch × steps / wall time, after compilation),
 compile times, the ratio closed-loop / bare, and peak device memory when the backend has it.
+The controller options (solver, priority, ...) are an argument and are recorded in the result.
 """
 
 from __future__ import annotations
@@ -15,11 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from hoap2_mjx import metrics as Mt
-from hoap2_mjx import rollout as R
-from hoap2_mjx import scenario as S
-from hoap2_mjx.controller import params as P
+from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.engine import Engine, provenance
+from hoap2_mjx.metrics import FallCriteria
+from hoap2_mjx.rollout import RolloutSpec
+from hoap2_mjx.scenario import Scenario
+from hoap2_mjx.schema import plain
 
 
 def _peak_memory():
@@ -59,22 +61,23 @@ def bare_step_fn(eng: Engine, steps: int):
     return jax.jit(jax.vmap(one))
 
 
-def closed_loop_fn(eng: Engine, steps: int):
-    spec = R.RolloutSpec(horizon=steps)
+def closed_loop_fn(eng: Engine, steps: int, opts: ControllerOptions = ControllerOptions()):
+    spec = RolloutSpec(horizon=steps, opts=opts)
     f = eng.batched(spec)
-    return lambda p, sc: f(p, sc, Mt.FallCriteria())["survived"]
+    return lambda p, sc: f(p, sc, FallCriteria())["survived"]
 
 
-def run_bench(batch_sizes=(64,), steps=200, repeats=2, log=print) -> dict:
+def run_bench(batch_sizes=(64,), steps=200, repeats=2, log=print,
+              opts: ControllerOptions = ControllerOptions()) -> dict:
     eng = Engine.get()
     rows = []
     for B in batch_sizes:
         qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (B, 1))
         bare = bare_step_fn(eng, steps)
         c_bare, t_bare = _time(bare, qpos, repeats=repeats)
-        params = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), P.ControllerParams())
-        scen = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), S.Scenario())
-        closed = closed_loop_fn(eng, steps)
+        params = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), ControllerParams())
+        scen = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), Scenario())
+        closed = closed_loop_fn(eng, steps, opts)
         c_cl, t_cl = _time(closed, params, scen, repeats=repeats)
         row = {"batch": B, "steps": steps,
                "bare_steps_per_s": B * steps / t_bare, "closed_loop_steps_per_s": B * steps / t_cl,
@@ -85,4 +88,4 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=2, log=print) -> dict:
         log(f"batch {B:6d}: closed loop {row['closed_loop_steps_per_s']:12,.0f} steps/s   "
             f"bare {row['bare_steps_per_s']:12,.0f} steps/s   ratio {row['ratio_closed_over_bare']:.2f}   "
             f"compile {row['compile_closed_loop_s']:.1f}/{row['compile_bare_s']:.1f} s")
-    return {"rows": rows, "provenance": provenance()}
+    return {"rows": rows, "options": plain(opts), "provenance": provenance()}

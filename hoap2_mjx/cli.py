@@ -6,7 +6,9 @@
     hoap2-mjx plot DIR [--select axis=value]     maps of a finished sweep
     hoap2-mjx bench [--batch N ...]              closed loop vs bare mjx.step throughput
     hoap2-mjx render DIR --select axis=value     re-run sweep cells and render a video
-    hoap2-mjx tune [CONFIG] [--out DIR]          gradient tuning of the schedule (resumable)
+    hoap2-mjx tune [train] [CONFIG] [--out DIR]  gradient tuning of the schedule (resumable)
+    hoap2-mjx tune compare CONFIG --out DIR      CMA-ES / random search at the gradient's budget
+    hoap2-mjx tune bench-grad CONFIG             gradient-step cost, rollout-cost factor, memory
 
 Exit codes: 0 ok; 2 usage error (click) or invalid config/sweep file (one-line message naming
 the key); 3 rendering unavailable (the other outputs are still written; the message on stderr
@@ -15,8 +17,6 @@ says what to install); 130 interrupted (completed sweep chunks are kept: --resum
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import sys
 import textwrap
@@ -24,12 +24,10 @@ from pathlib import Path
 
 import click
 
-# render first: it sets MUJOCO_GL before mujoco is imported.
-# mujoco.mjx prints "Failed to import warp" to stdout on import when warp-lang is absent (the
-# optional Warp backend); keep stdout for the command's own output.
-with contextlib.redirect_stdout(io.StringIO()):
-    from hoap2_mjx import render  # noqa: I001  (first: sets MUJOCO_GL)
-    from hoap2_mjx import model as model_lib
+# render first: it sets MUJOCO_GL before mujoco is imported. (The package's __init__ keeps
+# mujoco.mjx's "Failed to import warp" message off the terminal.)
+from hoap2_mjx import render  # noqa: I001  (first: sets MUJOCO_GL)
+from hoap2_mjx import model as model_lib
 
 EXIT_RENDER_UNAVAILABLE = 3
 
@@ -145,9 +143,8 @@ def _load_or_exit(load, source: str):
 @click.option("--no-snapshots", is_flag=True, help="Skip the snapshot strip.")
 def simulate_cmd(config: str, out_dir: Path | None, compare: bool, video: bool, no_snapshots: bool) -> None:
     """Run one rollout of CONFIG (a name in configs/ or a TOML path)."""
-    with contextlib.redirect_stdout(sys.stderr):
-        from hoap2_mjx import config as config_lib
-        from hoap2_mjx import simulate as sim_lib
+    from hoap2_mjx import config as config_lib
+    from hoap2_mjx import simulate as sim_lib
     cfg = _load_or_exit(config_lib.load_config, config)
     out_dir = out_dir or Path("out/simulate") / cfg.name
     click.echo(f"simulating {cfg.name} ({cfg.duration} s) -> {out_dir}")
@@ -170,9 +167,8 @@ def simulate_cmd(config: str, out_dir: Path | None, compare: bool, video: bool, 
 @click.option("--no-plot", is_flag=True, help="Do not draw the maps at the end.")
 def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool) -> None:
     """Run the survival-map sweep SWEEP_FILE (a name in sweeps/ or a TOML path)."""
-    with contextlib.redirect_stdout(sys.stderr):
-        from hoap2_mjx import config as config_lib
-        from hoap2_mjx import maps, sweep
+    from hoap2_mjx import config as config_lib
+    from hoap2_mjx import maps, sweep
     sw = _load_or_exit(sweep.load_sweep, sweep_file)
     out_dir = out_dir or Path("out/sweep") / sw.name
     click.echo(f"sweep {sw.name}: {sw.n_cells} rollouts ({' x '.join(map(str, sw.shape))}) in "
@@ -198,8 +194,7 @@ def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool
               help="Output folder (default SWEEP_DIR/maps).")
 def plot_cmd(sweep_dir: Path, x_axis, y_axis, select, out_dir) -> None:
     """Draw survival / difference / time-to-fall / peak-|l_C| maps of a finished sweep."""
-    with contextlib.redirect_stdout(sys.stderr):
-        from hoap2_mjx import maps, sweep
+    from hoap2_mjx import maps, sweep
     if not (sweep_dir / "results.nc").exists():
         _config_error(f"{sweep_dir}: no results.nc (sweep not finished? run `hoap2-mjx sweep ... --resume`)")
     try:
@@ -220,8 +215,7 @@ def plot_cmd(sweep_dir: Path, x_axis, y_axis, select, out_dir) -> None:
 @click.option("--camera", type=click.Choice(["side", "front"]), default="side", show_default=True)
 def render_cmd(sweep_dir: Path, select, out_path, camera) -> None:
     """Re-run cells of a finished sweep from their scenario and render them to mp4 / GIF."""
-    with contextlib.redirect_stdout(sys.stderr):
-        from hoap2_mjx import maps, replay
+    from hoap2_mjx import maps, replay
     try:
         sel = maps.parse_select(select)
         path = replay.render_cells(sweep_dir, sel, out_path or sweep_dir / "render.mp4", camera=camera,
@@ -234,8 +228,40 @@ def render_cmd(sweep_dir: Path, select, out_path, camera) -> None:
     click.echo(f"wrote {path}")
 
 
-@main.command("tune")
-@click.argument("config", default="configs/tune_default.toml")
+class _DefaultCommandGroup(click.Group):
+    """A group whose first argument may be left out: `tune CONFIG` = `tune train CONFIG`."""
+
+    default_command = "train"
+
+    def parse_args(self, ctx, args):
+        if not args or (args[0] not in self.commands and args[0] not in ("-h", "--help")):
+            args = [self.default_command, *args]
+        return super().parse_args(ctx, args)
+
+
+def _tune_jobs(run):
+    """Run a tune job: a bad config is exit 2, an interrupt 130 (the checkpoint is kept)."""
+    from hoap2_mjx.config import ConfigError
+
+    try:
+        return run()
+    except (ConfigError, FileNotFoundError) as exc:
+        _config_error(exc)
+    except KeyboardInterrupt:
+        click.echo("interrupted; continue with --resume", err=True)
+        sys.exit(130)
+
+
+@main.group("tune", cls=_DefaultCommandGroup)
+def tune_group() -> None:
+    """Tune the gain schedule through the simulation (`tune CONFIG` = `tune train CONFIG`).
+
+    CONFIG is a tune file (a TOML path or a packaged name: tune_default, tune_gpu).
+    """
+
+
+@tune_group.command("train")
+@click.argument("config", default="tune_default")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/tune"), show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.npz.")
@@ -243,34 +269,76 @@ def render_cmd(sweep_dir: Path, select, out_path, camera) -> None:
               help="Then run the gradient-free baselines (CMA-ES, random) at the same budget.")
 def tune_cmd(config: str, out_dir: Path, resume: bool, with_compare: bool) -> None:
     """Tune D_ω, the damping window and the post-impact gains by gradient descent."""
-    with contextlib.redirect_stdout(sys.stderr):
-        from hoap2_mjx import config as config_lib
-        from hoap2_mjx import tune
-    try:
-        summary = tune.train(config, out_dir, resume=resume, log=lambda m: click.echo(m, err=True))
+    from hoap2_mjx import tune
+
+    log = lambda m: click.echo(m, err=True)
+
+    def run():
+        summary = tune.train(config, out_dir, resume=resume, log=log)
         if with_compare:
-            tune.compare(config, out_dir, log=lambda m: click.echo(m, err=True))
-    except (config_lib.ConfigError, FileNotFoundError) as exc:
-        _config_error(exc)
-    except KeyboardInterrupt:
-        click.echo(f"interrupted; continue with --resume (checkpoint in {out_dir})", err=True)
-        sys.exit(130)
+            tune.compare(config, out_dir, log=log)
+        return summary
+
+    summary = _tune_jobs(run)
     click.echo(json.dumps({k: v for k, v in summary.items() if not isinstance(v, (list, dict))},
                           indent=2, default=str))
+
+
+@tune_group.command("compare")
+@click.argument("config", default="tune_default")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/tune"), show_default=True,
+              help="The gradient run's folder (trained first if it has no history.json).")
+@click.option("--factor-from", "factor_from", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="A bench_grad.json (from `tune bench-grad`): its measured factor is recorded.")
+def tune_compare_cmd(config: str, out_dir: Path, factor_from: Path | None) -> None:
+    """CMA-ES and random search at the gradient run's rollout budget; compare.json/.md/.png."""
+    from hoap2_mjx import tune
+
+    factor = json.loads(factor_from.read_text()).get("factor") if factor_from else None
+    res = _tune_jobs(lambda: tune.compare(config, out_dir, measured_factor=factor,
+                                          log=lambda m: click.echo(m, err=True)))
+    for row in res["table"]:
+        click.echo(f"{row['method']:>8}: held-out survival {row['heldout_survival']:.3f} "
+                   f"({row['spent']:g} rollouts)")
+    click.echo(f"wrote {out_dir / 'compare.json'}")
+
+
+@tune_group.command("bench-grad")
+@click.argument("config", default="tune_default")
+@click.option("--batch", type=int, default=None, help="Scenarios per step (default: train.batch).")
+@click.option("--repeats", type=int, default=2, show_default=True)
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/tune"), show_default=True)
+def tune_bench_grad_cmd(config: str, batch: int | None, repeats: int, out_dir: Path) -> None:
+    """Time one gradient step vs one forward call (the rollout-cost factor); bench_grad.json."""
+    from hoap2_mjx import tune
+    from hoap2_mjx.engine import write_json
+
+    res = _tune_jobs(lambda: tune.bench_grad_step(config, batch=batch, repeats=repeats, log=click.echo))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "bench_grad.json", res)
+    click.echo(f"wrote {out_dir / 'bench_grad.json'}")
 
 
 @main.command("bench")
 @click.option("--batch", "batches", type=int, multiple=True, default=(64,), show_default=True,
               help="Batch sizes (repeatable), e.g. --batch 1024 --batch 8192.")
 @click.option("--steps", type=int, default=200, show_default=True, help="Steps per timed call.")
+@click.option("--solver", type=click.Choice(["unrolled", "xla"]), default="unrolled", show_default=True,
+              help="Cholesky of the controller's small solves (options.solver).")
+@click.option("--priority", type=click.Choice(["hierarchical", "stacked"]), default="hierarchical",
+              show_default=True, help="Task priority (options.priority).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
-def bench_cmd(batches, steps, out_dir) -> None:
+def bench_cmd(batches, steps, solver, priority, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
-    with contextlib.redirect_stdout(sys.stderr):
-        from hoap2_mjx import bench
-        from hoap2_mjx.engine import write_json
-    res = bench.run_bench(batches, steps, log=click.echo)
+    from hoap2_mjx import bench
+    from hoap2_mjx.controller.params import ControllerOptions
+    from hoap2_mjx.engine import write_json
+
+    res = bench.run_bench(batches, steps, log=click.echo,
+                          opts=ControllerOptions(solver=solver, priority=priority))
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "bench.json", res)
     click.echo(f"device {res['provenance']['device']}; wrote {out_dir / 'bench.json'}")

@@ -1,8 +1,10 @@
-"""Units and meanings of every run-config key, and the Markdown reference generated from them.
+"""Units and meanings of every key of the three config file kinds (run, sweep, tune), and the
+Markdown reference generated from them.
 
-Documentation only (no validation: that is `hoap2_mjx.config`). The keys, types and defaults come
-from the config dataclasses; this module adds the unit and meaning of each (FIELD_DOCS; a test
-fails when a field has no entry or an entry has no field) and renders the table:
+Documentation only (no validation: that is `hoap2_mjx.schema` with `config`, `sweep_config`,
+`tune.config`). The keys, types and defaults come from the dataclasses of each file kind; this
+module adds the unit and meaning of each (FIELD_DOCS, SWEEP_DOCS, TUNE_DOCS; a test fails when
+a field has no entry or an entry has no field) and renders the tables:
 
     python -m hoap2_mjx.config_reference > docs/config_reference.md
 """
@@ -12,8 +14,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from hoap2_mjx.config import (CONSTRAINTS, DEFAULT_DT, DEFAULT_PRESET, DERIVED, PRESETS, SECTIONS, SIM_FIELDS,
-                              TOP_FIELDS, GainSchedule)
+from hoap2_mjx import constraints, sweep_config
+from hoap2_mjx.config import DEFAULT_DT, DEFAULT_PRESET, PRESETS, SECTIONS, SIM_FIELDS, TOP_FIELDS, GainSchedule
+from hoap2_mjx.tune import config as tune_config
 from hoap2_mjx.scenario import DEFAULT_PLANT, PLANTS, Scenario
 from hoap2_mjx.schema import field_specs
 
@@ -72,6 +75,7 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "controller.schedule.tau": ("s", "phase gate temperature; 0 = exact phase boundaries"),
     "options.dcm_gi_index": ("-", '"dcm" (measured DCM) or "vrp" (reference VRP): index point of the DCM-GI support share'),
     "options.momentum_reference": ("-", '"crb" (the authors\' CRB rate, seed eq. 8) or "whole_body": angular momentum rate DCM-GI receives in the damper window'),
+    "options.solver": ("-", '"unrolled" (Cholesky as static vector steps) or "xla" (cho_factor / cho_solve): the small SPD solves of the controller'),
     "options.torque": ("-", '"exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32)'),
     "options.hold_extra_joints": ("-", "hold waist, wrists and neck with the top-priority joint PD"),
     "options.priority": ("-", '"hierarchical" (strict priority, eq. 21) or "stacked"'),
@@ -86,6 +90,63 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "fall.final_speed": ("m/s", "CoM speed bound at the end (settled)"),
 }
 
+
+# Sweep files (sweep_config.SweepFile, AxisTable; [schedules] entries: preset / file + any
+# controller.schedule key).
+SWEEP_DOCS: dict[str, tuple[str, str]] = {
+    "name": ("-", "name of the sweep (default: the file's stem)"),
+    "description": ("-", "free-text description"),
+    "base": ("-", "run config the cells start from (packaged name or path)"),
+    "chunk_size": ("rollouts", "rollouts per compiled call (a multiple of the local devices)"),
+    "duration": ("s", "overrides the base config's sim.duration (absent: the base's)"),
+    "axes": ("-", "case key = [values] or { values = [...] } or { start, stop, num } (np.linspace); "
+             "any float leaf of scenario.* or controller.*; options.*, fall.*, sim.* are refused (recompile); "
+             'a motor limit axis may hold "none"'),
+    "schedules": ("-", "name = { preset = ... } or { file = tuned_schedule.toml } plus controller.schedule "
+                  "overrides; a \"schedule\" dimension (absent: the base schedule)"),
+}
+# Tune files (tune.config.TuneFile and its section dataclasses), "section.key".
+TUNE_DOCS: dict[str, tuple[str, str]] = {
+    "name": ("-", "name of the study (default: the file's stem)"),
+    "description": ("-", "free-text description"),
+    "base": ("-", "run config the schedule starts from (packaged name or path, relative to this file)"),
+    "tau": ("s", "gate temperature of the training rollouts (>= 3 dt; held-out uses 0)"),
+    "tau_final": ("s", 'anneal tau geometrically to this over the steps (absent: = tau; needs select = "last")'),
+    "duration": ("s", "training horizon (absent: the base config's sim.duration)"),
+    "base_override": ("-", "tables merged into the base run config (same keys as a run config)"),
+    "scenarios": ("-", "case key = [lo, hi], sampled uniformly (lo = hi: fixed); any float leaf of "
+                  "scenario.* or controller.*, or an unambiguous last part (descent); absent: "
+                  "tune.DEFAULT_SCENARIOS; keys not listed keep the base value"),
+    "params": ("-", "tuned controller.schedule field = [lo, hi] (sigmoid bounds) or true (DEFAULT_BOUNDS); "
+               "absent: the damper window and post-impact gains"),
+    "train.n": ("-", "training scenarios"),
+    "train.seed": ("-", "seed of the training scenarios"),
+    "train.batch": ("-", "scenarios per Adam step (0 = all train.n)"),
+    "heldout.n": ("-", "held-out scenarios (0 = skip)"),
+    "heldout.seed": ("-", "seed of the held-out scenarios (!= train.seed)"),
+    "heldout.duration": ("s", "held-out horizon (absent: the base config's)"),
+    "heldout.chunk": ("rollouts", "rollouts per compiled call of the held-out evaluation"),
+    "weights.tilt": ("-", "weight of the torso tilt cost ((1 - R_zz)/(1 - cos 45°))²"),
+    "weights.height": ("-", "weight of the soft torso-height hinge"),
+    "weights.lC_post": ("-", "weight of |l_C|² after touchdown"),
+    "weights.dcm_err": ("-", "weight of the DCM error |r_X - r_X,des|²"),
+    "weights.cop": ("-", "weight of the soft CoP-margin penalty"),
+    "weights.torque": ("-", "weight of the torque excess Σ relu(|τ| - τ_max)²"),
+    "weights.arm": ("-", "weight of the arm excursion (regulariser)"),
+    "objective.transform": ("-", '"none" or "log1p" of each case\'s weighted cost'),
+    "objective.mask_nonfinite": ("-", "leave cases with a non-finite loss or gradient out of the mean"),
+    "objective.case_clip_norm": ("-", "clip each case's gradient norm before the mean (0 = off)"),
+    "optimizer.lr": ("-", "Adam learning rate (in the unconstrained u)"),
+    "optimizer.clip_norm": ("-", "global gradient-norm clip before Adam"),
+    "optimizer.steps": ("-", "Adam steps"),
+    "optimizer.select": ("-", '"best" training loss or "last" iterate'),
+    "checkpoint.every": ("steps", "checkpoint interval (0 = only at the end)"),
+    "baseline.popsize": ("-", "CMA-ES / random-search candidates per generation"),
+    "baseline.sigma0": ("-", "initial CMA-ES step in u"),
+    "baseline.seed": ("-", "seed of the baselines"),
+    "baseline.grad_rollout_factor": ("rollouts", "rollouts charged per scenario of a gradient step"),
+    "baseline.eval_points": ("-", "budget fractions at which the held-out survival is evaluated"),
+}
 
 
 def _fmt(v: Any) -> str:
@@ -145,13 +206,42 @@ def config_reference_markdown() -> str:
                 if getattr(f(), k) != getattr(base, k)]
         doc = " ".join((f.__doc__ or "").split())
         lines.append(f"| `{name}` | {', '.join(diff) or '(none)'} — {cell(doc)} |")
+    lines += ["", "## Sweep files", "",
+              "A sweep file (`sweeps/*.toml`, packaged: " + ", ".join(sweep_config.schema.packaged("sweeps"))
+              + ") runs a grid of cases; load one with `hoap2_mjx.sweep.load_sweep`.", "",
+              "| key | default | unit | meaning |", "|---|---|---|---|"]
+    for name, _, default in field_specs(sweep_config.SweepFile):
+        unit, doc = SWEEP_DOCS[name]
+        d = "{}" if isinstance(default, dict) else _fmt(default)
+        lines.append(f"| `{name}` | `{cell(d)}` "
+                     f"| {cell(unit)} | {cell(doc)} |")
+    lines += ["", "## Tune files", "",
+              "A tune file (`configs/tune_*.toml`, packaged: "
+              + ", ".join(sweep_config.schema.packaged("tune_configs"))
+              + ") tunes schedule fields through the simulation; load one with "
+              "`hoap2_mjx.tune.load_tune_config`. Absent [weights]: tune.DEFAULT_WEIGHTS; a "
+              "[weights] table sets the listed terms, the others are 0.", "",
+              "| section | key | default | unit | meaning |", "|---|---|---|---|---|"]
+    for name, tp, default in field_specs(tune_config.TuneFile):
+        sub = tune_config.schema.section_class(tp)
+        if sub is None:
+            unit, doc = TUNE_DOCS[name]
+            d = "{}" if isinstance(default, dict) else _fmt(default)
+            lines.append(f"| (top level) | `{name}` | `{cell(d)}` | {cell(unit)} | {cell(doc)} |")
+            continue
+        for sname, _, sdefault in field_specs(sub):
+            unit, doc = TUNE_DOCS[f"{name}.{sname}"]
+            lines.append(f"| {name} | `{sname}` | `{cell(_fmt(sdefault))}` | {cell(unit)} | {cell(doc)} |")
     lines += ["", "## Constraints", "",
-              f"Checked after the types (dt = {DEFAULT_DT:g} s unless passed in). NaN and inf are",
-              "rejected everywhere.", "",
-              "| key | must be | why |", "|---|---|---|"]
-    for pattern, op, bound, why in CONSTRAINTS:
-        b = f"{bound} ({DERIVED[bound][0]})" if bound in DERIVED else str(bound)
-        lines.append(f"| `{cell(pattern)}` | {cell(op)} {cell(b)} | {cell(why)} |")
+              f"Checked after the types, in every file kind (dt = {DEFAULT_DT:g} s unless passed in). NaN",
+              "and inf are rejected everywhere (a motor limit may be \"none\" = inf). Sweep axis values",
+              "and tune ranges are checked against the run rows at both ends.", "",
+              "| file | key | must be | why |", "|---|---|---|---|"]
+    for row in constraints.CONSTRAINTS:
+        file, pattern, op, bound, why = row[:5]
+        when = f" (when {row[5][0]} = {_fmt(row[5][1])})" if len(row) > 5 else ""
+        b = f"{bound} ({constraints.DERIVED[bound][0]})" if bound in constraints.DERIVED else str(bound)
+        lines.append(f"| {file} | `{cell(pattern)}` | {cell(op)} {cell(b)}{cell(when)} | {cell(why)} |")
     lines += ["", "Horizon: round(sim.duration / dt) steps, rounded up to a multiple of",
               "`sim.record_every`.", ""]
     return "\n".join(lines)

@@ -106,7 +106,7 @@ def field_specs(cls: type) -> list[tuple[str, Any, Any]]:
     return out
 
 
-def _section_class(tp: Any) -> type | None:
+def section_class(tp: Any) -> type | None:
     """The dataclass of a nested section field (`Section` or `Section | None`), else None."""
     if dataclasses.is_dataclass(tp):
         return tp
@@ -137,7 +137,7 @@ class Schema:
         (`X | None` = None when the table is absent). `overrides`: every key optional (None)."""
         out = {}
         for name, tp, default in field_specs(cls):
-            sub = _section_class(tp)
+            sub = section_class(tp)
             if sub is not None:
                 m = self.model(path + (name,), self.dataclass_fields(path + (name,), sub))
                 out[name] = (Optional[m], None) if default is None else (m, Field(default_factory=m))
@@ -196,7 +196,7 @@ def build(section_cls: type, values: Mapping) -> Any:
     kw = {}
     for name, tp, _ in field_specs(section_cls):
         v = values.get(name)
-        sub = _section_class(tp)
+        sub = section_class(tp)
         kw[name] = build(sub, v) if sub is not None and v is not None else v
     return section_cls(**kw)
 
@@ -334,6 +334,15 @@ def resolve(path: str | Path, folder: str, kind: str, rel_to: Path | None = None
         raise ConfigError(f"{path}: no such {kind} file or packaged {kind} "
                           f"(packaged: {', '.join(packaged(folder))})")
     raise ConfigError(f"{path}: no such {kind} file")
+
+
+def within(source: str, context: str, parse: typing.Callable[[str], Any]) -> Any:
+    """parse(source), its ConfigError told as "<source>: <context>: ..." (a table of this file
+    checked by another kind's parser, e.g. a tune file's base_override by the run parser)."""
+    try:
+        return parse(source)
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {context}: {str(e).removeprefix(source + ': ')}") from None
 
 
 def merge(a: Mapping, b: Mapping) -> dict:

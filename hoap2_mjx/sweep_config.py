@@ -165,8 +165,8 @@ def _schedule(name: str, raw: Any, base: RunConfig, src: str, dt: float) -> Gain
         sched = base.params.schedule
     sched = dataclasses.replace(sched, **{k: v for k, v in table.items() if v is not None})
     # validated through the run-config checks (negative durations etc.)
-    parse_config({**base.to_dict(), "controller": {**base.to_dict()["controller"],
-                  "schedule": schema.plain(sched)}}, f"{src} [schedules.{name}]", dt=dt)
+    schema.within(src, f"schedules.{name}", lambda s: parse_config(schema.merge(
+        base.to_dict(), {"controller": {"schedule": schema.plain(sched)}}), s, dt=dt))
     return sched
 
 

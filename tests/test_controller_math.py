@@ -638,3 +638,28 @@ def test_schedule_vmaps_over_fields():
     scheds = jax.vmap(lambda d: dataclasses.replace(schedule.paper_obstacle(), damper_duration=d))(ds)
     gate = jax.vmap(lambda s: schedule.gains_at(s, jnp.float32(0.79), jnp.float32(T_TD_OBST)).raa_gate)(scheds)
     np.testing.assert_array_equal(gate, [0, 0, 1, 1, 1])
+
+
+def test_solver_is_a_static_option_and_both_solvers_agree():
+    """The Cholesky variant is `ControllerOptions.solver` (recorded with every result), not an
+    environment variable read at import; "unrolled" and "xla" give the same solution (float32:
+    both are Cholesky of the same SPD matrix, agreement to ~1e-5 relative at condition ~1e2)."""
+    import inspect
+
+    from hoap2_mjx import config
+    from hoap2_mjx.controller import params as ctrl_params
+    from hoap2_mjx.controller import tasks as ctrl_tasks
+
+    assert "environ" not in inspect.getsource(ctrl_tasks)
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((6, 9)).astype(np.float32)
+    G = jnp.asarray(A @ A.T + 0.1 * np.eye(6, dtype=np.float32))
+    R = jnp.asarray(rng.standard_normal((6, 3)).astype(np.float32))
+    y_u = ctrl_tasks.chol_solve(G, R, "unrolled")
+    y_x = ctrl_tasks.chol_solve(G, R, "xla")
+    np.testing.assert_allclose(np.asarray(y_u), np.asarray(y_x), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="solver"):
+        ctrl_params.ControllerOptions(solver="lapack")
+    cfg = config.parse_config({"options": {"solver": "xla"}})
+    assert cfg.options.solver == "xla" and cfg.spec().opts.solver == "xla"
+    assert cfg.to_dict()["options"]["solver"] == "xla"

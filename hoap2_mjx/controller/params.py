@@ -95,6 +95,9 @@ class ControllerOptions:
       "whole_body" (this replica's first reading, DESIGN §6.2): A_M q̈_M,ref + Ȧ_M q̇_M of the
       commanded motion, so the feet are asked for the damper's reaction moment (~42 N·m in the
       first damped tick at the paper's point). Outside the window both are the whole-body rate.
+    solver: "unrolled" (Cholesky as m static vector steps, fused by XLA on a GPU) or "xla"
+      (jax.scipy.linalg.cho_factor / cho_solve) for the small SPD solves (controller.tasks);
+      the same maths, recorded with every result (options) like MJX's `impl`.
     cop_margin: None = plain DCM-GI (no unilateral limit); a float [m] = clip each foot's
       CoP into its sole rectangle shrunk by this margin (REFERENCE §3's CoP limiter). The
       clipped moment is what the torque then asks of the ground; the unrealised part of the
@@ -109,10 +112,12 @@ class ControllerOptions:
     cop_margin: float | None = 0.005
     raa_damping: float = 1e-3
     raa_axes: tuple = (1.0, 1.0, 1.0)
+    solver: str = "unrolled"
 
     def __post_init__(self):
         for name, allowed in (("dcm_gi_index", ("dcm", "vrp")), ("torque", ("exact", "paper")),
                               ("priority", ("hierarchical", "stacked")),
-                              ("momentum_reference", ("crb", "whole_body"))):
+                              ("momentum_reference", ("crb", "whole_body")),
+                              ("solver", ("unrolled", "xla"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"controller option {name}={getattr(self, name)!r}: expected one of {allowed}")

@@ -49,7 +49,6 @@ for ‖J‖_F ≥ 0.1 and bounds ∂x/∂J at J = 0 by ~|b|/λ². Near singulari
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 
 import jax
@@ -82,12 +81,13 @@ def task_damping_sq(J: ArrayLike, lam_rel: float = LAM_REL, lam_abs: float = LAM
 # Small SPD solves: "unrolled" is a column-by-column Cholesky and two substitutions written as
 # m static steps of vector ops (m ≤ 26 here), which XLA fuses on the GPU; "xla" calls
 # jax.scipy.linalg.cho_factor / cho_solve (a cuSolver/LAPACK call per batch). Same maths.
-SOLVER = os.environ.get("HOAP2_SOLVER", "unrolled")
+# Chosen by the static option `ControllerOptions.solver` (recorded with every result).
+SOLVERS = ("unrolled", "xla")
 
 
-def chol_factor(G: Array):
+def chol_factor(G: Array, solver: str = "unrolled"):
     """Cholesky factor of SPD G (m, m): lower L (unrolled) or cho_factor's (c, lower) ("xla")."""
-    if SOLVER == "xla":
+    if solver == "xla":
         return cho_factor(G, lower=True)
     m = G.shape[0]
     L = jnp.zeros_like(G)
@@ -99,9 +99,9 @@ def chol_factor(G: Array):
     return L
 
 
-def chol_subst(F, R: Array) -> Array:
-    """Solve G y = R from G's factor F = chol_factor(G); R (m,) or (m, k)."""
-    if SOLVER == "xla":
+def chol_subst(F, R: Array, solver: str = "unrolled") -> Array:
+    """Solve G y = R from G's factor F = chol_factor(G, solver); R (m,) or (m, k)."""
+    if solver == "xla":
         return cho_solve(F, R)
     L, m = F, F.shape[0]
     vec = R.ndim == 1
@@ -115,12 +115,12 @@ def chol_subst(F, R: Array) -> Array:
     return X[:, 0] if vec else X
 
 
-def chol_solve(G: Array, R: Array) -> Array:
+def chol_solve(G: Array, R: Array, solver: str = "unrolled") -> Array:
     """Solve G y = R for SPD G (m, m), R (m,) or (m, k)."""
-    return chol_subst(chol_factor(G), R)
+    return chol_subst(chol_factor(G, solver), R, solver)
 
 
-def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int) -> Array:
+def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int, solver: str = "unrolled") -> Array:
     """Iterated Tikhonov: y_0 = K R, y_{i+1} = K (R + λ² y_i), K = (AAᵀ + λ²I)⁻¹ (Cholesky).
 
     Aᵀy_i is the damped solution with filter factors 1 − (λ²/(σ² + λ²))^(i+1) instead of
@@ -129,21 +129,21 @@ def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int) -> Array:
     refinement) and gradients stay finite.
     """
     G = _mm(A, A.T) + lam_sq * jnp.eye(A.shape[0], dtype=A.dtype)
-    F = chol_factor(G)  # one factorisation serves the solve and every refinement
-    y = chol_subst(F, R)
+    F = chol_factor(G, solver)  # one factorisation serves the solve and every refinement
+    y = chol_subst(F, R, solver)
     for _ in range(refine):
-        y = chol_subst(F, R + lam_sq * y)
+        y = chol_subst(F, R + lam_sq * y, solver)
     return y
 
 
-def damped_pinv(J: ArrayLike, lam: ArrayLike) -> Array:
+def damped_pinv(J: ArrayLike, lam: ArrayLike, solver: str = "unrolled") -> Array:
     """Damped right pseudo-inverse  J⁺_λ = Jᵀ(JJᵀ + λ²I)⁻¹  (n, m), by Cholesky.
 
     λ is absolute (units of J). In float32 use λ ≳ 3e-4‖J‖_F (e.g. √``task_damping_sq(J)``):
     a smaller λ lets the Cholesky factorisation of a singular JJᵀ fail (NaN).
     """
     J = jnp.asarray(J)
-    return _refined_solve(J, jnp.asarray(lam) ** 2, J, 0).T
+    return _refined_solve(J, jnp.asarray(lam) ** 2, J, 0, solver).T
 
 
 def prioritized_solve(
@@ -153,6 +153,7 @@ def prioritized_solve(
     lam_abs: float = LAM_ABS,
     gate_mode: str = "rows",
     refine: int = REFINE,
+    solver: str = "unrolled",
 ) -> Array:
     """Strict-priority solution x (n,) of the stack ``tasks`` (eq. 21, recursion above).
 
@@ -162,6 +163,7 @@ def prioritized_solve(
       lam_rel, lam_abs: damping, λ_k² = lam_rel²‖J_k‖_F² + lam_abs².
       gate_mode: "rows" or "blend" (static; see the module docstring).
       refine: iterated-Tikhonov refinements per level (static; see ``_refined_solve``).
+      solver: "unrolled" or "xla" Cholesky (static; SOLVERS).
     Returns:
       x = x_K + N_K ξ, (n,).
     """
@@ -187,7 +189,7 @@ def prioritized_solve(
         else:
             w = g
         # A⁺r and A⁺A share one factorisation of AAᵀ + λ²I (one solve for [r, A]).
-        y = _refined_solve(A, lam_sq, jnp.concatenate([r[:, None], A], axis=1), refine)
+        y = _refined_solve(A, lam_sq, jnp.concatenate([r[:, None], A], axis=1), refine, solver)
         # Left re-projection by N_{k−1} (a no-op in exact arithmetic, see module docstring).
         x = x + w * _mm(N, _mm(A.T, y[:, 0]))
         N = N - w * _mm(N, _mm(A.T, y[:, 1:]))
@@ -202,6 +204,7 @@ def stacked_solve(
     lam_rel: float = LAM_REL,
     lam_abs: float = LAM_ABS,
     refine: int = REFINE,
+    solver: str = "unrolled",
 ) -> Array:
     """Stacked damped min-norm solution  x = S⁺b + (I − S⁺S)ξ,  S = [g_k J_k], b = [g_k b_k]
     (REFERENCE §5.2, what the lab's walking configs run), same damping and refinement. Equals ``prioritized_solve`` up to
@@ -216,7 +219,7 @@ def stacked_solve(
     b = jnp.concatenate([jnp.asarray(bk) for _, bk, _ in tasks]) * gs
     lam_sq = task_damping_sq(S0, lam_rel, lam_abs)
     if xi is None:
-        return _mm(S.T, _refined_solve(S, lam_sq, b, refine))
+        return _mm(S.T, _refined_solve(S, lam_sq, b, refine, solver))
     xi = jnp.asarray(xi)
-    y = _refined_solve(S, lam_sq, jnp.stack([b, _mm(S, xi)], axis=1), refine)
+    y = _refined_solve(S, lam_sq, jnp.stack([b, _mm(S, xi)], axis=1), refine, solver)
     return _mm(S.T, y[:, 0]) + xi - _mm(S.T, y[:, 1])

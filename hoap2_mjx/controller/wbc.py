@@ -157,7 +157,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     J_c, J_R, J_raa, S_h, b_h, xi = jax.lax.optimization_barrier(
         (J_c, mm.J_cM[RIGHT], J_raa, S_h, b_h, xi))
     solve = tasks.prioritized_solve if opts.priority == "hierarchical" else tasks.stacked_solve
-    kw = {} if opts.priority == "stacked" else {"gate_mode": "blend"}
+    kw = {"solver": opts.solver} if opts.priority == "stacked" else {"gate_mode": "blend", "solver": opts.solver}
 
     def motion_levels(Vdot: Array) -> list:
         """[hold] → contact → swing levels for the CRB command V̇_M (b is affine in V̇_M)."""
@@ -202,7 +202,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     s = wrench.support_share(r_I[:2], ft.pos[LEFT, :2], ft.pos[RIGHT, :2])
     a = jnp.stack([1.0 - rc + rc * s, rc * (1.0 - s)])
     C_c = wrench.contact_map(ft.pos, c.com)
-    F = wrench.distribute(C_c, a, Ldot + wrench.gravity_wrench(c.mass, G))
+    F = wrench.distribute(C_c, a, Ldot + wrench.gravity_wrench(c.mass, G), solver=opts.solver)
     if opts.cop_margin is not None:  # optional CoP limiter (stated, tested; see ControllerOptions)
         F, cop_clipped = wrench.limit_cop(F, ft.R, idx.sole_half_extent, opts.cop_margin)
     else:

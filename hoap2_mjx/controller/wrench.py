@@ -99,6 +99,7 @@ def distribute(
     share_weights: ArrayLike,
     wrench: ArrayLike,
     rel_reg: float = REL_REG,
+    solver: str = "unrolled",
 ) -> Array:
     """Weighted generalised inverse  F = W⁻¹C_cᵀ (C_c W⁻¹ C_cᵀ + ε I)⁻¹ wrench  (eq. 12).
 
@@ -109,7 +110,7 @@ def distribute(
 
     Args:
       C_c: (6, 12) from ``contact_map``.  share_weights: (2,).  wrench: (6,) the CoM
-      wrench to realise, e.g. L̇_C,ref + ``gravity_wrench(M)``.
+      wrench to realise, e.g. L̇_C,ref + ``gravity_wrench(M)``.  solver: tasks.SOLVERS (static).
     Returns:
       F: (12,) = (f_1, n_1, f_2, n_2), moments about the sole points.
     """
@@ -120,7 +121,7 @@ def distribute(
     A = jnp.matmul(CW, C_c.T, precision=solve_precision())
     eps = rel_reg * jnp.trace(A) / 6.0 + ABS_REG
     A = A + eps * jnp.eye(6, dtype=A.dtype)
-    y = chol_solve(A, jnp.asarray(wrench))
+    y = chol_solve(A, jnp.asarray(wrench), solver)
     return jnp.matmul(CW.T, y, precision=solve_precision())
 
 

@@ -292,9 +292,8 @@ def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | N
     except ConfigError as e:
         fail(source, f"'base': {e}")
     base_data = schema.read_toml(base_path, f"{source} ('base' {base_path})")
-    run = run_config.parse_config(schema.merge(base_data, top.base_override),
-                                  f"{source} (base {top.base} + base_override)", dt=dt,
-                                  default_name=base_path.stem)
+    run = schema.within(source, f"base {top.base} + base_override", lambda src: run_config.parse_config(
+        schema.merge(base_data, top.base_override), src, dt=dt, default_name=base_path.stem))
 
     weights = dict(DEFAULT_WEIGHTS) if top.weights is None else schema.plain(top.weights)
     resolved = dataclasses.replace(
