@@ -172,3 +172,23 @@ def test_axes_with_the_same_last_key_part_get_distinct_dimensions(tmp_path):
     multi = np.unravel_index(np.arange(sw.n_cells), sw.shape)
     np.testing.assert_array_equal(np.asarray(params.swing.K_p), np.float32([900.0, 1000.0])[multi[1]])
     np.testing.assert_array_equal(np.asarray(params.hold.K_p), np.float32([300.0, 400.0, 500.0])[multi[2]])
+
+
+def test_replay_cell_is_the_sweep_cell(tmp_path):
+    """render/replay pick single cells of a finished sweep through the same cases: the run
+    config of a selected cell holds that cell's axis values and schedule (no compile here)."""
+    from hoap2_mjx import replay
+
+    data = {**TINY, "axes": {"controller.swing.K_p": {"values": [900.0, 1000.0]},
+                             "controller.hold.K_p": {"values": [300.0, 400.0]}}}
+    (tmp_path / "sweep.toml").write_text(
+        'name = "kp"\nbase = "paper_obstacle"\nchunk_size = 2\nduration = 0.3\n'
+        '[axes]\n"controller.swing.K_p" = [900.0, 1000.0]\n"controller.hold.K_p" = [300.0, 400.0]\n'
+        '[schedules]\nno_damping = { preset = "paper_obstacle_nodamping" }\npaper = { preset = "paper_obstacle" }\n')
+    sel = {"controller.swing.K_p": 1000.0, "controller.hold.K_p": 300.0, "schedule": "paper"}
+    [(label, cfg)] = replay.cell_configs(tmp_path, sel)
+    assert cfg.params.swing.K_p == 1000.0 and cfg.params.hold.K_p == 300.0, label
+    want = dataclasses.asdict(sweep.parse_sweep(data, "kp.toml").schedules[1][1])
+    assert dataclasses.asdict(cfg.params.schedule) == pytest.approx(want, rel=1e-6)  # float32 cells
+    with pytest.raises(ValueError, match="missing: controller.hold.K_p"):
+        replay.cell_configs(tmp_path, {"controller.swing.K_p": 1000.0})
