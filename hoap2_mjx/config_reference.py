@@ -207,7 +207,7 @@ def config_reference_markdown() -> str:
         doc = " ".join((f.__doc__ or "").split())
         lines.append(f"| `{name}` | {', '.join(diff) or '(none)'} — {cell(doc)} |")
     lines += ["", "## Sweep files", "",
-              "A sweep file (`sweeps/*.toml`, packaged: " + ", ".join(sweep_config.schema.packaged("sweeps"))
+              "A sweep file (`sweeps/*.toml`, packaged: " + ", ".join(sweep_config.schema.packaged("sweeps", without_table="variants"))
               + ") runs a grid of cases; load one with `hoap2_mjx.sweep.load_sweep`.", "",
               "| key | default | unit | meaning |", "|---|---|---|---|"]
     for name, _, default in field_specs(sweep_config.SweepFile):

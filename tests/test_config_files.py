@@ -142,7 +142,7 @@ def test_packaged_files_of_every_kind_load_by_name_and_match_the_repo():
         assert (REPO / "hoap2_mjx" / "tune_configs" / f"{name}.toml").read_text() == \
             (REPO / "configs" / f"{name}.toml").read_text(), f"hoap2_mjx/tune_configs/{name}.toml is stale"
         assert tune_config.load_tune_config(name).name == name
-    for name in schema.packaged("sweeps"):
+    for name in schema.packaged("sweeps", without_table="variants"):  # (fidelity studies share the folder)
         assert (REPO / "hoap2_mjx" / "sweeps" / f"{name}.toml").read_text() == \
             (REPO / "sweeps" / f"{name}.toml").read_text(), f"hoap2_mjx/sweeps/{name}.toml is stale"
         sweep_config.load_sweep(name)
