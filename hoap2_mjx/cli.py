@@ -27,8 +27,8 @@ import click
 
 # render first: it sets MUJOCO_GL before mujoco is imported. (The package's __init__ keeps
 # mujoco.mjx's "Failed to import warp" message off the terminal.)
-from hoap2_mjx import render  # noqa: I001  (first: sets MUJOCO_GL)
-from hoap2_mjx import model as model_lib
+from hoap2_mjx.outputs import render  # noqa: I001  (first: sets MUJOCO_GL)
+from hoap2_mjx.plant import model as model_lib
 
 EXIT_RENDER_UNAVAILABLE = 3
 
@@ -81,7 +81,7 @@ def main() -> None:
     HOAP2_MJX_CACHE to another folder, or to "off"), so a rerun of the same shapes skips the
     compile.
     """
-    from hoap2_mjx.engine import enable_compilation_cache
+    from hoap2_mjx.sim.engine import enable_compilation_cache
 
     enable_compilation_cache()
 
@@ -145,7 +145,7 @@ def _load_or_exit(load, source: str):
 def simulate_cmd(config: str, out_dir: Path | None, compare: bool, video: bool, no_snapshots: bool) -> None:
     """Run one rollout of CONFIG (a name in configs/ or a TOML path)."""
     from hoap2_mjx import config as config_lib
-    from hoap2_mjx import simulate as sim_lib
+    from hoap2_mjx.jobs import simulate as sim_lib
     cfg = _load_or_exit(config_lib.load_config, config)
     out_dir = out_dir or Path("out/simulate") / cfg.name
     click.echo(f"simulating {cfg.name} ({cfg.duration} s) -> {out_dir}")
@@ -169,7 +169,8 @@ def simulate_cmd(config: str, out_dir: Path | None, compare: bool, video: bool, 
 def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool) -> None:
     """Run the survival-map sweep SWEEP_FILE (a name in sweeps/ or a TOML path)."""
     from hoap2_mjx import config as config_lib
-    from hoap2_mjx import maps, sweep
+    from hoap2_mjx.outputs import maps
+    from hoap2_mjx.jobs import sweep
     sw = _load_or_exit(sweep.load_sweep, sweep_file)
     out_dir = out_dir or Path("out/sweep") / sw.name
     click.echo(f"sweep {sw.name}: {sw.n_cells} rollouts ({' x '.join(map(str, sw.shape))}) in "
@@ -195,7 +196,7 @@ def fidelity_cmd(study_file: str, out_dir: Path | None, resume: bool) -> None:
     """Run the fidelity study STUDY_FILE (a name in sweeps/ or a TOML path): the paper's claims
     at its point and on the 0.02 m row, with each replica decision changed alone."""
     from hoap2_mjx import config as config_lib
-    from hoap2_mjx import fidelity
+    from hoap2_mjx.jobs import fidelity
     st = _load_or_exit(fidelity.load_study, study_file)
     out_dir = out_dir or Path("out/fidelity") / st.name
     n = len(fidelity.cells(st, st.variants[0]))
@@ -218,7 +219,8 @@ def fidelity_cmd(study_file: str, out_dir: Path | None, resume: bool) -> None:
               help="Output folder (default SWEEP_DIR/maps).")
 def plot_cmd(sweep_dir: Path, x_axis, y_axis, select, out_dir) -> None:
     """Draw survival / difference / time-to-fall / peak-|l_C| maps of a finished sweep."""
-    from hoap2_mjx import maps, sweep
+    from hoap2_mjx.outputs import maps
+    from hoap2_mjx.jobs import sweep
     if not (sweep_dir / "results.nc").exists():
         _config_error(f"{sweep_dir}: no results.nc (sweep not finished? run `hoap2-mjx sweep ... --resume`)")
     try:
@@ -239,7 +241,8 @@ def plot_cmd(sweep_dir: Path, x_axis, y_axis, select, out_dir) -> None:
 @click.option("--camera", type=click.Choice(["side", "front"]), default="side", show_default=True)
 def render_cmd(sweep_dir: Path, select, out_path, camera) -> None:
     """Re-run cells of a finished sweep from their scenario and render them to mp4 / GIF."""
-    from hoap2_mjx import maps, replay
+    from hoap2_mjx.outputs import maps
+    from hoap2_mjx.jobs import replay
     try:
         sel = maps.parse_select(select)
         path = replay.render_cells(sweep_dir, sel, out_path or sweep_dir / "render.mp4", camera=camera,
@@ -293,7 +296,7 @@ def tune_group() -> None:
               help="Then run the gradient-free baselines (CMA-ES, random) at the same budget.")
 def tune_cmd(config: str, out_dir: Path, resume: bool, with_compare: bool) -> None:
     """Tune D_ω, the damping window and the post-impact gains by gradient descent."""
-    from hoap2_mjx import tune
+    from hoap2_mjx.jobs import tune
 
     log = lambda m: click.echo(m, err=True)
 
@@ -317,7 +320,7 @@ def tune_cmd(config: str, out_dir: Path, resume: bool, with_compare: bool) -> No
               help="A bench_grad.json (from `tune bench-grad`): its measured factor is recorded.")
 def tune_compare_cmd(config: str, out_dir: Path, factor_from: Path | None) -> None:
     """CMA-ES and random search at the gradient run's rollout budget; compare.json/.md/.png."""
-    from hoap2_mjx import tune
+    from hoap2_mjx.jobs import tune
 
     factor = json.loads(factor_from.read_text()).get("factor") if factor_from else None
     res = _tune_jobs(lambda: tune.compare(config, out_dir, measured_factor=factor,
@@ -336,8 +339,8 @@ def tune_compare_cmd(config: str, out_dir: Path, factor_from: Path | None) -> No
               default=Path("out/tune"), show_default=True)
 def tune_bench_grad_cmd(config: str, batch: int | None, repeats: int, out_dir: Path) -> None:
     """Time one gradient step vs one forward call (the rollout-cost factor); bench_grad.json."""
-    from hoap2_mjx import tune
-    from hoap2_mjx.engine import write_json
+    from hoap2_mjx.jobs import tune
+    from hoap2_mjx.sim.engine import write_json
 
     res = _tune_jobs(lambda: tune.bench_grad_step(config, batch=batch, repeats=repeats, log=click.echo))
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -357,9 +360,9 @@ def tune_bench_grad_cmd(config: str, batch: int | None, repeats: int, out_dir: P
               default=Path("out/bench"), show_default=True)
 def bench_cmd(batches, steps, solver, priority, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
-    from hoap2_mjx import bench
+    from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
-    from hoap2_mjx.engine import write_json
+    from hoap2_mjx.sim.engine import write_json
 
     res = bench.run_bench(batches, steps, log=click.echo,
                           opts=ControllerOptions(solver=solver, priority=priority))

@@ -5,8 +5,9 @@ import dataclasses
 import jax
 import numpy as np
 
-from hoap2_mjx import config, dynamics, model
-from hoap2_mjx import rollout as R
+from hoap2_mjx import config
+from hoap2_mjx.plant import dynamics, model
+from hoap2_mjx.sim import rollout as R
 
 rows = []
 for iters in (1, 10):

@@ -5,7 +5,7 @@ and the selected tuned iterate of docs/figures/tune_gpu/history.json, survival a
 tau and at tau = 0:  python scripts/tune_tau_gap.py 32
 """
 import json, sys, numpy as np, jax, jax.numpy as jnp
-from hoap2_mjx import tune as T
+from hoap2_mjx.jobs import tune as T
 cfg = T.load_tune_config('configs/tune_gpu.toml')
 N = int(sys.argv[1])
 h = json.load(open('docs/figures/tune_gpu/history.json'))

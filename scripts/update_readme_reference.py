@@ -3,7 +3,7 @@ import re
 import sys
 from pathlib import Path
 
-from hoap2_mjx.config_reference import config_reference_markdown
+from hoap2_mjx.config.reference import config_reference_markdown
 
 START, END = "<!-- config-reference:start -->", "<!-- config-reference:end -->"
 

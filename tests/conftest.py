@@ -24,7 +24,7 @@ if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
-from hoap2_mjx import dynamics, model  # noqa: E402
+from hoap2_mjx.plant import dynamics, model  # noqa: E402
 
 
 @pytest.fixture(scope="session")

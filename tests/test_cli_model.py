@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from hoap2_mjx import cli, render
+from hoap2_mjx import cli
+from hoap2_mjx.outputs import render
 
 W, H = 320, 240  # small snapshot: fast on OSMesa
 
@@ -86,7 +87,7 @@ def test_model_command_render_unavailable(tmp_path, monkeypatch):
 
 
 def test_render_helpers(tmp_path):
-    from hoap2_mjx import model
+    from hoap2_mjx.plant import model
 
     m = model.load()
     q = model.index(m).stand_qpos

@@ -12,10 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from hoap2_mjx import config, config_reference
+from hoap2_mjx import config
+from hoap2_mjx.config import reference as config_reference
 from hoap2_mjx.config import ConfigError, RunConfig, load_config, parse_config
 from hoap2_mjx.controller.params import ControllerOptions
-from hoap2_mjx.rollout import RolloutSpec
+from hoap2_mjx.sim.rollout import RolloutSpec
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_CONFIGS = ("paper_flat", "paper_obstacle_nodamping", "paper_obstacle")
@@ -265,7 +266,7 @@ def test_reference_table_covers_every_field(monkeypatch):
 def test_committed_reference_is_up_to_date():
     committed = (REPO / "docs" / "config_reference.md").read_text(encoding="utf-8")
     assert committed == config_reference.config_reference_markdown(), \
-        "docs/config_reference.md is stale: run `python -m hoap2_mjx.config_reference > docs/config_reference.md`"
+        "docs/config_reference.md is stale: run `python -m hoap2_mjx.config.reference > docs/config_reference.md`"
 
 
 def test_constraint_rows_match_keys_and_the_defaults_pass():

@@ -12,9 +12,11 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from hoap2_mjx import cases, config, config_reference, constraints, schema, sweep_config
+from hoap2_mjx.sim import cases
+from hoap2_mjx import config
+from hoap2_mjx.config import reference as config_reference, constraints, schema, sweep as sweep_config
 from hoap2_mjx.cli import main
-from hoap2_mjx.tune import config as tune_config
+from hoap2_mjx.config import tune as tune_config
 
 REPO = Path(__file__).resolve().parents[1]
 SWEEP = {"base": "paper_obstacle", "axes": {"scenario.obstacle_height": [0.0, 0.02]}}
@@ -107,7 +109,7 @@ def test_every_scenario_field_is_a_case_key():
     sampled range) with no edit in cases, sweep or tune."""
     import dataclasses
 
-    from hoap2_mjx.scenario import Scenario
+    from hoap2_mjx.plant.scenario import Scenario
 
     keys = set(cases.data_keys())
     for f in dataclasses.fields(Scenario):

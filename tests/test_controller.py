@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from hoap2_mjx import model
+from hoap2_mjx.plant import model
 from hoap2_mjx.controller import params as P
 from hoap2_mjx.controller import wbc, wrench
 
@@ -126,7 +126,7 @@ def test_damper_decays_relative_angular_velocity(mj_model, idx, commands):
     assert cmd.gains.raa_gate == 1.0
     d, _, _ = _forward_c(mj_model, idx, qpos, qvel, cmd.tau_raw, cmd.F.reshape(2, 6))
     # d/dt Δω = J_ω θ̈ + J̇_ω θ̇ (J̇_ω θ̇ from the controller's centroidal quantities)
-    from hoap2_mjx.dynamics import omega_dot_bias
+    from hoap2_mjx.plant.dynamics import omega_dot_bias
     dd_omega = cmd.cent.J_omega @ d.qacc[6:] + np.asarray(omega_dot_bias(cmd.cent))
     target = -cmd.gains.D_omega * (cmd.cent.J_omega @ qvel[6:])
     np.testing.assert_allclose(dd_omega, target, atol=DAMPER_REL_TOL * np.abs(target).max() + 1e-3)
@@ -186,7 +186,7 @@ def test_crb_window_command_meets_contact_and_damper_rows(mj_model, idx, command
     scale = np.abs(cmd.qacc_M).max()
     for k in (0, 1):
         np.testing.assert_allclose(J[k] @ qacc + cmd.feet.bias[k], 0.0, atol=REL_ACC_TOL * scale)
-    from hoap2_mjx.dynamics import omega_dot_bias
+    from hoap2_mjx.plant.dynamics import omega_dot_bias
     dd_omega = cmd.cent.J_omega @ cmd.qacc_M[6:] + np.asarray(omega_dot_bias(cmd.cent))
     target = -cmd.gains.D_omega * (cmd.cent.J_omega @ qvel[6:])
     np.testing.assert_allclose(dd_omega, target, atol=DAMPER_REL_TOL * np.abs(target).max() + 1e-3)

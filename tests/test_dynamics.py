@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from hoap2_mjx import dynamics as D
-from hoap2_mjx import mixed as X
+from hoap2_mjx.plant import dynamics as D
+from hoap2_mjx.plant import mixed as X
 
 N_STATES = 20
 POS_TOL = 2e-6  # m

@@ -37,7 +37,7 @@ def test_no_statement_follows_a_return():
     assert not bad, f"unreachable statements after return/raise: {bad}"
 
 
-@pytest.mark.parametrize("module", ["hoap2_mjx.metrics"])
+@pytest.mark.parametrize("module", ["hoap2_mjx.sim.metrics"])
 def test_module_docstring_names_only_what_exists(module):
     """Every `identifier` in backticks in the module docstring is defined in the module
     (found: metrics.py named a `finalize` that does not exist)."""

@@ -6,7 +6,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from hoap2_mjx import plots, signals_io
+from hoap2_mjx.outputs import plots, signals_io
 
 JOINTS = (["body_joint_1"] + [f"lleg_joint_{i}" for i in (1, 3, 2, 4, 5, 6)]
           + [f"rleg_joint_{i}" for i in (1, 3, 2, 4, 5, 6)]
@@ -146,7 +146,7 @@ def test_signals_reject_reserved(tmp_path):
 def test_heldout_map_from_a_synthetic_heldout_file(tmp_path):
     """tune.plot_heldout_map on a heldout.json-shaped dict: binned rates, a case without
     touchdown (NaN impact speed) left out and counted, the picture drawn."""
-    from hoap2_mjx import tune
+    from hoap2_mjx.jobs import tune
 
     rng = np.random.default_rng(0)
     n = 200

@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hoap2_mjx import metrics as Mt
-from hoap2_mjx import rollout as R
-from hoap2_mjx import scenario as S
+from hoap2_mjx.sim import metrics as Mt
+from hoap2_mjx.sim import rollout as R
+from hoap2_mjx.plant import scenario as S
 from hoap2_mjx.controller import params as P
 from hoap2_mjx.controller import schedule as Sch
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from hoap2_mjx import scenario as S
+from hoap2_mjx.plant import scenario as S
 
 HEIGHTS = np.array([0.0, 0.01, 0.02, 0.04], np.float32)
 DIST_TOL = 1e-5  # m, float32 sphere-box distance

@@ -13,7 +13,7 @@ import numpy as np
 SCRIPT = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
-    from hoap2_mjx import sweep
+    from hoap2_mjx.jobs import sweep
     sw = sweep.parse_sweep({
         "name": "shard", "base": "paper_obstacle", "chunk_size": 4, "duration": 0.3,
         "axes": {"scenario.obstacle_height": {"values": [0.0, 0.01, 0.02, 0.03]}},

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from hoap2_mjx import config as C
-from hoap2_mjx import maps, sweep
+from hoap2_mjx.outputs import maps
+from hoap2_mjx.jobs import sweep
 
 # a vmapped chunk vs the single-rollout jit: XLA fuses the float32 reductions differently; the
 # stiff PDs amplify that rounding in peak torques to ~2e-4 relative over 300 steps (seen)
@@ -69,7 +70,7 @@ def test_interrupt_resume_gives_every_cell_once(tiny, tmp_path):
 
 
 def test_sweep_cell_equals_single_simulate(tiny, tmp_path):
-    from hoap2_mjx import simulate
+    from hoap2_mjx.jobs import simulate
 
     ds = sweep.open_results(sweep.run_sweep(tiny, tmp_path / "a", progress=False).parent)
     cfg = dataclasses.replace(tiny.base, scenario=dataclasses.replace(tiny.base.scenario, obstacle_height=0.02),
@@ -101,8 +102,8 @@ def test_tuned_schedule_file_round_trips_through_simulate_and_sweep(tiny, tmp_pa
     equals the single simulation of the tuned config."""
     import json
 
-    from hoap2_mjx import simulate
-    from hoap2_mjx import tune as T
+    from hoap2_mjx.jobs import simulate
+    from hoap2_mjx.jobs import tune as T
 
     tcfg = T.parse_tune_config({"base": "paper_obstacle", "train": {"n": 1}, "heldout": {"n": 0},
                                 "params": {"D_omega": [0.0, 300.0], "damper_duration": [0.005, 0.2],
@@ -143,7 +144,7 @@ def test_schedule_file_is_found_next_to_the_sweep_file(tmp_path):
     (tmp_path / "sub").mkdir()
     run = C.load_config("paper_obstacle").to_dict()
     run["controller"]["schedule"] = {**run["controller"]["schedule"], "D_omega": 42.0}
-    from hoap2_mjx import tune as T
+    from hoap2_mjx.jobs import tune as T
 
     (tmp_path / "sub" / "mine.toml").write_text(T.toml_dumps(run))
     (tmp_path / "sub" / "s.toml").write_text('base = "paper_obstacle"\n[schedules]\nmine = { file = "mine.toml" }\n')
@@ -181,7 +182,7 @@ def test_axes_with_the_same_last_key_part_get_distinct_dimensions(tmp_path):
 def test_replay_cell_is_the_sweep_cell(tmp_path):
     """render/replay pick single cells of a finished sweep through the same cases: the run
     config of a selected cell holds that cell's axis values and schedule (no compile here)."""
-    from hoap2_mjx import replay
+    from hoap2_mjx.jobs import replay
 
     data = {**TINY, "axes": {"controller.swing.K_p": {"values": [900.0, 1000.0]},
                              "controller.hold.K_p": {"values": [300.0, 400.0]}}}
@@ -217,7 +218,7 @@ def test_torque_limit_axis_compiles_once_and_limits_each_cell(tiny, tmp_path):
 def test_fidelity_study_runs_variants_in_one_compilation_and_matches_simulate(tiny, tmp_path):
     """Data variants share the sweep's compiled function (same spec and chunk size); a study cell
     equals `simulate.run` of the variant's config; an interrupted study resumes."""
-    from hoap2_mjx import fidelity, simulate
+    from hoap2_mjx.jobs import fidelity, simulate
 
     study = fidelity.parse_study({
         "base": "paper_obstacle", "duration": 0.3, "chunk_size": 2, "descent": {"values": [0.09]},

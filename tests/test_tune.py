@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hoap2_mjx import tune as T
+from hoap2_mjx.jobs import tune as T
 from hoap2_mjx.config import ConfigError, load_config
 
 # --- gradient check -------------------------------------------------------------------------

@@ -36,10 +36,10 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from hoap2_mjx import dynamics, mixed
+from hoap2_mjx.plant import dynamics, mixed
 from hoap2_mjx.controller import dcm, schedule, swing, tasks, wrench
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
-from hoap2_mjx.model import LEFT, RIGHT, ModelIndex
+from hoap2_mjx.plant.model import LEFT, RIGHT, ModelIndex
 
 Array = jax.Array
 G = 9.81

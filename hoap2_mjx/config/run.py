@@ -26,8 +26,8 @@ Horizon: ``RunConfig.spec(dt)`` uses round(duration / dt) steps, rounded UP to a
 record_every (RolloutSpec needs record_every to divide the horizon), so a run may last up to
 record_every − 1 steps longer than `duration`.
 
-The units, meanings and reference table: `hoap2_mjx.config_reference`
-(`python -m hoap2_mjx.config_reference > docs/config_reference.md`).
+The units, meanings and reference table: `hoap2_mjx.config.reference`
+(`python -m hoap2_mjx.config.reference > docs/config_reference.md`).
 """
 
 from __future__ import annotations
@@ -42,13 +42,13 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from hoap2_mjx import constraints, schema
+from hoap2_mjx.config import constraints, schema
 from hoap2_mjx.controller import schedule
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
-from hoap2_mjx.metrics import FallCriteria
-from hoap2_mjx.scenario import DEFAULT_PLANT, PLANTS, Scenario, plant
-from hoap2_mjx.schema import ConfigError, fail, field_specs
+from hoap2_mjx.sim.metrics import FallCriteria
+from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario, plant
+from hoap2_mjx.config.schema import ConfigError, fail, field_specs
 
 DEFAULT_DT = 0.001  # s; the MJCF's <option timestep> (tests/test_config.py checks they agree)
 
@@ -147,7 +147,7 @@ class RunConfig:
 
     def spec(self, dt: float = DEFAULT_DT, *, remat: bool = False):
         """The static `rollout.RolloutSpec` of this run."""
-        from hoap2_mjx.rollout import RolloutSpec  # lazy: no import cycle if rollout uses config
+        from hoap2_mjx.sim.rollout import RolloutSpec  # lazy: no import cycle if rollout uses config
 
         return RolloutSpec(horizon=self.horizon(dt), record_every=self.record_every, remat=remat,
                            opts=self.options, iterations=self.iterations)

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hoap2_mjx import render, simulate, sweep
+from hoap2_mjx.outputs import render
+from hoap2_mjx.jobs import simulate, sweep
 from hoap2_mjx.config import RunConfig
 
 

@@ -14,19 +14,19 @@ Modules (the public names below are re-exported here, use ``tune.X``; private he
 their modules):
 
     config     TuneConfig, its section dataclasses, ParamSpec, DEFAULT_BOUNDS; parse_tune_config,
-               load_tune_config (through the one config mechanism, `hoap2_mjx.schema`)
+               load_tune_config (through the one config mechanism, `hoap2_mjx.config.schema`)
     params     the bounded sigmoid reparameterisation: init_params, bounded, apply, to/from_vector
-    objective  training_set / heldout_set (`hoap2_mjx.cases` sampled from [scenarios]), Context,
+    objective  training_set / heldout_set (`hoap2_mjx.sim.cases` sampled from [scenarios]), Context,
                objective, objective_value_and_grad, the compiled value_and_grad_fn / population_fn
                and TRACE_COUNT
     train      optimizer, TrainState, train_step, checkpoints, select_params, tuned-schedule TOML,
-               evaluate (held-out, through `hoap2_mjx.batch`), train
+               evaluate (held-out, through `hoap2_mjx.sim.batch`), train
     figures    learning curves, held-out survival map, comparison plot
     baselines  cma_search, random_search, compare (equal rollout budget)
     checks     gradient_check (finite differences), bench_grad_step (timing, rollout-cost factor)
 
 (The function names `train` and `objective` shadow their submodules as package attributes:
-reach the modules with ``from hoap2_mjx.tune.train import ...`` or ``importlib.import_module``.)
+reach the modules with ``from hoap2_mjx.jobs.tune.train import ...`` or ``importlib.import_module``.)
 
 Layout of a tune config (TOML; unknown keys are errors, messages are one line naming the key):
 
@@ -38,7 +38,7 @@ Layout of a tune config (TOML; unknown keys are errors, messages are one line na
                                   # (needs optimizer.select = "last"; baselines score at tau_final)
     duration = 1.0                # training horizon [s] (default: the base config's duration)
     [base_override]               # optional tables merged into the base run config
-    [scenarios]                   # case keys (hoap2_mjx.cases) -> [lo, hi] uniform (lo = hi: fixed);
+    [scenarios]                   # case keys (hoap2_mjx.sim.cases) -> [lo, hi] uniform (lo = hi: fixed);
                                   # any float leaf of the scenario or the controller parameters,
                                   # written in full or by an unambiguous last part; absent table:
                                   # tune.DEFAULT_SCENARIOS; keys not listed keep the base value
@@ -86,19 +86,19 @@ candidate evaluated on the n training scenarios costs n rollouts.
 
 from __future__ import annotations
 
-from hoap2_mjx.tune.config import (DEFAULT_BOUNDS, DEFAULT_SCENARIOS, DEFAULT_WEIGHTS, MIN_TAU_STEPS,
+from hoap2_mjx.config.tune import (DEFAULT_BOUNDS, DEFAULT_SCENARIOS, DEFAULT_WEIGHTS, MIN_TAU_STEPS,
                                    NOT_TUNABLE, TRANSFORMS, ParamSpec, TuneConfig, TuneFile, as_config,
                                    load_tune_config, parse_tune_config)
-from hoap2_mjx.tune.params import INIT_MARGIN, apply, bounded, from_vector, init_params, to_vector
-from hoap2_mjx.tune.objective import (TRACE_COUNT, Context, engine, heldout_set, make_context, objective,
+from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, bounded, from_vector, init_params, to_vector
+from hoap2_mjx.jobs.tune.objective import (TRACE_COUNT, Context, engine, heldout_set, make_context, objective,
                                       objective_value_and_grad, population_fn, scenario_loss, scenario_metrics,
                                       training_set, value_and_grad_fn, weighted_cost)
-from hoap2_mjx.tune.figures import plot_compare, plot_heldout_map, plot_learning_curves
-from hoap2_mjx.tune.train import (CHECKPOINT, TUNED, TrainState, evaluate, init_state, load_checkpoint,
+from hoap2_mjx.jobs.tune.figures import plot_compare, plot_heldout_map, plot_learning_curves
+from hoap2_mjx.jobs.tune.train import (CHECKPOINT, TUNED, TrainState, evaluate, init_state, load_checkpoint,
                                   make_optimizer, save_checkpoint, select_params, toml_dumps, train,
                                   train_step, tuned_run_config, write_tuned_schedule)
-from hoap2_mjx.tune.baselines import cma_search, compare, random_search
-from hoap2_mjx.tune.checks import bench_grad_step, gradient_check
+from hoap2_mjx.jobs.tune.baselines import cma_search, compare, random_search
+from hoap2_mjx.jobs.tune.checks import bench_grad_step, gradient_check
 
 __all__ = [
     # config

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hoap2_mjx import plots, render, signals_io
-from hoap2_mjx import scenario as scen
+from hoap2_mjx.outputs import plots, render, signals_io
+from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.config import RunConfig
-from hoap2_mjx.engine import Engine, provenance, to_numpy, write_json
+from hoap2_mjx.sim.engine import Engine, provenance, to_numpy, write_json
 
 
 def run(cfg: RunConfig, engine: Engine | None = None) -> tuple[dict, dict]:

@@ -21,11 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from hoap2_mjx import contacts, dynamics, metrics, support
-from hoap2_mjx import scenario as scen
+from hoap2_mjx.plant import contacts, dynamics
+from hoap2_mjx.sim import metrics, support
+from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.controller import schedule, wbc
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
-from hoap2_mjx.model import LEFT, RIGHT, ModelIndex
+from hoap2_mjx.plant.model import LEFT, RIGHT, ModelIndex
 
 Array = jax.Array
 

@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from hoap2_mjx.dynamics import BodyTables, Centroidal, point_motion
-from hoap2_mjx.model import ModelIndex
+from hoap2_mjx.plant.dynamics import BodyTables, Centroidal, point_motion
+from hoap2_mjx.plant.model import ModelIndex
 
 Array = jax.Array
 

@@ -2,9 +2,9 @@
 
 Pure host-side parsing (no JAX tracing). The file's tables are the section dataclasses below
 (the pydantic models are generated from them); ranges and relationships are rows of
-`constraints.CONSTRAINTS` ("tune"); the [scenarios] keys are case keys (`hoap2_mjx.cases`:
+`constraints.CONSTRAINTS` ("tune"); the [scenarios] keys are case keys (`hoap2_mjx.sim.cases`:
 any float leaf of the scenario or the controller parameters), checked against the run-config
-constraints at both ends of their range. The layout is documented in `hoap2_mjx.tune`.
+constraints at both ends of their range. The layout is documented in `hoap2_mjx.jobs.tune`.
 """
 
 from __future__ import annotations
@@ -16,13 +16,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from hoap2_mjx import cases, constraints, schema
-from hoap2_mjx import config as run_config
-from hoap2_mjx import metrics
-from hoap2_mjx.config import DEFAULT_DT, ConfigError, RunConfig
+from hoap2_mjx.sim import cases
+from hoap2_mjx.config import constraints, schema
+from hoap2_mjx.config import run as run_config
+from hoap2_mjx.sim import metrics
+from hoap2_mjx.config.run import DEFAULT_DT, ConfigError, RunConfig
 from hoap2_mjx.controller.schedule import GainSchedule
-from hoap2_mjx.rollout import RolloutSpec
-from hoap2_mjx.schema import fail
+from hoap2_mjx.sim.rollout import RolloutSpec
+from hoap2_mjx.config.schema import fail
 
 # Default bounds of the tunable schedule fields (a config may give its own, inside the
 # physical constraints of config.CONSTRAINTS).

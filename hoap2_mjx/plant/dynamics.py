@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from hoap2_mjx.model import ModelIndex
+from hoap2_mjx.plant.model import ModelIndex
 
 Array = jax.Array
 

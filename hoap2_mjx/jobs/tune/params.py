@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hoap2_mjx.controller.schedule import GainSchedule
-from hoap2_mjx.tune.config import DEFAULT_BOUNDS, ParamSpec
+from hoap2_mjx.config.tune import DEFAULT_BOUNDS, ParamSpec
 
 Array = jax.Array
 

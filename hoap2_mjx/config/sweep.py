@@ -4,7 +4,7 @@
     base = "paper_obstacle"        # run config (name or path) the cells start from
     chunk_size = 64                # rollouts per compiled call (a multiple of the devices)
     duration = 2.5                 # optional: overrides the base config's sim.duration [s]
-    [axes]                         # case keys (`hoap2_mjx.cases`): values or a range
+    [axes]                         # case keys (`hoap2_mjx.sim.cases`): values or a range
     "scenario.obstacle_height" = { start = 0.0, stop = 0.04, num = 9 }
     "controller.step.descent"  = { values = [0.07, 0.09, 0.11] }    # or just [0.07, 0.09, 0.11]
     [schedules]                    # compared side by side (a "schedule" axis)
@@ -30,12 +30,13 @@ from typing import Any, Literal, Optional
 import numpy as np
 from pydantic import StrictStr
 
-from hoap2_mjx import cases, constraints, schema
-from hoap2_mjx.config import DEFAULT_DT, DEFAULT_PRESET, PRESETS, RunConfig, check_constraints, load_config, parse_config
+from hoap2_mjx.sim import cases
+from hoap2_mjx.config import constraints, schema
+from hoap2_mjx.config.run import DEFAULT_DT, DEFAULT_PRESET, PRESETS, RunConfig, check_constraints, load_config, parse_config
 from hoap2_mjx.controller.params import ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
-from hoap2_mjx.scenario import Scenario
-from hoap2_mjx.schema import ConfigError, fail
+from hoap2_mjx.plant.scenario import Scenario
+from hoap2_mjx.config.schema import ConfigError, fail
 
 
 @dataclasses.dataclass(frozen=True)

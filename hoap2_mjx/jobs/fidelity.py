@@ -38,8 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hoap2_mjx import batch, config, schema
-from hoap2_mjx.engine import Engine, provenance, stack, write_json
+from hoap2_mjx.sim import batch
+from hoap2_mjx import config
+from hoap2_mjx.config import schema
+from hoap2_mjx.sim.engine import Engine, provenance, stack, write_json
 
 _TOP_KEYS = {"name", "description", "base", "duration", "chunk_size", "row_height", "descent",
              "paper_descent", "variants"}
@@ -140,7 +142,7 @@ def parse_study(data: dict, src: str = "<dict>", text: str | None = None) -> Stu
 def load_study(path) -> Study:
     p = Path(path)
     if not p.exists():
-        packaged = Path(__file__).parent / "sweeps" / f"{path}.toml"
+        packaged = Path(__file__).resolve().parents[1] / "sweeps" / f"{path}.toml"
         if not packaged.exists():
             raise config.ConfigError(f"{path}: no such study file")
         p = packaged

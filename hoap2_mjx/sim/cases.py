@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from hoap2_mjx.controller.params import ControllerParams
-from hoap2_mjx.scenario import Scenario
+from hoap2_mjx.plant.scenario import Scenario
 
 # (root key, dataclass) of the data leaves, in key order
 DATA_ROOTS: tuple[tuple[str, type], ...] = (("scenario", Scenario), ("controller", ControllerParams))

@@ -10,7 +10,7 @@ failing with one `ConfigError` line that starts with the file and names the key:
   3. the range and relationship rows of `constraints.CONSTRAINTS` (`check_rules`).
 
 Dynamic tables (a sweep's [axes], a tune file's [scenarios] and [params]) are typed here as
-maps; their keys are resolved by `hoap2_mjx.cases` with the same message format.
+maps; their keys are resolved by `hoap2_mjx.sim.cases` with the same message format.
 """
 
 from __future__ import annotations

@@ -17,11 +17,11 @@ import numpy as np
 from mujoco import mjx
 
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
-from hoap2_mjx.engine import Engine, provenance
-from hoap2_mjx.metrics import FallCriteria
-from hoap2_mjx.rollout import RolloutSpec
-from hoap2_mjx.scenario import Scenario
-from hoap2_mjx.schema import plain
+from hoap2_mjx.sim.engine import Engine, provenance
+from hoap2_mjx.sim.metrics import FallCriteria
+from hoap2_mjx.sim.rollout import RolloutSpec
+from hoap2_mjx.plant.scenario import Scenario
+from hoap2_mjx.config.schema import plain
 
 
 def _peak_memory():

@@ -17,8 +17,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from hoap2_mjx.engine import Engine
-from hoap2_mjx.rollout import RolloutSpec
+from hoap2_mjx.sim.engine import Engine
+from hoap2_mjx.sim.rollout import RolloutSpec
 
 
 def evaluator(spec: RolloutSpec, fall, eng: Engine | None = None) -> Callable:

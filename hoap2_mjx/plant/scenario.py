@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from hoap2_mjx.model import ModelIndex
+from hoap2_mjx.plant.model import ModelIndex
 
 OBSTACLE_HALF_HEIGHT = 0.05  # m; the box is 0.1 m tall, only its top face matters
 OBSTACLE_HALF_WIDTH = 0.05  # m; centred 11 mm outside the landing foot's line (y = -0.05)

@@ -16,13 +16,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from hoap2_mjx.config import ConfigError
-from hoap2_mjx.tune.config import TuneConfig, as_config
-from hoap2_mjx.cases import Cases
-from hoap2_mjx.tune.figures import plot_compare
-from hoap2_mjx.tune.objective import (Context, engine, heldout_set, make_context, population_fn,
+from hoap2_mjx.config.tune import TuneConfig, as_config
+from hoap2_mjx.sim.cases import Cases
+from hoap2_mjx.jobs.tune.figures import plot_compare
+from hoap2_mjx.jobs.tune.objective import (Context, engine, heldout_set, make_context, population_fn,
                                       training_set)
-from hoap2_mjx.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
-from hoap2_mjx.tune.train import evaluate, finite_or_none, train, write_json_clean
+from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
+from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, train, write_json_clean
 
 
 def _population_losses(cfg, U: np.ndarray, batch: Cases, ctx: Context) -> np.ndarray:

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from hoap2_mjx.model import ModelIndex
+from hoap2_mjx.plant.model import ModelIndex
 
 Array = jax.Array
 

@@ -1,7 +1,7 @@
-"""Batch sweeps: a cartesian grid of cases (`hoap2_mjx.cases`), in fixed-size chunks through one
+"""Batch sweeps: a cartesian grid of cases (`hoap2_mjx.sim.cases`), in fixed-size chunks through one
 compiled function (`batch.map_chunks`), sharded over devices, written as chunks finish,
 resumable, and assembled into a labelled xarray Dataset. The sweep file and its validation:
-`hoap2_mjx.sweep_config`.
+`hoap2_mjx.config.sweep`.
 
 Devices: each chunk's batch axis is sharded over all local devices (jax.sharding); under
 jax.distributed each process takes the chunks k with k % process_count == process_index and
@@ -19,10 +19,11 @@ import jax
 import numpy as np
 import xarray as xr
 
-from hoap2_mjx import batch, cases, schema
+from hoap2_mjx.sim import batch, cases
+from hoap2_mjx.config import schema
 from hoap2_mjx.config import ConfigError
-from hoap2_mjx.engine import Engine, provenance, write_json
-from hoap2_mjx.sweep_config import Axis, SweepSpec, load_sweep, parse_sweep
+from hoap2_mjx.sim.engine import Engine, provenance, write_json
+from hoap2_mjx.config.sweep import Axis, SweepSpec, load_sweep, parse_sweep
 
 __all__ = ["Axis", "Engine", "SweepSpec", "assemble", "cell_inputs", "chunk_function", "load_sweep",
            "open_results", "parse_sweep", "run_sweep"]

@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hoap2_mjx import dynamics, model
-from hoap2_mjx import rollout as R
+from hoap2_mjx.plant import dynamics, model
+from hoap2_mjx.sim import rollout as R
 
 
 @dataclasses.dataclass(eq=False)  # identity hash: methods are cached per engine
@@ -92,7 +92,7 @@ def provenance() -> dict:
 
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).parent, timeout=5).stdout.strip() or "unknown"
+                             cwd=Path(__file__).resolve().parents[1], timeout=5).stdout.strip() or "unknown"
     except Exception:  # noqa: BLE001  (no git: a wheel install)
         rev = "unknown"
     from hoap2_mjx import __version__

@@ -17,13 +17,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hoap2_mjx import cases, metrics, rollout
-from hoap2_mjx.cases import Cases
+from hoap2_mjx.sim import cases, metrics, rollout
+from hoap2_mjx.sim.cases import Cases
 from hoap2_mjx.controller.params import ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
-from hoap2_mjx.scenario import Scenario
-from hoap2_mjx.tune.config import TuneConfig
-from hoap2_mjx.tune.params import apply
+from hoap2_mjx.plant.scenario import Scenario
+from hoap2_mjx.config.tune import TuneConfig
+from hoap2_mjx.jobs.tune.params import apply
 
 Array = jax.Array
 
@@ -85,7 +85,7 @@ def make_context(cfg: TuneConfig, spec: rollout.RolloutSpec | None = None, tau: 
 def engine():
     """The process-wide `Engine` (model, index, mjx.Model, tables). Safe to call first inside a
     trace: the model is built eagerly (no tracer is cached)."""
-    from hoap2_mjx.engine import Engine
+    from hoap2_mjx.sim.engine import Engine
 
     with jax.ensure_compile_time_eval():
         return Engine.get()

@@ -23,17 +23,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hoap2_mjx import batch as chunked
-from hoap2_mjx.cases import Cases
+from hoap2_mjx.sim import batch as chunked
+from hoap2_mjx.sim.cases import Cases
 from hoap2_mjx.config import ConfigError, load_config, parse_config
-from hoap2_mjx.rollout import RolloutSpec
+from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.controller.schedule import GainSchedule
-from hoap2_mjx.tune.config import TuneConfig, as_config
-from hoap2_mjx.tune.figures import plot_heldout_map, plot_learning_curves
-from hoap2_mjx.tune.objective import (Context, cache_size, engine, f32_tree, heldout_set, make_context, traces,
+from hoap2_mjx.config.tune import TuneConfig, as_config
+from hoap2_mjx.jobs.tune.figures import plot_heldout_map, plot_learning_curves
+from hoap2_mjx.jobs.tune.objective import (Context, cache_size, engine, f32_tree, heldout_set, make_context, traces,
                                       training_set,
                                       value_and_grad_fn)
-from hoap2_mjx.tune.params import apply, bounded, init_params
+from hoap2_mjx.jobs.tune.params import apply, bounded, init_params
 
 CHECKPOINT = "checkpoint.npz"
 TUNED = "tuned_schedule.toml"
@@ -223,7 +223,7 @@ def toml_dumps(d: Mapping, _prefix: tuple = ()) -> str:
 def tuned_run_config(cfg: TuneConfig, schedule: GainSchedule, note: str = "") -> dict:
     """The base run config (overrides applied) with the tuned schedule, tau = 0 (validation)."""
     run = dataclasses.replace(cfg.run, name=f"{cfg.name}_tuned",
-                              description=f"schedule tuned by hoap2_mjx.tune from {cfg.source}" + note,
+                              description=f"schedule tuned by hoap2_mjx.jobs.tune from {cfg.source}" + note,
                               params=dataclasses.replace(cfg.run.params,
                                                          schedule=dataclasses.replace(schedule, tau=0.0)))
     return run.to_dict()
@@ -233,7 +233,7 @@ def write_tuned_schedule(path: str | Path, cfg: TuneConfig, u: Mapping, note: st
     sched = apply({n: jnp.float32(v) for n, v in u.items()}, cfg.run.params.schedule, cfg.params)
     sched = jax.tree.map(float, sched)
     d = tuned_run_config(cfg, sched, note)
-    text = (f"# Tuned gain schedule (hoap2_mjx.tune): a run config for `hoap2-mjx simulate`;\n"
+    text = (f"# Tuned gain schedule (hoap2_mjx.jobs.tune): a run config for `hoap2-mjx simulate`;\n"
             f"# sweeps read its [controller.schedule] table (file = \"{Path(path).name}\").\n"
             f"# Tuned fields: {', '.join(cfg.params.names)}. tau = 0 (exact phase boundaries).\n"
             + toml_dumps(d))
@@ -247,7 +247,7 @@ def write_tuned_schedule(path: str | Path, cfg: TuneConfig, u: Mapping, note: st
 
 def write_json_clean(path: Path, obj) -> Path:
     """JSON of obj with non-finite floats as null, written atomically (tmp + rename)."""
-    from hoap2_mjx.engine import json_default
+    from hoap2_mjx.sim.engine import json_default
 
     def clean(o):
         if isinstance(o, float) and not math.isfinite(o):
@@ -396,7 +396,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
             f"{ev['after']['survival']:.3f} (tuned) on {cfg.heldout.n} scenarios")
     else:
         write_json_clean(out / "heldout.json", {"n": 0, "skipped": "heldout.n = 0"})
-    from hoap2_mjx.engine import provenance
+    from hoap2_mjx.sim.engine import provenance
 
     summary["provenance"] = provenance()
     write_json_clean(out / "summary.json", summary)

@@ -15,11 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hoap2_mjx.tune.config import TuneConfig, as_config
-from hoap2_mjx import cases
-from hoap2_mjx.cases import Cases
-from hoap2_mjx.tune.objective import Context, engine, make_context, population_fn, training_set, value_and_grad_fn
-from hoap2_mjx.tune.params import init_params
+from hoap2_mjx.config.tune import TuneConfig, as_config
+from hoap2_mjx.sim import cases
+from hoap2_mjx.sim.cases import Cases
+from hoap2_mjx.jobs.tune.objective import Context, engine, make_context, population_fn, training_set, value_and_grad_fn
+from hoap2_mjx.jobs.tune.params import init_params
 
 
 def gradient_check(cfg: TuneConfig | str | Path, points: Sequence[Mapping], batch: Cases | None = None,
