@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hoap2_mjx.plant import dynamics, model
-from hoap2_mjx.sim import rollout as R
+from hoap2_mjx.sim import rollout
 
 
 @dataclasses.dataclass(eq=False)  # identity hash: methods are cached per engine
@@ -40,15 +40,15 @@ class Engine:
         return float(self.mj_model.opt.timestep)
 
     @functools.cache
-    def single(self, spec: R.RolloutSpec):
+    def single(self, spec: rollout.RolloutSpec):
         """jit(rollout) for one scenario: (params, scenario, fall) -> (metrics, signals)."""
-        return jax.jit(lambda p, sc, fall: R.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec))
+        return jax.jit(lambda p, sc, fall: rollout.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec))
 
     @functools.cache
-    def batched(self, spec: R.RolloutSpec):
+    def batched(self, spec: rollout.RolloutSpec):
         """jit(vmap(rollout)) metrics only: (params[B], scenario[B], fall) -> metrics[B]."""
         def one(p, sc, fall):
-            return R.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec)[0]
+            return rollout.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec)[0]
         return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
 
 
