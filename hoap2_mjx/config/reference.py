@@ -30,12 +30,12 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "scenario.contact_timeconst": ("s", "contact solref time constant"),
     "scenario.contact_dampratio": ("-", "contact solref damping ratio"),
     "scenario.torso_mass_scale": ("-", "plant torso mass and inertia multiplier (the controller keeps nominal)"),
-    "scenario.torque_limit": ("N m", 'motor torque limit of every joint; "none" = no limit (the authors\' plant)'),
-    "scenario.torque_limit_legs": ("N m", 'motor limit of the 12 leg joints (min with torque_limit); "none" = no limit'),
-    "scenario.torque_limit_arms": ("N m", 'motor limit of shoulders, elbows, wrists (min with torque_limit); "none" = no limit'),
-    "scenario.torque_limit_torso": ("N m", 'motor limit of waist and neck (min with torque_limit); "none" = no limit'),
-    "scenario.armature": ("kg m²", "rotor inertia of every hinge (the MJCF's 5e-4)"),
-    "scenario.joint_damping": ("N m s/rad", "viscous damping of every hinge (the MJCF has none)"),
+    "scenario.torque_limit": ("N m", 'motor torque limit of every joint; "none" = no limit (the authors\' Choreonoid plant)'),
+    "scenario.torque_limit_legs": ("N m", 'limit of the 12 leg motors (a joint gets min(torque_limit, its group\'s)); "none" = no limit'),
+    "scenario.torque_limit_arms": ("N m", 'limit of the shoulder, elbow and wrist motors; "none" = no limit'),
+    "scenario.torque_limit_torso": ("N m", 'limit of the waist and neck motors; "none" = no limit'),
+    "scenario.armature": ("kg m²", "rotor inertia of every hinge (the MJCF's value; plant and controller model)"),
+    "scenario.joint_damping": ("N m s/rad", "viscous damping of every hinge (plant and controller model)"),
     "controller.step.t_start": ("s", "step start"),
     "controller.step.duration": ("s", "step duration T_step"),
     "controller.step.length": ("m", "step length along +x"),
@@ -74,7 +74,7 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "controller.schedule.D_theta": ("1/s", "joint velocity damping D_θ of the null space (eq. 30)"),
     "controller.schedule.tau": ("s", "phase gate temperature; 0 = exact phase boundaries"),
     "options.dcm_gi_index": ("-", '"dcm" (measured DCM) or "vrp" (reference VRP): index point of the DCM-GI support share'),
-    "options.momentum_reference": ("-", '"crb" (the authors\' CRB rate, seed eq. 8) or "whole_body": angular momentum rate DCM-GI receives in the damper window'),
+    "options.momentum_reference": ("-", '"crb" = the authors\' damper: in the RAA window DCM-GI gets the CRB rate of seed eq. 8 and ω̇_B is re-solved (REFERENCE §5.3); "whole_body" = A_M q̈_M,ref + Ȧ_M q̇_M of the commanded motion'),
     "options.solver": ("-", '"unrolled" (Cholesky as static vector steps) or "xla" (cho_factor / cho_solve): the small SPD solves of the controller'),
     "options.torque": ("-", '"exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32)'),
     "options.hold_extra_joints": ("-", "hold waist, wrists and neck with the top-priority joint PD"),
@@ -159,7 +159,7 @@ def _fmt(v: Any) -> str:
     if isinstance(v, tuple):
         return "[" + ", ".join(_fmt(x) for x in v) + "]"
     if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else str(v)
+        return repr(v) if math.isfinite(v) else ('"none"' if v > 0 else str(v))
     return str(v)
 
 
@@ -174,7 +174,9 @@ def config_reference_markdown() -> str:
                          "base schedule (" + ", ".join(PRESETS) + "); the keys below override it"))
         if cls is Scenario:
             rows.append((sec, "plant", _fmt(DEFAULT_PLANT), "-",
-                         "named plant (" + ", ".join(PLANTS) + "); the keys below override it"))
+                         "named plant (" + ", ".join(f"{n}: " + (", ".join(
+                             f"{k} = {_fmt(v)}" for k, v in f.items() if math.isfinite(v)) or "no motor limit")
+                             for n, f in PLANTS.items()) + "); the keys below override it"))
         for name, _, default in field_specs(cls):
             unit, doc = FIELD_DOCS[f"{sec}.{name}"]
             rows.append((sec, name, _fmt(default), unit, doc))
