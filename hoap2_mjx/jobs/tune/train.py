@@ -398,6 +398,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
         write_json_clean(out / "heldout.json", {"n": 0, "skipped": "heldout.n = 0"})
     from hoap2_mjx.sim.engine import provenance
 
+    summary["run_config"] = cfg.run.to_dict()  # the base run with its options (solver, ...)
     summary["provenance"] = provenance()
     write_json_clean(out / "summary.json", summary)
     return summary
