@@ -16,14 +16,18 @@ from hoap2_mjx.sim import cases
 from hoap2_mjx import config
 from hoap2_mjx.config import reference as config_reference, constraints, schema, sweep as sweep_config
 from hoap2_mjx.cli import main
+from hoap2_mjx.jobs import fidelity
 from hoap2_mjx.config import tune as tune_config
 
 REPO = Path(__file__).resolve().parents[1]
 SWEEP = {"base": "paper_obstacle", "axes": {"scenario.obstacle_height": [0.0, 0.02]}}
 TUNE = {"base": "paper_obstacle", "train": {"n": 1}, "heldout": {"n": 0}}
 
+STUDY = {"base": "paper_obstacle", "descent": {"values": [0.09]}, "variants": {"default": {}}}
+
 PARSERS = {
     "run": lambda data, src: config.parse_config(data, src),
+    "study": lambda data, src: fidelity.parse_study(data, src),
     "sweep": lambda data, src: sweep_config.parse_sweep(data, src),
     "tune": lambda data, src: tune_config.parse_tune_config(data, src),
 }
@@ -75,6 +79,12 @@ BAD = [
     ("tune", {**TUNE, "scenarios": {"friction": [1.0]}}, "scenarios.friction"),
     ("tune", {**TUNE, "params": {"D_omega": [-1.0, 10.0]}}, "params.D_omega"),
     ("tune", {**TUNE, "base_override": {"scenario": {"friction": -1.0}}}, "scenario.friction"),
+    ("study", {**STUDY, "chunk": 3}, "chunk"),
+    ("study", {**STUDY, "chunk_size": 0}, "chunk_size"),
+    ("study", {**STUDY, "row_height": math.nan}, "row_height"),
+    ("study", {**STUDY, "descent": {"values": [0.0, 0.09]}}, "descent (min)"),
+    ("study", {**STUDY, "descent": {"values": ["x"]}}, "descent.values"),
+    ("study", {**STUDY, "variants": {"v": {"scenario.friction": -1.0}}}, "scenario.friction"),
 ]
 
 
@@ -89,7 +99,7 @@ def test_bad_files_of_every_kind_give_one_line_naming_the_key(kind, data, key):
 
 @pytest.mark.parametrize("kind", PARSERS)
 def test_unknown_top_level_key_lists_what_is_allowed(kind):
-    base = {"run": {}, "sweep": SWEEP, "tune": TUNE}[kind]
+    base = {"run": {}, "sweep": SWEEP, "tune": TUNE, "study": STUDY}[kind]
     with pytest.raises(schema.ConfigError, match=rf"^x\.toml: unknown key 'nme' \(allowed: .*name.*\)$"):
         PARSERS[kind]({**base, "nme": "x"}, "x.toml")
 
@@ -121,8 +131,10 @@ def test_command_line_exits_2_with_one_line_for_every_kind(kind, tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text({"run": "[scenario]\nfriction = -1.0\n",
                     "sweep": 'base = "paper_obstacle"\nchunk_size = 0\n',
-                    "tune": 'base = "paper_obstacle"\n[optimizer]\nlr = -1.0\n'}[kind])
-    args = {"run": ["simulate", str(bad)], "sweep": ["sweep", str(bad)], "tune": ["tune", str(bad)]}[kind]
+                    "tune": 'base = "paper_obstacle"\n[optimizer]\nlr = -1.0\n',
+                    "study": 'base = "paper_obstacle"\nchunk_size = 0\n'}[kind])
+    args = {"run": ["simulate", str(bad)], "sweep": ["sweep", str(bad)], "tune": ["tune", str(bad)],
+            "study": ["fidelity", str(bad)]}[kind]
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 2, r.output
     errors = [line for line in r.output.splitlines() if line.startswith("error:")]

@@ -1,4 +1,4 @@
-"""The one constraints table of every config file kind (run, sweep, tune).
+"""The one constraints table of every config file kind (run, sweep, tune, fidelity study).
 
 Each row is (file, key, op, bound, why[, when]), checked after the types by
 `schema.check_rules`: `key` is a glob over the dotted keys of that file kind (a tuple value is
@@ -66,6 +66,13 @@ CONSTRAINTS: tuple[tuple, ...] = (
     ("sweep", "chunk_size", ">=", 1, "a chunk holds at least one rollout"),
     ("sweep", "duration", ">", 0.0, "a run lasts a positive time"),
     ("sweep", "axes.*.num", ">=", 1, "a range axis has at least one value"),
+    # fidelity study files (jobs.fidelity)
+    ("study", "chunk_size", ">=", 1, "a chunk holds at least one rollout"),
+    ("study", "duration", ">", 0.0, "a run lasts a positive time"),
+    ("study", "row_height", ">=", 0.0, "0 = flat ground; holes are not modelled"),
+    ("study", "paper_descent", ">", 0.0, "the swing descent lasts a positive time"),
+    ("study", "descent.num", ">=", 1, "the row has at least one descent time"),
+    ("study", "descent (min)", ">", 0.0, "the swing descent lasts a positive time"),
     # tune files
     ("tune", "tau", ">=", "3*dt", "smooth phase boundaries for the gradient need tau >= 3 dt (DESIGN §6.12)"),
     ("tune", "tau_final", ">=", "3*dt", "smooth phase boundaries for the gradient need tau >= 3 dt (DESIGN §6.12)"),
@@ -92,7 +99,7 @@ CONSTRAINTS: tuple[tuple, ...] = (
     ("tune", "baseline.eval_points", ">=", 1, "at least one budget point is evaluated"),
 )
 
-FILE_KINDS = ("run", "sweep", "tune")
+FILE_KINDS = ("run", "sweep", "tune", "study")
 
 # Bounds computed from the file: name -> (meaning, f(flat values, dt)).
 DERIVED: dict[str, tuple[str, typing.Callable[[dict, float], float]]] = {

@@ -14,7 +14,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from hoap2_mjx.config import constraints, sweep as sweep_config
+from hoap2_mjx.config import constraints, study
+from hoap2_mjx.config import sweep as sweep_config
 from hoap2_mjx.config.run import DEFAULT_DT, DEFAULT_PRESET, PRESETS, SECTIONS, SIM_FIELDS, TOP_FIELDS, GainSchedule
 from hoap2_mjx.config import tune as tune_config
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario
@@ -104,6 +105,19 @@ SWEEP_DOCS: dict[str, tuple[str, str]] = {
              'a motor limit axis may hold "none"'),
     "schedules": ("-", "name = { preset = ... } or { file = tuned_schedule.toml } plus controller.schedule "
                   "overrides; a \"schedule\" dimension (absent: the base schedule)"),
+}
+# Fidelity study files (jobs.fidelity.StudyFile).
+STUDY_DOCS: dict[str, tuple[str, str]] = {
+    "name": ("-", "name of the study (default: the file's stem)"),
+    "description": ("-", "free-text description"),
+    "base": ("-", "run config every variant starts from"),
+    "duration": ("s", "overrides the base config's sim.duration (absent: the base's)"),
+    "chunk_size": ("rollouts", "rollouts per compiled call"),
+    "row_height": ("m", "obstacle height of the map row"),
+    "descent": ("s", "descent times of the row: { values = [...] } or { start, stop, num }"),
+    "paper_descent": ("s", "the paper's point on the row"),
+    "variants": ("-", "name = { dotted run-config key = value, ... }: each replica decision alone (static keys "
+                 "allowed: variants with the same static keys share one compiled call)"),
 }
 # Tune files (tune.config.TuneFile and its section dataclasses), "section.key".
 TUNE_DOCS: dict[str, tuple[str, str]] = {
@@ -234,6 +248,14 @@ def config_reference_markdown() -> str:
         for sname, _, sdefault in field_specs(sub):
             unit, doc = TUNE_DOCS[f"{name}.{sname}"]
             lines.append(f"| {name} | `{sname}` | `{cell(_fmt(sdefault))}` | {cell(unit)} | {cell(doc)} |")
+    lines += ["", "## Fidelity study files", "",
+              "A study file (`sweeps/fidelity.toml`; `hoap2-mjx fidelity`) changes one replica decision per "
+              "variant and reports the paper's claims.", "",
+              "| key | default | unit | meaning |", "|---|---|---|---|"]
+    for name, _, default in field_specs(study.StudyFile):
+        unit, doc = STUDY_DOCS[name]
+        d = "{}" if isinstance(default, dict) and not default else _fmt(default)
+        lines.append(f"| `{name}` | `{cell(d)}` | {cell(unit)} | {cell(doc)} |")
     lines += ["", "## Constraints", "",
               f"Checked after the types, in every file kind (dt = {DEFAULT_DT:g} s unless passed in). NaN",
               "and inf are rejected everywhere (a motor limit may be \"none\" = inf). Sweep axis values",

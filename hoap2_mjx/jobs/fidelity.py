@@ -33,18 +33,17 @@ import copy
 import dataclasses
 import hashlib
 import json
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
 from hoap2_mjx.sim import batch
 from hoap2_mjx import config
-from hoap2_mjx.config import schema
+from hoap2_mjx.config import constraints, schema
+from hoap2_mjx.config import sweep as sweep_config
+from hoap2_mjx.config.study import FILE_SCHEMA, StudyFile
 from hoap2_mjx.sim.engine import Engine, provenance, stack, write_json
 
-_TOP_KEYS = {"name", "description", "base", "duration", "chunk_size", "row_height", "descent",
-             "paper_descent", "variants"}
 SCHEDULES = ("paper_flat", "paper_obstacle_nodamping", "paper_obstacle")
 
 
@@ -77,7 +76,7 @@ class Study:
 
 
 def _err(src, msg):
-    raise config.ConfigError(f"{src}: {msg}")
+    schema.fail(src, msg)
 
 
 def _set_dotted(tree: dict, key: str, value, src: str, variant: str) -> None:
@@ -98,60 +97,41 @@ def _with_changes(base: config.RunConfig, changes: dict, src: str, variant: str)
     tree["scenario"].pop("plant", None)
     for k, v in changes.items():
         _set_dotted(tree, k, v, src, variant)
-    return config.parse_config(tree, f"{src} [variants.{variant}]")
+    return schema.within(src, f"variants.{variant}", lambda s: config.parse_config(tree, s))
 
 
 def parse_study(data: dict, src: str = "<dict>", text: str | None = None) -> Study:
-    bad = set(data) - _TOP_KEYS
-    if bad:
-        _err(src, f"unknown key '{sorted(bad)[0]}' (allowed: {', '.join(sorted(_TOP_KEYS))})")
-    base_name = data.get("base", config.DEFAULT_PRESET)
-    base = config.load_config(base_name)
-    if "duration" in data:
-        tree = base.to_dict()
-        base = config.parse_config({**tree, "sim": {**tree["sim"], "duration": data["duration"]}}, src)
-    chunk = data.get("chunk_size", 1024)
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-        _err(src, f"'chunk_size' must be a positive integer, got {chunk!r}")
-    num = lambda k, d: data.get(k, d) if isinstance(data.get(k, d), (int, float)) and not isinstance(
-        data.get(k, d), bool) else _err(src, f"'{k}' must be a number")
-    row_height, paper_descent = float(num("row_height", 0.02)), float(num("paper_descent", 0.09))
-    if row_height < 0 or paper_descent <= 0:
-        _err(src, "'row_height' must be >= 0 and 'paper_descent' > 0")
-    desc = data.get("descent", {"start": 0.06, "stop": 0.16, "num": 20})
-    try:
-        descents = tuple(float(x) for x in (desc["values"] if "values" in desc else
-                                            np.linspace(float(desc["start"]), float(desc["stop"]), int(desc["num"]))))
-    except (KeyError, TypeError, ValueError):
-        _err(src, "'descent' needs 'values' or numeric 'start', 'stop' and integer 'num'")
-    if not descents or min(descents) <= 0:
-        _err(src, "'descent' values must be positive")
-    raw = data.get("variants") or {"default": {}}
-    if not isinstance(raw, dict):
-        _err(src, "'variants' must be a table")
+    top = schema.build(StudyFile, FILE_SCHEMA.validate(data, src).model_dump())
+    base = config.load_config(top.base)
+    if top.duration is not None:
+        base = config.parse_config(schema.merge(base.to_dict(), {"sim": {"duration": top.duration}}), src)
+    desc = sweep_config.AXIS_SCHEMA.validate(top.descent, src, ("descent",))
+    if desc.values is not None:
+        descents = tuple(float(x) for x in desc.values)
+    elif None in (desc.start, desc.stop, desc.num):
+        _err(src, "'descent' needs 'values' or 'start', 'stop' and 'num'")
+    else:
+        descents = tuple(float(x) for x in np.linspace(desc.start, desc.stop, max(desc.num, 0)))
+    flat = {**schema.flatten(top), "descent.num": len(descents), "descent (min)": min(descents, default=None)}
+    msgs = schema.check_rules(constraints.rows("study"), flat, constraints.DERIVED, config.DEFAULT_DT)
+    if msgs:
+        schema.fail(src, msgs)
     variants = []
-    for name, changes in raw.items():
+    for name, changes in (top.variants or {"default": {}}).items():
         if not isinstance(changes, dict):
-            _err(src, f"'variants.{name}' must be a table of dotted keys")
+            _err(src, f"'variants.{name}': expected a table of dotted keys, got {schema.got(changes)}")
         variants.append(Variant(name=name, changes=dict(changes), cfg=_with_changes(base, changes, src, name)))
-    return Study(name=str(data.get("name", Path(src).stem)), base_name=str(base_name),
-                 row_height=row_height, descents=descents, paper_descent=paper_descent,
-                 variants=tuple(variants), chunk_size=chunk, text=text if text is not None else json.dumps(data, sort_keys=True))
+    return Study(name=top.name if top.name is not None else Path(src).stem, base_name=top.base,
+                 row_height=top.row_height, descents=descents, paper_descent=top.paper_descent,
+                 variants=tuple(variants), chunk_size=top.chunk_size,
+                 text=text if text is not None else json.dumps(data, sort_keys=True))
 
 
 def load_study(path) -> Study:
-    p = Path(path)
-    if not p.exists():
-        packaged = Path(__file__).resolve().parents[1] / "sweeps" / f"{path}.toml"
-        if not packaged.exists():
-            raise config.ConfigError(f"{path}: no such study file")
-        p = packaged
-    text = p.read_text()
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise config.ConfigError(f"{p}: invalid TOML: {e}") from None
-    return parse_study(data, str(p), text)
+    """Load a study file from a path, or a packaged one by bare name ("fidelity")."""
+    p = schema.resolve(path, "sweeps", "study")
+    text = p.read_text(encoding="utf-8")
+    return parse_study(schema.read_toml(p, str(p)), str(p), text)
 
 
 def cells(study: Study, v: Variant) -> list[tuple[str, float, float]]:
