@@ -10,6 +10,7 @@
     hoap2-mjx tune compare CONFIG --out DIR      CMA-ES / random search at the gradient's budget
     hoap2-mjx tune bench-grad CONFIG             gradient-step cost, rollout-cost factor, memory
     hoap2-mjx fidelity [STUDY] [--out DIR]       each replica decision alone vs the paper's claims
+    hoap2-mjx profile [--batch N] [--out DIR]    per-stage cost of one closed-loop tick (ablation)
 
 Exit codes: 0 ok; 2 usage error (click) or invalid config/sweep file (one-line message naming
 the key); 3 rendering unavailable (the other outputs are still written; the message on stderr
@@ -369,6 +370,22 @@ def bench_cmd(batches, steps, solver, priority, out_dir) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "bench.json", res)
     click.echo(f"device {res['provenance']['device']}; wrote {out_dir / 'bench.json'}")
+
+
+@main.command("profile")
+@click.option("--batch", type=int, default=8192, show_default=True, help="Ticks per timed call.")
+@click.option("--repeats", type=int, default=5, show_default=True, help="Timed calls (best of).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/profile"), show_default=True)
+def profile_cmd(batch, repeats, out_dir) -> None:
+    """Per-stage cost of one closed-loop tick by ablation, vs bare mjx.step; stage_profile.json."""
+    from hoap2_mjx.jobs import stage_profile
+    from hoap2_mjx.sim.engine import write_json
+
+    res = stage_profile.run_profile(batch, repeats, log=click.echo)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "stage_profile.json", res)
+    click.echo(f"wrote {out_dir / 'stage_profile.json'}")
 
 
 if __name__ == "__main__":

@@ -98,7 +98,7 @@ def _tick(mx, d, idx, tables, prm, plan, touched, t_td, opts):
     return mjx.euler(mx, mjx.solve(mx, d1)).qpos[2]
 
 
-if __name__ == "__main__":  # python -m hoap2_mjx.jobs.stage_profile [batch]
+if __name__ == "__main__":  # python -m hoap2_mjx.jobs.stage_profile [batch]  (or: hoap2-mjx profile)
     import sys
 
     from hoap2_mjx.sim.engine import write_json
