@@ -1,0 +1,152 @@
+"""Batch sweeps: a cartesian grid of cases (`hoap2_mjx.sim.cases`), in fixed-size chunks through one
+compiled function (`batch.map_chunks`), sharded over devices, written as chunks finish,
+resumable, and assembled into a labelled xarray Dataset. The sweep file and its validation:
+`hoap2_mjx.config.sweep`.
+
+Devices: each chunk's batch axis is sharded over all local devices (jax.sharding); under
+jax.distributed each process takes the chunks k with k % process_count == process_index and
+writes its own chunk files (no cross-host traffic); assembly reads all chunk files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+import xarray as xr
+
+from hoap2_mjx.sim import batch, cases
+from hoap2_mjx.config import schema
+from hoap2_mjx.config import ConfigError
+from hoap2_mjx.sim.engine import Engine, provenance, write_json
+from hoap2_mjx.config.sweep import Axis, SweepSpec, load_sweep, parse_sweep
+
+__all__ = ["Axis", "Engine", "SweepSpec", "assemble", "cell_inputs", "chunk_function", "load_sweep",
+           "open_results", "parse_sweep", "run_sweep"]
+
+
+# --------------------------------------------------------------------------- cells
+
+
+def cell_inputs(sw: SweepSpec, flat_ids: np.ndarray):
+    """(params, scenario) pytrees of (len(flat_ids),) float32 for the given flat cell ids.
+
+    The cells are cases: the schedule axis sets every schedule leaf from its table, each sweep
+    axis its own leaf, on the base config broadcast over the cells (`cases.apply`).
+    """
+    multi = np.unravel_index(np.asarray(flat_ids), sw.shape)
+    sched_keys = [f"controller.schedule.{f.name}" for f in dataclasses.fields(sw.schedules[0][1])]
+    table = [(k, [getattr(s, k.rsplit(".", 1)[1]) for _, s in sw.schedules]) for k in sched_keys]
+    values = cases.grid_values(table, [multi[0]] * len(table))
+    values.update(cases.grid_values([(a.key, a.values) for a in sw.axes], multi[1:]))
+    return cases.Cases(values).inputs(sw.base.params, sw.base.scenario)
+
+
+def chunk_function(sw: SweepSpec, eng: Engine):
+    """The one compiled function: (params[C], scenario[C]) -> metrics[C], batch-sharded."""
+    spec = dataclasses.replace(sw.base.spec(eng.dt), record_every=0)
+    return batch.evaluator(spec, sw.base.fall, eng)
+
+
+def _chunk_path(out: Path, k: int) -> Path:
+    return out / "chunks" / f"chunk_{k:06d}.npz"
+
+
+def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = True,
+              max_chunks: int | None = None, log=print) -> Path | None:
+    """Run (or resume) a sweep; returns the assembled results path when complete.
+
+    Chunks are written atomically as they finish (tmp file + rename), so an interrupt loses at
+    most the chunk in flight; `resume=True` skips the chunks already on disk. `max_chunks`
+    stops after that many new chunks (tests use it to simulate an interruption).
+    """
+    from tqdm import tqdm
+
+    eng = Engine.get()
+    out = Path(out_dir)
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
+    meta_path = out / "sweep.json"
+    ndev = jax.local_device_count()
+    if sw.chunk_size % ndev:
+        raise ConfigError(f"chunk_size={sw.chunk_size} must be a multiple of the {ndev} local devices")
+    meta = {"name": sw.name, "digest": sw.digest(), "shape": sw.shape, "chunk_size": sw.chunk_size,
+            "n_cells": sw.n_cells}
+    if meta_path.exists():
+        old = json.loads(meta_path.read_text())
+        if old.get("digest") != sw.digest():
+            raise ConfigError(f"{out}: holds results of a different sweep ({old.get('name')}); use another --out")
+        if not resume and any((out / "chunks").iterdir()):
+            raise ConfigError(f"{out}: has partial results; pass --resume to continue or use another --out")
+    (out / "sweep.toml").write_text(sw.text)
+    write_json(meta_path, meta)
+    mine = [k for k in range(sw.n_chunks) if k % jax.process_count() == jax.process_index()]
+    todo = [k for k in mine if not _chunk_path(out, k).exists()]
+    if resume and len(todo) < len(mine):
+        log(f"resuming: {len(mine) - len(todo)} of {len(mine)} chunks already done")
+    run = chunk_function(sw, eng)
+    bar = tqdm(total=len(todo) * sw.chunk_size, unit="rollout", disable=not progress, smoothing=0.1,
+               desc=f"sweep {sw.name}")
+    done = 0
+    try:
+        for k, ids, met in batch.map_chunks(run, lambda ids: cell_inputs(sw, ids), sw.n_cells,
+                                            sw.chunk_size, todo):
+            tmp = _chunk_path(out, k).with_suffix(".tmp.npz")
+            np.savez(tmp, ids=ids, **met)
+            os.replace(tmp, _chunk_path(out, k))
+            done += 1
+            bar.update(sw.chunk_size)
+            if max_chunks is not None and done >= max_chunks and done < len(todo):
+                return None
+    except KeyboardInterrupt:
+        bar.close()
+        log(f"interrupted: {done} new chunks saved in {out}; continue with --resume")
+        raise
+    bar.close()
+    if all(_chunk_path(out, k).exists() for k in range(sw.n_chunks)):
+        return assemble(sw, out)
+    return None
+
+
+def assemble(sw: SweepSpec, out: Path) -> Path:
+    """Collect every chunk into results.nc: dims (schedule, *axes), one variable per metric."""
+    values, seen = {}, np.zeros(sw.n_cells, int)
+    for k in range(sw.n_chunks):
+        with np.load(_chunk_path(out, k)) as z:
+            ids = z["ids"]
+            seen[ids] += 1
+            for m in z.files:
+                if m == "ids" or m in {a.name for a in sw.axes}:
+                    continue
+                arr = values.setdefault(m, np.full(sw.n_cells, np.nan if z[m].dtype.kind == "f" else 0,
+                                                   z[m].dtype))
+                arr[ids] = z[m]
+    if not np.all(seen == 1):
+        raise RuntimeError(f"cells computed {seen.min()}..{seen.max()} times; expected exactly once")
+    dims = ("schedule",) + tuple(a.name for a in sw.axes)
+    coords = {"schedule": [n for n, _ in sw.schedules]} | {a.name: list(a.values) for a in sw.axes}
+    data = {}
+    for m, v in values.items():
+        v = v.reshape(sw.shape)
+        if v.dtype == bool:
+            v = v.astype(np.int8)
+        elif v.dtype.kind == "i":
+            v = v.astype(np.int32)
+        data[m] = (dims, v)
+    ds = xr.Dataset(data, coords=coords)
+    ds.attrs.update({"sweep_name": sw.name, "sweep_file": sw.text,
+                     "axis_keys": json.dumps({a.name: a.key for a in sw.axes}),
+                     "schedules": json.dumps({n: schema.plain(s) for n, s in sw.schedules}),
+                     "base_config": json.dumps(sw.base.to_dict()),
+                     "fall_criteria": json.dumps(schema.plain(sw.base.fall)),
+                     **{k: str(v) for k, v in provenance().items()}})
+    path = out / "results.nc"
+    ds.to_netcdf(path, engine="scipy")
+    return path
+
+
+def open_results(out_dir) -> xr.Dataset:
+    return xr.load_dataset(Path(out_dir) / "results.nc", engine="scipy")

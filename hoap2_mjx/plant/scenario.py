@@ -1,0 +1,176 @@
+"""Scenario = the plant's variation: obstacle, contact, mass. One function applies it.
+
+`apply_scenario(mx, scenario, landing_heel_x)` is the single place where a scenario changes
+the `mjx.Model`; it only writes `jax.Array` fields, so it vmaps over a batch of scenarios
+without recompiling (NumPy fields of mjx.Model are structural and are never touched here).
+
+Varied fields:
+  geom_pos[obstacle]    top face at `obstacle_height` (0 = flat: sunk 1 cm below the floor)
+  geom_size[obstacle]   half length along x (`obstacle_length` / 2); also geom_rbound
+  pair_friction         tangential friction of every sole pair
+  pair_solref           contact time constant and damping ratio of every sole pair
+  body_mass, body_inertia  the torso scaled by `torso_mass_scale` (plant only)
+  actuator_ctrlrange    ±(motor torque limit) per joint: min(torque_limit, its group's limit)
+  dof_armature          every hinge's rotor inertia `armature`
+  dof_damping           every hinge's viscous damping `joint_damping`
+
+Motor limits (REFERENCE §6, SOURCES item 12): the authors' Choreonoid model has no torque limit
+and their torque goes straight to the simulator, so the default plant has none (inf, written
+"none" in TOML). The ±9 N·m of the MJCF is a Webots placeholder, not a measured HOAP-2 value:
+it stays available as the named plant "webots_9Nm" (PLANTS). The controller clips its torque
+at the plant's limit (it reads `actuator_ctrlrange` of the model it is given), so the recorded
+torque is the applied one. Everything here is data: a sweep over any field, limits included,
+compiles once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from hoap2_mjx.plant.model import ModelIndex
+
+OBSTACLE_HALF_HEIGHT = 0.05  # m; the box is 0.1 m tall, only its top face matters
+OBSTACLE_HALF_WIDTH = 0.05  # m; centred 11 mm outside the landing foot's line (y = -0.05)
+OBSTACLE_CENTER_Y = -0.05  # m; inner edge at y = 0, 8 mm clear of the stance sole
+FLAT_SINK = 0.01  # m; height 0 puts the top 1 cm below the floor (no doubled constraints)
+FLAT_THRESHOLD = 1e-4  # m; heights at or below this are "flat ground"
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Plant variation (all floats, so a batch is a Scenario of arrays).
+
+    obstacle_height:   top of the obstacle above the floor (m); 0 = flat ground.
+    obstacle_offset:   rear edge of the obstacle relative to the nominal landing heel (m,
+                       world x; negative = behind the heel, so the sole lands on the top face).
+    obstacle_length:   length along x (m).
+    friction:          sole-floor / sole-obstacle tangential friction coefficient.
+    contact_timeconst: solref time constant (s); >= 2 dt for stability.
+    contact_dampratio: solref damping ratio.
+    torso_mass_scale:  plant torso mass (and inertia) multiplier; the controller keeps nominal.
+    torque_limit:      motor torque limit of every joint (N·m); inf = none (the authors' plant).
+    torque_limit_legs, torque_limit_arms, torque_limit_torso: per-group limits (N·m; legs =
+                       12 leg joints, arms = shoulders, elbows, wrists, torso = waist and neck);
+                       a joint's limit is min(torque_limit, its group's limit).
+    armature:          rotor inertia of every hinge (kg·m²; the MJCF's 5e-4, see its comment).
+    joint_damping:     viscous damping of every hinge (N·m·s/rad; the MJCF has none).
+    """
+
+    obstacle_height: float = 0.02
+    obstacle_offset: float = -0.01
+    obstacle_length: float = 0.2
+    friction: float = 1.0
+    contact_timeconst: float = 0.005
+    contact_dampratio: float = 1.0
+    torso_mass_scale: float = 1.0
+    torque_limit: float = math.inf
+    torque_limit_legs: float = math.inf
+    torque_limit_arms: float = math.inf
+    torque_limit_torso: float = math.inf
+    armature: float = 5e-4
+    joint_damping: float = 0.0
+
+
+# Named plants: the scenario fields a preset sets ([scenario] plant = "..."; other keys override).
+_NO_LIMITS = {"torque_limit": math.inf, "torque_limit_legs": math.inf,
+              "torque_limit_arms": math.inf, "torque_limit_torso": math.inf}
+PLANTS: dict[str, dict[str, float]] = {
+    "choreonoid": _NO_LIMITS,  # the authors' simulator: no motor limit (default)
+    "webots_9Nm": {**_NO_LIMITS, "torque_limit": 9.0},  # the Webots model's uniform placeholder
+}
+DEFAULT_PLANT = "choreonoid"
+
+
+def plant(name: str, **overrides) -> Scenario:
+    """The Scenario of a named plant (PLANTS), with field overrides."""
+    return Scenario(**{**PLANTS[name], **overrides})
+
+
+def joint_torque_limits(scenario: Scenario, idx: ModelIndex) -> jax.Array:
+    """(25,) motor limit of each joint: min(torque_limit, limit of its group) [N·m]."""
+    groups = jnp.stack([jnp.asarray(scenario.torque_limit_legs, jnp.float32),
+                        jnp.asarray(scenario.torque_limit_arms, jnp.float32),
+                        jnp.asarray(scenario.torque_limit_torso, jnp.float32)])
+    return jnp.minimum(jnp.asarray(scenario.torque_limit, jnp.float32),
+                       groups[jnp.asarray(idx.joint_group)])
+
+
+def obstacle_top(scenario: Scenario) -> jax.Array:
+    """World z of the obstacle's top face: h, or -FLAT_SINK for flat ground."""
+    h = jnp.asarray(scenario.obstacle_height)
+    return jnp.where(h > FLAT_THRESHOLD, h, -FLAT_SINK)
+
+
+def obstacle_box(scenario: Scenario, landing_heel_x: float) -> tuple[jax.Array, jax.Array]:
+    """(centre (3,), half-size (3,)) of the obstacle box in the world frame."""
+    half_x = 0.5 * jnp.asarray(scenario.obstacle_length)
+    x_rear = landing_heel_x + jnp.asarray(scenario.obstacle_offset)
+    center = jnp.stack([x_rear + half_x, jnp.asarray(OBSTACLE_CENTER_Y),
+                        obstacle_top(scenario) - OBSTACLE_HALF_HEIGHT])
+    half = jnp.stack([half_x, jnp.asarray(OBSTACLE_HALF_WIDTH), jnp.asarray(OBSTACLE_HALF_HEIGHT)])
+    return center, half
+
+
+def ground_height(scenario: Scenario, landing_heel_x: float, xy: jax.Array) -> jax.Array:
+    """Height of the ground (floor or obstacle top) below world points xy (..., 2)."""
+    center, half = obstacle_box(scenario, landing_heel_x)
+    inside = jnp.all(jnp.abs(xy - center[:2]) <= half[:2], axis=-1)
+    return jnp.where(inside, jnp.maximum(obstacle_top(scenario), 0.0), 0.0)
+
+
+def apply_scenario(mx: mjx.Model, scenario: Scenario, idx: ModelIndex,
+                   landing_heel_x: float) -> mjx.Model:
+    """Return `mx` with the scenario written into its (batchable) array fields."""
+    g = idx.obstacle_geom
+    center, half = obstacle_box(scenario, landing_heel_x)
+    geom_pos = mx.geom_pos.at[g].set(center)
+    geom_size = mx.geom_size.at[g].set(half)
+    geom_rbound = mx.geom_rbound.at[g].set(jnp.linalg.norm(half))
+    mu = jnp.asarray(scenario.friction)
+    pair_friction = mx.pair_friction.at[:, 0].set(mu).at[:, 1].set(mu)
+    pair_solref = (mx.pair_solref.at[:, 0].set(scenario.contact_timeconst)
+                   .at[:, 1].set(scenario.contact_dampratio))
+    b = idx.torso_body
+    s = jnp.asarray(scenario.torso_mass_scale)
+    body_mass = mx.body_mass.at[b].multiply(s)
+    body_inertia = mx.body_inertia.at[b].multiply(s)
+    lim = joint_torque_limits(scenario, idx).astype(mx.actuator_ctrlrange.dtype)
+    ctrlrange = jnp.stack([-lim, lim], axis=-1)  # actuator k drives joint k (model.index checks)
+    jd = jnp.asarray(idx.joint_dadr)
+    dof_armature = mx.dof_armature.at[jd].set(scenario.armature)
+    dof_damping = mx.dof_damping.at[jd].set(scenario.joint_damping)
+    return mx.replace(geom_pos=geom_pos, geom_size=geom_size, geom_rbound=geom_rbound,
+                      pair_friction=pair_friction, pair_solref=pair_solref,
+                      body_mass=body_mass, body_inertia=body_inertia,
+                      actuator_ctrlrange=ctrlrange, dof_armature=dof_armature,
+                      dof_damping=dof_damping)
+
+
+def apply_scenario_mj(m, scenario: Scenario, idx: ModelIndex, landing_heel_x: float):
+    """The same edit on a copy of a CPU `mujoco.MjModel` (rendering, MuJoCo C checks)."""
+    import copy
+
+    import numpy as np
+
+    out = copy.deepcopy(m)
+    center, half = obstacle_box(scenario, landing_heel_x)
+    g = idx.obstacle_geom
+    out.geom_pos[g] = np.asarray(center)
+    out.geom_size[g] = np.asarray(half)
+    out.geom_rbound[g] = float(np.linalg.norm(np.asarray(half)))
+    out.pair_friction[:, :2] = float(scenario.friction)
+    out.pair_solref[:, 0] = float(scenario.contact_timeconst)
+    out.pair_solref[:, 1] = float(scenario.contact_dampratio)
+    out.body_mass[idx.torso_body] *= float(scenario.torso_mass_scale)
+    out.body_inertia[idx.torso_body] *= float(scenario.torso_mass_scale)
+    lim = np.asarray(joint_torque_limits(scenario, idx), dtype=float)
+    out.actuator_ctrlrange[:] = np.stack([-lim, lim], axis=-1)
+    out.dof_armature[idx.joint_dadr] = float(scenario.armature)
+    out.dof_damping[idx.joint_dadr] = float(scenario.joint_damping)
+    return out

@@ -1,0 +1,120 @@
+"""The loaded model and the compiled rollout functions, shared by every command.
+
+One `Engine` per process: the MJCF is parsed once, names resolved once, and each distinct
+static `RolloutSpec` is compiled once (cached by spec); a batch is vmapped over
+(ControllerParams, Scenario) pytrees whose leaves carry a leading batch axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import platform
+import subprocess
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hoap2_mjx.plant import dynamics, model
+from hoap2_mjx.sim import rollout
+
+
+@dataclasses.dataclass(eq=False)  # identity hash: methods are cached per engine
+class Engine:
+    mj_model: object
+    idx: model.ModelIndex
+    mx: object
+    tables: dynamics.BodyTables
+
+    @classmethod
+    @functools.cache
+    def get(cls) -> "Engine":
+        m = model.load()
+        return cls(mj_model=m, idx=model.index(m), mx=model.put(m), tables=dynamics.body_tables(m))
+
+    @property
+    def dt(self) -> float:
+        return float(self.mj_model.opt.timestep)
+
+    @functools.cache
+    def single(self, spec: rollout.RolloutSpec):
+        """jit(rollout) for one scenario: (params, scenario, fall) -> (metrics, signals)."""
+        return jax.jit(lambda p, sc, fall: rollout.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec))
+
+    @functools.cache
+    def batched(self, spec: rollout.RolloutSpec):
+        """jit(vmap(rollout)) metrics only: (params[B], scenario[B], fall) -> metrics[B]."""
+        def one(p, sc, fall):
+            return rollout.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec)[0]
+        return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+
+
+def enable_compilation_cache(path: str | None = None) -> str | None:
+    """Turn on JAX's persistent compilation cache (host side, impure: global JAX config).
+
+    A closed-loop rollout takes ~50 s to compile on a GPU and minutes for its gradient; with
+    the cache a second `sweep`/`tune` of the same shapes starts in seconds. Directory:
+    `path`, else $HOAP2_MJX_CACHE, else ~/.cache/hoap2-mjx/jax; "off" (or "") disables it.
+    A cache directory already configured (JAX_COMPILATION_CACHE_DIR, a test harness) is kept.
+    Returns the directory used, or None when disabled.
+    """
+    import os
+
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    path = os.environ.get("HOAP2_MJX_CACHE", "~/.cache/hoap2-mjx/jax") if path is None else path
+    if not path or path.lower() == "off":
+        return None
+    path = str(Path(path).expanduser())
+    Path(path).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+def stack(items):
+    """Stack a list of float pytrees into one pytree of (B,) float32 arrays."""
+    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *items)
+
+
+def to_numpy(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def provenance() -> dict:
+    """Versions, git revision and device: written next to every result."""
+    import mujoco
+    import optax
+
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parents[1], timeout=5).stdout.strip() or "unknown"
+    except Exception:  # noqa: BLE001  (no git: a wheel install)
+        rev = "unknown"
+    from hoap2_mjx import __version__
+
+    dev = jax.devices()[0]
+    return {"hoap2_mjx": __version__, "git_revision": rev, "jax": jax.__version__,
+            "mujoco": mujoco.__version__, "optax": optax.__version__, "numpy": np.__version__,
+            "python": platform.python_version(), "device": f"{dev.platform}:{dev.device_kind}",
+            "device_count": jax.device_count(), "process_count": jax.process_count()}
+
+
+def json_default(o):
+    if isinstance(o, (np.generic,)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, jax.Array):
+        return np.asarray(o).tolist()
+    return str(o)
+
+
+def write_json(path, obj) -> Path:
+    path = Path(path)
+    path.write_text(json.dumps(obj, indent=2, default=json_default, allow_nan=True))
+    return path
