@@ -221,3 +221,38 @@ def test_crb_resolve_is_consistent_with_the_crb_wrench(mj_model, idx, commands_c
     d, _, Jc = _forward_c(mj_model, idx, qpos, qvel, cmd.tau_raw, cmd.F.reshape(2, 6))
     scale = np.abs(cmd.qacc_M).max()
     np.testing.assert_allclose(_qacc_M(d, Jc, cmd.cent), cmd.qacc_M, atol=REL_ACC_TOL * scale)
+
+
+# Forward-mode derivative of the window command vs central differences, float32. The tick is
+# smooth in (qvel, gains) without the CoP limiter; h = 1e-2 in qvel (|qvel| ~ 0.3) and 1e-2
+# relative in K_ωB keep float32 rounding (eps·|τ|/h ~ 1e-5·|τ|) and truncation (h²·τ''' ~ 1e-4
+# relative) below 1e-3 of the derivative's scale; measured agreement ~1e-4.
+JVP_FD_RTOL = 1e-2
+
+
+def test_crb_window_command_derivative_matches_central_differences(mx, idx, tables):
+    """AD through the fullBase re-solve (jacfwd inside the tick) is exact: d τ along a random
+    velocity direction and along K_ωB (the base PD that the re-solve starts from), by jax.jvp and by central differences."""
+    rng = np.random.default_rng(1)
+    qpos = idx.stand_qpos.copy()
+    qpos[7:] += rng.normal(0, 0.05, 25)
+    qpos, qvel0 = jnp.asarray(qpos, jnp.float32), jnp.asarray(rng.normal(0, 0.3, mx.nv), jnp.float32)
+    dirv = jnp.asarray(rng.normal(0, 1.0, mx.nv), jnp.float32)
+    prm = P.ControllerParams()
+
+    def tau(qvel, K_wB):  # (the torso is at its desired attitude: K_oB would act on a zero error)
+        sched = dataclasses.replace(prm.schedule, K_wB_impact=K_wB)
+        p = dataclasses.replace(prm, schedule=sched)
+        d0 = mjx.forward(mx, mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, jnp.float32)))
+        plan = wbc.make_plan(mx, d0, idx, p, tables)
+        d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos, qvel=qvel, time=jnp.float32(0.77)))
+        return wbc.control(mx, d, idx, tables, p, plan, jnp.float32(1.0), jnp.float32(0.765), OPTS_CRB).tau_raw
+
+    f = jax.jit(tau)
+    jvp = jax.jit(lambda v, k, dv, dk: jax.jvp(tau, (v, k), (dv, dk))[1])
+    k0 = jnp.float32(4.0)
+    for dv, dk, h in ((dirv, jnp.float32(0.0), 1e-2), (jnp.zeros_like(dirv), jnp.float32(1.0), 4e-2)):
+        ad = np.asarray(jvp(qvel0, k0, dv, dk))
+        fd = (np.asarray(f(qvel0 + h * dv, k0 + h * dk)) - np.asarray(f(qvel0 - h * dv, k0 - h * dk))) / (2 * h)
+        np.testing.assert_allclose(ad, fd, atol=JVP_FD_RTOL * np.abs(fd).max())
+        assert np.abs(ad).max() > 0

@@ -38,6 +38,13 @@ from hoap2_mjx.config import ConfigError, load_config
 # Measured at these points (seed-0 random directions): rel_err 0.26 / 0.08 / 0.006 (the first
 # directional derivative is small: err / |grad| = 0.02 / 0.05 / 0.005), the same at XLA -O0
 # (conftest) and -O2; at the paper's D_omega = 100 rel_err is 1.1 (wrong sign): chaotic, not tested.
+# These points are checked with the whole-body momentum reading. With the default "crb" reading
+# (the base absorbs the damper's reaction) the same points have no usable FD reference: central
+# differences at h = 0.03 / 0.1 / 0.3 give -0.022 / -0.0008 / -0.0037 (point 0), 0.081 / 0.015 /
+# -0.003 (point 1), -0.015 / -0.002 / 0.0005 (point 2), i.e. they disagree among themselves by
+# 10-100x and in sign (measured, CPU, this config), so the loss is rough at u-scales <= 0.3 there.
+# The crb path's derivatives are checked where the function is smooth instead: one control tick,
+# jax.jvp vs central differences (test_controller.py).
 FD_STEP = 0.03
 FD_REL_TOL = 0.5  # |fd - ad| / max(|fd|, |ad|): agreement in magnitude and sign, 2x the worst seen
 FD_POINTS = ({"D_omega": 10.0}, {"D_omega": 5.0, "damper_duration": 0.06},
@@ -55,6 +62,9 @@ t_shift_start = 0.0
 
 [base_override.controller.schedule]
 t_compliant = 0.45
+
+[base_override.options]
+momentum_reference = "whole_body"
 
 [scenarios]
 obstacle_height = [0.02, 0.02]

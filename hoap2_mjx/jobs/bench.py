@@ -32,16 +32,18 @@ def _peak_memory():
         return None
 
 
-def _time(f, *args, repeats=2):
+def time_after_compile(f, *args, repeats: int = 2) -> tuple[float, float]:
+    """(compile s, best run s) of a jitted f: the first call minus a run, then the best of
+    `repeats` calls (host-side timer; every call is blocked on)."""
     t0 = time.perf_counter()
     jax.block_until_ready(f(*args))
-    compile_s = time.perf_counter() - t0
+    first = time.perf_counter() - t0
     best = np.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(f(*args))
         best = min(best, time.perf_counter() - t0)
-    return compile_s, best
+    return first - best, best
 
 
 def bare_step_fn(eng: Engine, steps: int):
@@ -74,15 +76,15 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=2, log=print,
     for B in batch_sizes:
         qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (B, 1))
         bare = bare_step_fn(eng, steps)
-        c_bare, t_bare = _time(bare, qpos, repeats=repeats)
+        c_bare, t_bare = time_after_compile(bare, qpos, repeats=repeats)
         params = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), ControllerParams())
         scen = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), Scenario())
         closed = closed_loop_fn(eng, steps, opts)
-        c_cl, t_cl = _time(closed, params, scen, repeats=repeats)
+        c_cl, t_cl = time_after_compile(closed, params, scen, repeats=repeats)
         row = {"batch": B, "steps": steps,
                "bare_steps_per_s": B * steps / t_bare, "closed_loop_steps_per_s": B * steps / t_cl,
                "ratio_closed_over_bare": t_bare / t_cl,
-               "compile_bare_s": c_bare - t_bare, "compile_closed_loop_s": c_cl - t_cl,
+               "compile_bare_s": c_bare, "compile_closed_loop_s": c_cl,
                "peak_device_bytes": _peak_memory()}
         rows.append(row)
         log(f"batch {B:6d}: closed loop {row['closed_loop_steps_per_s']:12,.0f} steps/s   "

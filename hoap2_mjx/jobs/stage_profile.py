@@ -16,7 +16,6 @@ Stage times are per call of `batch` ticks; steps/s = batch / time.
 
 from __future__ import annotations
 
-import time
 
 import jax
 import jax.numpy as jnp
@@ -26,19 +25,8 @@ from mujoco import mjx
 from hoap2_mjx.plant import dynamics, mixed
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller import wbc
+from hoap2_mjx.jobs.bench import time_after_compile
 from hoap2_mjx.sim.engine import Engine, provenance
-
-
-def _best(f, *args, repeats: int = 5) -> tuple[float, float]:
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(*args))
-    first = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t0)
-    return first - best, best
 
 
 def run_profile(batch: int = 8192, repeats: int = 5, variants=None, log=print) -> dict:
@@ -80,7 +68,7 @@ def run_profile(batch: int = 8192, repeats: int = 5, variants=None, log=print) -
                                                                touched, t_td, o))(opts)
     rows = []
     for name, f in stages.items():
-        compile_s, t = _best(jax.jit(jax.vmap(f)), qpos, qvel, repeats=repeats)
+        compile_s, t = time_after_compile(jax.jit(jax.vmap(f)), qpos, qvel, repeats=repeats)
         rows.append({"stage": name, "batch": batch, "time_s": t, "steps_per_s": batch / t, "compile_s": compile_s})
         log(f"{name:28s} {t * 1e3:9.3f} ms  {batch / t:14,.0f} ticks/s  (compile {compile_s:.1f} s)")
     return {"rows": rows, "provenance": provenance()}
