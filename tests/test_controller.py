@@ -248,11 +248,11 @@ def test_crb_window_command_derivative_matches_central_differences(mx, idx, tabl
         d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos, qvel=qvel, time=jnp.float32(0.77)))
         return wbc.control(mx, d, idx, tables, p, plan, jnp.float32(1.0), jnp.float32(0.765), OPTS_CRB).tau_raw
 
-    f = jax.jit(tau)
-    jvp = jax.jit(lambda v, k, dv, dk: jax.jvp(tau, (v, k), (dv, dk))[1])
+    jvp = jax.jit(lambda v, k, dv, dk: jax.jvp(tau, (v, k), (dv, dk)))  # one compile: (τ, dτ)
     k0 = jnp.float32(4.0)
     for dv, dk, h in ((dirv, jnp.float32(0.0), 1e-2), (jnp.zeros_like(dirv), jnp.float32(1.0), 4e-2)):
-        ad = np.asarray(jvp(qvel0, k0, dv, dk))
-        fd = (np.asarray(f(qvel0 + h * dv, k0 + h * dk)) - np.asarray(f(qvel0 - h * dv, k0 - h * dk))) / (2 * h)
+        ad = np.asarray(jvp(qvel0, k0, dv, dk)[1])
+        fd = (np.asarray(jvp(qvel0 + h * dv, k0 + h * dk, dv, dk)[0])
+              - np.asarray(jvp(qvel0 - h * dv, k0 - h * dk, dv, dk)[0])) / (2 * h)
         np.testing.assert_allclose(ad, fd, atol=JVP_FD_RTOL * np.abs(fd).max())
         assert np.abs(ad).max() > 0
