@@ -163,3 +163,25 @@ def test_heldout_map_from_a_synthetic_heldout_file(tmp_path):
                       "impact_speed": v.tolist()}}
     p = tune.plot_heldout_map(held, tmp_path / "heldout_map.png")
     check_png(p, min_px=(800, 300))
+
+
+def test_damper_diagnostics_figure_and_summary_block(tmp_path):
+    """From a rollout's diagnostic metrics: the figure is drawn and the summary block groups
+    them; an absent motor limit is written as null (JSON has no inf)."""
+    import json
+
+    from hoap2_mjx.jobs import simulate as sm
+    from hoap2_mjx.plant import scenario as S
+
+    met = {f"domega_td_{g}_{a}": 0.1 * i for i, g in enumerate(sm.DOMEGA_GROUPS) for a in "xyz"}
+    met |= {f"window_moment_{k}_{a}": -0.5 for k in ("cmd", "real") for a in "xyz"}
+    met |= {f"tau_peak{w}_{g}": 5.0 for w in ("", "_window") for g in sm.MOTOR_GROUPS}
+    met |= {"window_time": 0.03, "window_peak_moment_cmd": 2.0, "window_peak_moment_real": 7.0}
+    limits = dict(zip(S.MOTOR_GROUPS, np.asarray(S.group_torque_limits(S.Scenario(torque_limit_arms=9.0))).tolist()))
+    assert limits == {"legs": np.inf, "arms": 9.0, "torso": np.inf}
+    block = json.loads(json.dumps(sm.diagnostics(met, limits)))
+    assert block["peak_torque_demand_Nm"]["arms"]["limit"] == 9.0
+    assert block["peak_torque_demand_Nm"]["legs"]["limit"] is None
+    assert block["delta_omega_at_touchdown_rad_s"]["arms"] == pytest.approx([0.3] * 3)
+    path = plots.damper_diagnostics([("run", met)], sm.DOMEGA_GROUPS, limits, tmp_path / "d.png")
+    assert path.stat().st_size > 10_000

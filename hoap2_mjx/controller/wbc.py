@@ -166,7 +166,8 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         levels = [(S_h, b_h, 1.0)] if opts.hold_extra_joints else []
         return levels + [(J_c, b_c, 1.0), (J_R, acc_S - base_acc[RIGHT], 1.0 - rc)]
 
-    raa_level = (J_raa, (ddomega_ref - dynamics.omega_dot_bias(c)) * raa_axes, gn.raa_gate,
+    bias_w = dynamics.omega_dot_bias(c)  # J̇_ω θ̇
+    raa_level = (J_raa, (ddomega_ref - bias_w) * raa_axes, gn.raa_gate,
                  opts.raa_damping)
     g = gn.raa_gate
     if opts.momentum_reference == "crb":
@@ -178,7 +179,6 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         # The damper rows then act on top; the feet are not asked for their reaction.
         dl_crb = c.I_C @ dw_B + c.I_C_dot @ c.omega_B
         dw_C_ref = jnp.linalg.solve(c.I_C, dl_crb - c.I_C_dot @ c.omega_C)
-        bias_w = dynamics.omega_dot_bias(c)
 
         def omega_C_dot(w: Array) -> Array:
             th = solve(motion_levels(jnp.concatenate([a_C, w])), xi, **kw)

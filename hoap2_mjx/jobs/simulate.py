@@ -16,6 +16,7 @@ from hoap2_mjx.outputs import plots, render, signals_io
 from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.config import RunConfig
 from hoap2_mjx.sim.engine import Engine, provenance, to_numpy, write_json
+from hoap2_mjx.sim.rollout import DOMEGA_GROUPS, MOTOR_GROUPS
 
 
 def run(cfg: RunConfig, engine: Engine | None = None) -> tuple[dict, dict]:
@@ -40,8 +41,6 @@ def plant_model(cfg: RunConfig, eng: Engine, signals: dict):
 
 def diagnostics(met: dict, group_limits: dict) -> dict:
     """The damper diagnostics of one rollout's metrics, grouped for summary.json (DamperDiag)."""
-    from hoap2_mjx.sim.rollout import DOMEGA_GROUPS, MOTOR_GROUPS
-
     vec = lambda f: [float(met[f.format(a)]) for a in "xyz"]
     return {
         "delta_omega_at_touchdown_rad_s": {g: vec(f"domega_td_{g}_{{}}") for g in DOMEGA_GROUPS},
@@ -74,15 +73,14 @@ def simulate(cfg: RunConfig, out_dir, *, compare_undamped: bool = False, video: 
     joint_names = [eng.mj_model.joint(i).name for i in range(1, eng.mj_model.njnt)]
     signals_io.write_signals(out / "signals.nc", sig, met, attrs, joint_names=joint_names)
     limits = np.asarray(scen.joint_torque_limits(cfg.scenario, eng.idx))
-    group_limits = {g: min(float(getattr(cfg.scenario, f"torque_limit_{g}")), float(cfg.scenario.torque_limit))
-                    for g in ("legs", "arms", "torso")}
+    group_limits = dict(zip(scen.MOTOR_GROUPS, np.asarray(scen.group_torque_limits(cfg.scenario)).tolist()))
     summary = {"metrics": met, **({"comparison": extra} if extra else {}),
                "damper_diagnostics": diagnostics(met, group_limits), "config": cfg.to_dict(),
                "provenance": prov}
     write_json(out / "summary.json", summary)
     files = plots.paper_figures(runs, eng.idx.sole_half_extent, joint_names, limits, out)
     diag_runs = [(cfg.name, met)] + ([("no damping", extra["no_damping"])] if extra else [])
-    files.append(plots.damper_diagnostics(diag_runs, group_limits, out / "damper_diagnostics.png"))
+    files.append(plots.damper_diagnostics(diag_runs, DOMEGA_GROUPS, group_limits, out / "damper_diagnostics.png"))
     if snapshots or video:
         try:
             m_plant = plant_model(cfg, eng, sig)

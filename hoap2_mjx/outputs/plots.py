@@ -356,14 +356,12 @@ def schedule(signals: Mapping, path) -> Path:
     return _save(fig, path)
 
 
-DOMEGA_GROUPS = ("swing_leg", "stance_leg", "torso", "arms")
-MOTOR_GROUPS = ("legs", "arms", "torso")
-
-
-def damper_diagnostics(runs: Sequence[tuple[str, Mapping]], group_limits: Mapping[str, float], path) -> Path:
+def damper_diagnostics(runs: Sequence[tuple[str, Mapping]], domega_groups: Sequence[str],
+                       group_limits: Mapping[str, float], path) -> Path:
     """Three panels from each run's metrics (rollout.DamperDiag): Δω at touchdown split by
-    joint group (pitch y and roll x), the ground-moment impulse over the RAA window commanded by
+    joint group (pitch y and roll x; `domega_groups`: rollout.DOMEGA_GROUPS), the ground-moment impulse over the RAA window commanded by
     DCM-GI vs realised by the contacts, and the peak torque demand per motor group vs its limit."""
+    DOMEGA_GROUPS, MOTOR_GROUPS = tuple(domega_groups), tuple(group_limits)
     fig = Figure(figsize=(12, 4), layout="constrained")
     ax = fig.subplots(1, 3)
     w = 0.8 / max(len(runs), 1)

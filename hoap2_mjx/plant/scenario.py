@@ -92,13 +92,19 @@ def plant(name: str, **overrides) -> Scenario:
     return Scenario(**{**PLANTS[name], **overrides})
 
 
+MOTOR_GROUPS = ("legs", "arms", "torso")  # torque_limit_{group}; codes of model.joint_group
+
+
+def group_torque_limits(scenario: Scenario) -> jax.Array:
+    """(3,) motor limit of each MOTOR_GROUPS group: min(torque_limit, the group's) [N·m]."""
+    groups = jnp.stack([jnp.asarray(getattr(scenario, f"torque_limit_{g}"), jnp.float32)
+                        for g in MOTOR_GROUPS])
+    return jnp.minimum(jnp.asarray(scenario.torque_limit, jnp.float32), groups)
+
+
 def joint_torque_limits(scenario: Scenario, idx: ModelIndex) -> jax.Array:
-    """(25,) motor limit of each joint: min(torque_limit, limit of its group) [N·m]."""
-    groups = jnp.stack([jnp.asarray(scenario.torque_limit_legs, jnp.float32),
-                        jnp.asarray(scenario.torque_limit_arms, jnp.float32),
-                        jnp.asarray(scenario.torque_limit_torso, jnp.float32)])
-    return jnp.minimum(jnp.asarray(scenario.torque_limit, jnp.float32),
-                       groups[jnp.asarray(idx.joint_group)])
+    """(25,) motor limit of each joint: its group's limit (group_torque_limits) [N·m]."""
+    return group_torque_limits(scenario)[jnp.asarray(idx.joint_group)]
 
 
 def obstacle_top(scenario: Scenario) -> jax.Array:

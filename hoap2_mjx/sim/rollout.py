@@ -105,7 +105,7 @@ def _update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Arra
 
 # Δω = J_ω θ̇ split by joint group (DESIGN §1): columns of J_ω summed over each group's joints
 DOMEGA_GROUPS = ("swing_leg", "stance_leg", "torso", "arms")
-MOTOR_GROUPS = ("legs", "arms", "torso")  # scenario.torque_limit_{group}; model.joint_group codes
+MOTOR_GROUPS = scen.MOTOR_GROUPS  # scenario.torque_limit_{group}; model.joint_group codes
 
 
 @jax.tree_util.register_dataclass
