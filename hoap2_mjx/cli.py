@@ -7,7 +7,8 @@
     hoap2-mjx bench [--batch N ...]              closed loop vs bare mjx.step throughput
     hoap2-mjx render DIR --select axis=value     re-run sweep cells and render a video
     hoap2-mjx tune [train] [CONFIG] [--out DIR]  gradient tuning of the schedule (resumable)
-    hoap2-mjx tune compare CONFIG --out DIR      CMA-ES / random search at the gradient's budget
+    hoap2-mjx tune compare CONFIG --out DIR      the race: every method at equal device seconds
+    hoap2-mjx tune rank CONFIG --out DIR         surrogate vs survival rank agreement (before/after)
     hoap2-mjx tune bench-grad CONFIG             gradient-step cost, rollout-cost factor, memory
     hoap2-mjx fidelity [STUDY] [--out DIR]       each replica decision alone vs the paper's claims
     hoap2-mjx profile [--batch N] [--out DIR]    per-stage cost of one closed-loop tick (ablation)
@@ -316,34 +317,58 @@ def tune_cmd(config: str, out_dir: Path, resume: bool, with_compare: bool) -> No
 @click.argument("config", default="tune_default")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/tune"), show_default=True,
-              help="The gradient run's folder (trained first if it has no history.json).")
+              help="Results folder: race/<method>_s<seed>.json are kept and skipped on a rerun.")
 @click.option("--factor-from", "factor_from", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="A bench_grad.json (from `tune bench-grad`): its measured factor is recorded.")
 def tune_compare_cmd(config: str, out_dir: Path, factor_from: Path | None) -> None:
-    """CMA-ES and random search at the gradient run's rollout budget; compare.json/.md/.png."""
+    """The race: gradient, blend, CMA-ES, random search, CMA-ES + gradient at the same device
+    seconds, selected on validation, judged once on test; compare.json/.md/.png (resumable)."""
     from hoap2_mjx.jobs import tune
 
     factor = json.loads(factor_from.read_text()).get("factor") if factor_from else None
     res = _tune_jobs(lambda: tune.compare(config, out_dir, measured_factor=factor,
                                           log=lambda m: click.echo(m, err=True)))
     for row in res["table"]:
-        click.echo(f"{row['method']:>8}: held-out survival {row['heldout_survival']:.3f} "
-                   f"({row['spent']:g} rollouts)")
+        lo, hi = row["test_pooled_wilson95"]
+        click.echo(f"{row['method']:>12}: test survival {row['test_mean']:.3f} over {row['seeds']} seeds "
+                   f"(pooled 95 % {lo:.3f}-{hi:.3f}), {row['spent_s_mean']:.1f} device s")
     click.echo(f"wrote {out_dir / 'compare.json'}")
+
+
+@tune_group.command("rank")
+@click.argument("config", default="tune_default")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/tune_rank"), show_default=True)
+@click.option("--schedules", type=int, default=256, show_default=True, help="Random schedules (base first).")
+@click.option("--scenarios", type=int, default=8, show_default=True, help="The first N training scenarios.")
+@click.option("--chunk", type=int, default=64, show_default=True, help="Schedules per compiled call.")
+def tune_rank_cmd(config: str, out_dir: Path, schedules: int, scenarios: int, chunk: int) -> None:
+    """Spearman rank agreement of the surrogate with binary survival, before/after the honest
+    surrogate (held costs + fall penalty); rank.json and rank.png."""
+    from hoap2_mjx.jobs import tune
+
+    res = _tune_jobs(lambda: tune.rank_agreement(config, out_dir, schedules=schedules, scenarios=scenarios,
+                                                 chunk=chunk, log=lambda m: click.echo(m, err=True)))
+    for k, v in res["spearman"].items():
+        click.echo(f"{k:>16}: rho {v['rho']:.3f} (95 % {v['ci95'][0]:.3f}-{v['ci95'][1]:.3f})")
+    click.echo(f"wrote {out_dir / 'rank.json'}")
 
 
 @tune_group.command("bench-grad")
 @click.argument("config", default="tune_default")
 @click.option("--batch", type=int, default=None, help="Scenarios per step (default: train.batch).")
 @click.option("--repeats", type=int, default=2, show_default=True)
+@click.option("--full-tape", is_flag=True, help="Also time the step without the forward split (one more compile).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/tune"), show_default=True)
-def tune_bench_grad_cmd(config: str, batch: int | None, repeats: int, out_dir: Path) -> None:
-    """Time one gradient step vs one forward call (the rollout-cost factor); bench_grad.json."""
+def tune_bench_grad_cmd(config: str, batch: int | None, repeats: int, full_tape: bool, out_dir: Path) -> None:
+    """Time one gradient step (with the config's forward split) vs one forward call (the
+    rollout-cost factor), on the card it names; bench_grad.json."""
     from hoap2_mjx.jobs import tune
     from hoap2_mjx.sim.engine import write_json
 
-    res = _tune_jobs(lambda: tune.bench_grad_step(config, batch=batch, repeats=repeats, log=click.echo))
+    res = _tune_jobs(lambda: tune.bench_grad_step(config, batch=batch, repeats=repeats, log=click.echo,
+                                                  full_tape=full_tape))
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "bench_grad.json", res)
     click.echo(f"wrote {out_dir / 'bench_grad.json'}")

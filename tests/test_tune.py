@@ -1,11 +1,17 @@
 """Schedule tuning: gradient vs finite differences, NaN-gradient skipping, checkpoint/resume,
-the tuned schedule as a run config, config validation.
+the tuned schedule as a run config, config validation; the forward split (issue 13) against the
+full tape, the zeroth-order / blended estimators against central differences, model selection
+that never reads the test split, the fall-time penalty, the race's interval.
 
-Every rollout here goes through ONE compiled function, `tune.value_and_grad_fn(spec)` (reverse
-mode with remat, 1 scenario, 600 steps): the finite differences evaluate the loss with it too.
-An early step (t_start = 0.3 s, CoM pre-shift from t = 0) puts the obstacle impact (detected at
-≈ 0.56 s) and the whole 30 ms damper window inside the 0.6 s horizon. Held-out evaluation
-(a second compile of a forward rollout) is off here (heldout.n = 0).
+The rollouts here go through three compiled functions: `tune.value_and_grad_fn(spec)` of the
+test config (reverse mode with remat, 1 scenario, 600 steps, untaped before 0.25 s, a truncation
+cut at 0.52 s; the finite differences evaluate the loss with it too), the same with the full tape
+(the identity test) and one forward `case_losses_fn` (the zeroth-order test). An early step
+(t_start = 0.3 s, CoM pre-shift from t = 0) puts the obstacle impact (detected at ≈ 0.56 s) and
+the whole 30 ms damper window inside the 0.6 s horizon; the earliest possible touchdown is
+t_start + arm_time = 0.32 s, so the untaped prefix and the cut at 0.52 s precede everything the
+tuned fields act on. Held-out and validation evaluation (a compile of a forward rollout) is off
+here (heldout.n = 0) or replaced by a recording stand-in (the selection test).
 """
 
 from __future__ import annotations
@@ -65,6 +71,10 @@ t_compliant = 0.45
 
 [base_override.options]
 momentum_reference = "whole_body"
+
+[objective]
+grad_from = 0.25    # s: untaped prefix (the earliest touchdown is 0.32 s)
+window = 0.27       # s: truncation cut at 0.25 + 0.27 = 0.52 s, before the detected touchdown
 
 [scenarios]
 obstacle_height = [0.02, 0.02]
@@ -224,3 +234,204 @@ def test_packaged_tune_configs_load_from_any_folder(tmp_path, monkeypatch):
     for name in ("tune_default", "tune_gpu"):
         cfg = T.load_tune_config(name)
         assert cfg.name == name and cfg.run.name == "paper_obstacle"
+
+
+# --- issue 13: forward split, estimators, selection, fall penalty -------------------------------
+# The forward split runs the first grad_from steps on stop_gradient(params): exact when nothing
+# differentiated acts before (the tuned fields act only after the latched touchdown, which cannot
+# come before t_start + arm_time = 0.32 s here), so the split gradient equals the full-tape one
+# up to float32 summation order. SPLIT_REL_TOL bounds that (measured: see the test's print).
+SPLIT_REL_TOL = 1e-4
+# Zeroth order with P = d orthonormal directions scaled to norm sqrt(d) and sigma = FD_STEP / sqrt(d)
+# is, by algebra, the vector of central differences at h = FD_STEP along those directions:
+# g_ZO . q_p = fd_p exactly (float32 losses, float64 sums). ZO_IDENTITY_TOL is float32 round-off.
+ZO_IDENTITY_TOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def split_point(cfg, ctx):
+    """(u, loss, grads) of the split gradient at FD point 0 (shared by the identity and blend tests)."""
+    u = T.init_params(dataclasses.replace(cfg.run.params.schedule, **FD_POINTS[0]), cfg.params)
+    (loss, aux), g = T.value_and_grad_fn(ctx.spec)(u, T.training_set(cfg), ctx)
+    return u, float(loss), {n: float(v) for n, v in g.items()}
+
+
+def test_forward_split_gradient_equals_the_full_tape(cfg, ctx, split_point):
+    """grad_from / window in the training spec; the full tape (grad_from = 0, window = 0: the
+    pre-issue-13 gradient) gives the same loss and gradient at the same point."""
+    spec = ctx.spec
+    assert spec.grad_from == 250 and spec.window == 270  # 0.25 s untaped, one cut at 0.52 s
+    u, loss, g = split_point
+    full = dataclasses.replace(ctx, spec=dataclasses.replace(spec, grad_from=0, window=0))
+    (loss0, _), g0 = T.value_and_grad_fn(full.spec)(u, T.training_set(cfg), full)
+    g0 = {n: float(v) for n, v in g0.items()}
+    norm = math.sqrt(sum(v * v for v in g0.values()))
+    diff = math.sqrt(sum((g[n] - g0[n]) ** 2 for n in g0))
+    print(f"split vs full tape: loss {loss:.9g} / {float(loss0):.9g}, |dg| / |g| = {diff / norm:.2e}")
+    assert loss == pytest.approx(float(loss0), rel=1e-6)
+    assert norm > 0 and diff / norm < SPLIT_REL_TOL, (g, g0)
+
+
+def test_blended_estimator_mean_matches_central_differences(cfg, ctx, split_point):
+    """Zeroth order through the forward case_losses function on the same scenario: with P = d
+    orthonormal directions it reproduces the central differences along them (identity), and the
+    blend of it with the first-order gradient (one case: equal weights) agrees with central
+    differences along the FD test's random direction to FD_REL_TOL (D_omega = 10: smooth case)."""
+    from hoap2_mjx.jobs.tune.train import forward_context
+
+    u, _, g_fo = split_point
+    names = list(cfg.params.names)
+    d = len(names)
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.standard_normal((d, d)))
+    eps = (math.sqrt(d) * q)[None]  # (N = 1, P = d, d)
+    zcfg = dataclasses.replace(cfg, objective=dataclasses.replace(cfg.objective, n_pairs=d,
+                                                                   sigma=FD_STEP / math.sqrt(d)))
+    batch = T.training_set(cfg)
+    loss, aux, g, info = T.estimate(zcfg, u, batch, ctx, forward_context(cfg, ctx), rng, "blend", eps=eps)
+    zo = np.asarray(info["mean_zo"])
+    fo = np.asarray([g_fo[n] for n in names])
+    assert info["w_fo"] == [0.5] * d  # one case: no variance to weigh by
+    np.testing.assert_allclose(np.asarray([float(g[n]) for n in names]), 0.5 * (fo + zo), rtol=1e-6)
+    # identity: g_ZO . q_p equals the central difference along q_p (the same compiled function)
+    fn = T.case_losses_fn(forward_context(cfg, ctx).spec)
+    x = np.asarray([float(u[n]) for n in names])
+    U = np.concatenate([x + FD_STEP * q, x - FD_STEP * q])  # (2d, d)
+    out = fn({n: jnp.asarray(U[:, j:j + 1], jnp.float32) for j, n in enumerate(names)}, batch,
+             forward_context(cfg, ctx))
+    lo = np.asarray(out["loss"][:, 0], np.float64)
+    fd_q = (lo[:d] - lo[d:]) / (2 * FD_STEP)
+    np.testing.assert_allclose(q.T @ zo, fd_q, rtol=ZO_IDENTITY_TOL, atol=ZO_IDENTITY_TOL * np.abs(fd_q).max())
+    # the blend along the FD test's direction (seed-0 random unit vector) vs central differences
+    v = np.random.default_rng(0).standard_normal(d)
+    v /= np.linalg.norm(v)
+    U = np.stack([x + FD_STEP * v, x - FD_STEP * v])
+    out = fn({n: jnp.asarray(U[:, j:j + 1], jnp.float32) for j, n in enumerate(names)}, batch,
+             forward_context(cfg, ctx))
+    fd = float(out["loss"][0, 0] - out["loss"][1, 0]) / (2 * FD_STEP)
+    bl = float(np.dot([float(g[n]) for n in names], v))
+    print(f"blend along v: {bl:.4g}, fd {fd:.4g}, first order {float(fo @ v):.4g}, zeroth order {float(zo @ v):.4g}")
+    assert abs(bl - fd) / max(abs(bl), abs(fd), 1e-12) < FD_REL_TOL
+
+
+def test_blend_weights_follow_the_measured_variances():
+    """Inverse-variance weights per parameter (synthetic per-case estimates): the exact formula,
+    and a chaotic first-order case (norm 1e9) moves the weight to the zeroth-order estimate."""
+    rng = np.random.default_rng(1)
+    g_fo = rng.normal([1.0, -2.0], [0.1, 1.0], size=(64, 2))
+    g_zo = rng.normal([1.2, -1.5], [0.5, 0.2], size=(64, 2))
+    ok = np.ones(64, bool)
+    b = T.blend(g_fo, ok, g_zo, ok)
+    v_fo, v_zo = g_fo.var(0, ddof=1) / 64, g_zo.var(0, ddof=1) / 64
+    np.testing.assert_allclose(b["w_fo"], v_zo / (v_fo + v_zo), rtol=1e-12)
+    np.testing.assert_allclose(b["grad"], b["w_fo"] * g_fo.mean(0) + (1 - b["w_fo"]) * g_zo.mean(0), rtol=1e-12)
+    assert b["w_fo"][0] > 0.9 and b["w_fo"][1] < 0.1  # the lower-variance estimator dominates
+    g_fo[3] = [1e9, -1e9]  # one chaotic case
+    b = T.blend(g_fo, ok, g_zo, ok)
+    assert np.all(b["w_fo"] < 1e-6) and np.allclose(b["grad"], g_zo.mean(0), rtol=1e-3)
+    # a linear loss: P = d orthogonal directions (T.directions) recover its gradient exactly
+    grad = np.array([0.3, -1.0, 2.0])
+    eps = T.directions(rng, 5, 3, 3, "orthogonal")
+    x = np.zeros(3)
+    lp, lm = (x + 0.1 * eps) @ grad, (x - 0.1 * eps) @ grad  # (N, P)
+    g_zo, ok_zo = T.zeroth_order(lp, lm, eps, 0.1)
+    assert ok_zo.all()
+    # exact only for the sqrt(d)-scaled orthonormal set; chi norms: unbiased, so compare the mean of many
+    many = T.directions(rng, 4000, 3, 3, "orthogonal")
+    gm, _ = T.zeroth_order(many @ grad * 0.1, -(many @ grad) * 0.1, many, 0.1)
+    np.testing.assert_allclose(gm.mean(0), grad, atol=0.05)
+
+
+def test_test_split_never_enters_selection(cfg, tmp_path, monkeypatch):
+    """Selection and early stopping read only the validation split: a recording stand-in for the
+    evaluator returns a made-up survival per call; every call on the test split comes after the
+    tuned schedule (the selection) is written, and the selected iterate is the validation argmax."""
+    from hoap2_mjx.jobs.tune import train as train_module
+
+    vcfg = T.parse_tune_config({**cfg.raw, "validation": {"n": 2, "seed": 3, "every": 1, "patience": 1},
+                                "heldout": {"n": 3, "seed": 1},
+                                "optimizer": {**cfg.raw["optimizer"], "steps": 3, "select": "validation"}},
+                               "val.toml", rel_to=Path(cfg.source).parent)
+    val_keys = T.validation_set(vcfg).values
+    test_keys = T.heldout_set(vcfg).values
+    calls = []
+    made_up = iter([0.2, 0.5, 0.3])  # validations at steps 0, 1, 2: the best is step 1, then patience 1 stops
+
+    def fake_evaluate(c, schedules, batch, spec=None):
+        split = "validation" if np.array_equal(batch.values["scenario.obstacle_height"],
+                                               val_keys["scenario.obstacle_height"]) else "test"
+        assert split == "validation" or np.array_equal(batch.values["scenario.obstacle_height"],
+                                                       test_keys["scenario.obstacle_height"])
+        calls.append((split, (tmp_path / "v" / T.TUNED).is_file()))
+        n = len(batch)
+        s = next(made_up) if split == "validation" else 1.0  # a poisoned test: 1.0 for everything
+        return {k: {"survival": s, "survived": [True] * n, "cause": [0] * n, "t_fall": [0.0] * n,
+                    "peak_lC": [0.0] * n, "impact_speed": [0.5] * n,
+                    "schedule": {f: float(getattr(v, f)) for f in ("D_omega",)}} for k, v in schedules.items()}
+
+    monkeypatch.setattr(train_module, "evaluate", fake_evaluate)
+    monkeypatch.setattr(train_module, "plot_heldout_map", lambda *a, **k: None)
+    res = T.train(vcfg, tmp_path / "v", progress=False)
+    assert [c[0] for c in calls] == ["validation"] * 3 + ["test"] * 2, calls  # test: before/after, once
+    assert all(written for split, written in calls if split == "test")  # the selection was final
+    assert not any(written for split, written in calls if split == "validation")
+    assert res["selected_step"] == 1 and res["steps"] == 2  # validation argmax; stopped early
+    st = T.load_checkpoint(tmp_path / "v" / T.CHECKPOINT, vcfg)
+    assert st.stopped and [r["step"] for r in st.validation] == [0, 1, 2]
+    assert {n: float(v) for n, v in T.select_params(vcfg, st)[0].items()} == st.validation[1]["u"]
+
+
+def test_fall_time_interpolates_the_crossing_and_has_its_sensitivity():
+    """t* = t − dt + dt·m_prev/(m_prev − m_now) for a margin cause, t for the others; its derivative
+    in m_now is the event-time sensitivity dt·m_prev/(m_prev − m_now)², and the penalty is
+    (T − t*)/T."""
+    from hoap2_mjx.sim import metrics
+
+    m_prev = jnp.array([0.2, 0.05, 0.3])
+    m_now = jnp.array([0.1, -0.05, 0.2])  # the tilt margin crossed zero halfway
+    t, dt, T_end = 0.8, 0.001, 1.0
+    ts = metrics.fall_time(jnp.int32(metrics.Cause.TILT), m_prev, m_now, t, dt)
+    assert float(ts) == pytest.approx(t - dt + dt * 0.5, abs=1e-7)  # float32: eps(0.8) = 6e-8
+    assert float(metrics.fall_time(jnp.int32(metrics.Cause.FLIGHT), m_prev, m_now, t, dt)) == pytest.approx(t)
+    d = jax.grad(lambda m: metrics.fall_time(jnp.int32(metrics.Cause.TILT), m_prev, m, t, dt))(m_now)
+    assert float(d[1]) == pytest.approx(dt * 0.05 / 0.1 ** 2, rel=1e-5) and float(d[0]) == float(d[2]) == 0.0
+    assert float(metrics.fall_penalty(ts, T_end)) == pytest.approx((T_end - float(ts)) / T_end, rel=1e-6)
+
+
+def test_wilson_interval_and_spearman():
+    """The race's binomial interval (Wilson 1927, known values) and the rank statistic (ties)."""
+    lo, hi = T.wilson(50, 100)
+    assert (lo, hi) == pytest.approx((0.4038, 0.5962), abs=1e-4)
+    assert T.wilson(0, 2048)[0] == 0.0 and T.wilson(0, 2048)[1] == pytest.approx(0.001872, abs=1e-5)
+    assert T.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert T.spearman([1, 2, 3, 4], [1, 1, 2, 2]) == pytest.approx(0.8944272, rel=1e-6)  # scipy's value
+
+
+def test_new_tune_keys_are_validated():
+    base = {"base": "paper_obstacle"}
+    bad = [({**base, "objective": {"estimator": "second_order"}}, "objective.estimator"),
+           ({**base, "objective": {"sigma": -0.1}}, "objective.sigma"),
+           ({**base, "objective": {"n_pairs": 0}}, "objective.n_pairs"),
+           ({**base, "objective": {"grad_from": -0.1}}, "objective.grad_from"),
+           ({**base, "duration": 1.0, "objective": {"grad_from": 1.0}}, "objective.grad_from"),
+           ({**base, "objective": {"grad_from": 0.6}}, "objective.grad_from"),  # after the earliest touchdown
+           ({**base, "objective": {"grad_from": 0.3}, "params": {"D_theta": [0.0, 10.0]}}, "objective.grad_from"),
+           ({**base, "objective": {"window": -1.0}}, "objective.window"),
+           ({**base, "objective": {"directions": "sobol"}}, "objective.directions"),
+           ({**base, "validation": {"n": 4, "seed": 0}}, "validation.seed"),
+           ({**base, "validation": {"n": 4, "seed": 1}}, "validation.seed"),
+           ({**base, "validation": {"every": 0}}, "validation.every"),
+           ({**base, "validation": {"patience": -1}}, "validation.patience"),
+           ({**base, "optimizer": {"select": "validation"}}, "validation.n"),
+           ({**base, "race": {"methods": ["cmaes"]}}, "race.methods"),
+           ({**base, "race": {"budget_s": 0.0}}, "race.budget_s"),
+           ({**base, "race": {"cma_share": 1.0}}, "race.cma_share"),
+           ({**base, "race": {"seeds": 0}}, "race.seeds"),
+           ({**base, "weights": {"fall": -1.0}}, "weights.fall")]
+    for data, key in bad:
+        with pytest.raises(ConfigError) as e:
+            T.parse_tune_config(data, "t.toml")
+        msg = str(e.value)
+        assert key in msg and "\n" not in msg, (key, msg)
+    ok = T.parse_tune_config({**base, "objective": {"grad_from": 0.5, "window": 0.1, "estimator": "blend"}}, "t.toml")
+    assert ok.train_spec().grad_from == 500 and ok.train_spec().window == 100

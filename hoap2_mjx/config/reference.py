@@ -136,7 +136,12 @@ TUNE_DOCS: dict[str, tuple[str, str]] = {
     "train.n": ("-", "training scenarios"),
     "train.seed": ("-", "seed of the training scenarios"),
     "train.batch": ("-", "scenarios per Adam step (0 = all train.n)"),
-    "heldout.n": ("-", "held-out scenarios (0 = skip)"),
+    "validation.n": ("-", "validation scenarios (0 = none): tau = 0, binary survival; select the iterate, stop early"),
+    "validation.seed": ("-", "seed of the validation scenarios (!= train.seed, != heldout.seed)"),
+    "validation.every": ("steps", "steps between validations (also at the start and the end)"),
+    "validation.patience": ("-", "stop after this many validations without a gain (0 = never)"),
+    "validation.duration": ("s", "validation horizon (absent: heldout.duration)"),
+    "heldout.n": ("-", "held-out (test) scenarios (0 = skip): judged once at the end, never used for a choice"),
     "heldout.seed": ("-", "seed of the held-out scenarios (!= train.seed)"),
     "heldout.duration": ("s", "held-out horizon (absent: the base config's)"),
     "heldout.chunk": ("rollouts", "rollouts per compiled call of the held-out evaluation"),
@@ -147,19 +152,36 @@ TUNE_DOCS: dict[str, tuple[str, str]] = {
     "weights.cop": ("-", "weight of the soft CoP-margin penalty"),
     "weights.torque": ("-", "weight of the torque excess Σ relu(|τ| - τ_max)²"),
     "weights.arm": ("-", "weight of the arm excursion (regulariser)"),
+    "weights.fall": ("-", "weight of the terminal fall penalty (T - t*)/T, t* the interpolated fall time "
+                     "(once per fall; the integrals stop at the fall)"),
     "objective.transform": ("-", '"none" or "log1p" of each case\'s weighted cost'),
     "objective.mask_nonfinite": ("-", "leave cases with a non-finite loss or gradient out of the mean"),
     "objective.case_clip_norm": ("-", "clip each case's gradient norm before the mean (0 = off)"),
+    "objective.grad_from": ("s", "forward without a tape up to here (<= the earliest touchdown; 0 = tape all)"),
+    "objective.window": ("s", "truncated backprop: stop-gradient through the state every window s of the "
+                         "taped part (0 = off; biased once a cut follows touchdown)"),
+    "objective.estimator": ("-", '"first_order" (reverse mode), "zeroth_order" (antithetic Gaussian '
+                            'smoothing) or "blend" (inverse-variance weighting per parameter)'),
+    "objective.sigma": ("-", "Gaussian-smoothing scale in u (zeroth order)"),
+    "objective.n_pairs": ("-", "antithetic direction pairs per case (zeroth order)"),
+    "objective.directions": ("-", '"gaussian" (iid) or "orthogonal" (blocks of d orthogonal directions, '
+                             "Gaussian norms)"),
     "optimizer.lr": ("-", "Adam learning rate (in the unconstrained u)"),
     "optimizer.clip_norm": ("-", "global gradient-norm clip before Adam"),
     "optimizer.steps": ("-", "Adam steps"),
-    "optimizer.select": ("-", '"best" training loss or "last" iterate'),
+    "optimizer.select": ("-", '"best" training loss, "last" iterate or "validation" (best validation survival)'),
     "checkpoint.every": ("steps", "checkpoint interval (0 = only at the end)"),
     "baseline.popsize": ("-", "CMA-ES / random-search candidates per generation"),
     "baseline.sigma0": ("-", "initial CMA-ES step in u"),
     "baseline.seed": ("-", "seed of the baselines"),
     "baseline.grad_rollout_factor": ("rollouts", "rollouts charged per scenario of a gradient step"),
-    "baseline.eval_points": ("-", "budget fractions at which the held-out survival is evaluated"),
+    "baseline.eval_points": ("-", "budget fractions at which the held-out survival is evaluated "
+                             "(compare_rollout_budget)"),
+    "race.methods": ("-", 'methods of `tune compare`: "gradient", "blend", "cma", "random", "cma_gradient"'),
+    "race.seeds": ("-", "runs per method"),
+    "race.budget_s": ("s", "device seconds of compiled training calls per run (compile excluded)"),
+    "race.eval_points": ("-", "validations per run, at equal fractions of the budget"),
+    "race.cma_share": ("-", "cma_gradient: fraction of the budget given to CMA-ES"),
 }
 
 

@@ -93,6 +93,8 @@ def annotation(tp: Any, default: Any) -> Any:
         return tuple[(StrictFloat,) * len(default)]  # length from the default
     if typing.get_origin(tp) is typing.Literal or tp is Any or typing.get_origin(tp) in (dict, Mapping):
         return tp
+    if typing.get_origin(tp) is list and typing.get_origin(typing.get_args(tp)[0]) is typing.Literal:
+        return tp  # a list of names from a fixed set
     raise TypeError(f"schema: no validator for field type {tp!r}")  # a new field type: add it here
 
 

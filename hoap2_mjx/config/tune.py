@@ -39,10 +39,18 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "D_theta": (0.0, 300.0),            # 1/s
 }
 NOT_TUNABLE = ("tau",)  # the gate temperature is set by the tune config, not learnt
+# Schedule fields that act before the latched touchdown (schedule.gains_at: the pre-touchdown
+# phase; D_theta: the null-space joint damping ξ = −D_θ θ̇ of eq. 30 in every phase). All other
+# fields enter through the touchdown gate γ_td or the damper window, both exactly 0 with zero
+# gradient before the latch (t_td = NO_TOUCHDOWN): objective.grad_from > 0 refuses these.
+PRE_TOUCHDOWN_FIELDS = ("K_X_pre", "K_oB_stiff", "K_wB_stiff", "t_compliant", "K_oB_swing", "K_wB_swing",
+                        "D_theta")
 MIN_TAU_STEPS = 3  # tuning uses tau >= 3 dt (DESIGN §6.12; constraints row "3*dt")
 TRANSFORMS = ("none", "log1p")  # φ of each case's weighted cost ([objective] transform)
+ESTIMATORS = ("first_order", "zeroth_order", "blend")  # [objective] estimator
+METHODS = ("gradient", "blend", "cma", "random", "cma_gradient")  # [race] methods
 DEFAULT_WEIGHTS = {"tilt": 1.0, "height": 1.0, "lC_post": 1.0, "dcm_err": 10.0, "cop": 10.0,
-                   "torque": 1e-5, "arm": 0.01}
+                   "torque": 1e-5, "arm": 0.01, "fall": 0.0}
 # [scenarios] when the table is absent: case key -> [lo, hi] (lo = hi: fixed)
 DEFAULT_SCENARIOS: dict[str, tuple[float, float]] = {
     "scenario.obstacle_height": (0.005, 0.04), "scenario.obstacle_offset": (-0.01, -0.01),
@@ -80,15 +88,24 @@ class TrainSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class ValidationSection:
+    n: int = 0                     # validation scenarios (0 = none); tau = 0, binary survival
+    seed: int = 3                  # != train.seed, != heldout.seed
+    every: int = 2                 # steps between validations (also at the start and the end)
+    patience: int = 0              # stop after this many validations without a gain (0 = never)
+    duration: float | None = None  # s (default: heldout.duration)
+
+
+@dataclasses.dataclass(frozen=True)
 class HeldoutSection:
-    n: int = 16                    # held-out scenarios (0 = skip)
+    n: int = 16                    # held-out (test) scenarios (0 = skip)
     seed: int = 1                  # != train.seed
     duration: float | None = None  # s (default: the base config's)
     chunk: int = 1024              # rollouts per compiled call
 
 
-WeightsSection = dataclasses.make_dataclass(  # one weight per smooth cost term (absent = 0)
-    "WeightsSection", [(k, float, 0.0) for k in metrics.SMOOTH_TERMS], frozen=True)
+WeightsSection = dataclasses.make_dataclass(  # one weight per cost term (absent = 0)
+    "WeightsSection", [(k, float, 0.0) for k in metrics.COST_TERMS], frozen=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +113,12 @@ class ObjectiveSection:
     transform: Literal["none", "log1p"] = "none"  # φ of each case's weighted cost
     mask_nonfinite: bool = True     # leave non-finite cases out of the mean and its gradient
     case_clip_norm: float = 0.0     # > 0: per-case gradient-norm clip before the mean (0 = off)
+    grad_from: float = 0.0          # s: forward without a tape up to here (<= earliest touchdown)
+    window: float = 0.0             # s: truncated backprop, stop-gradient through the state every window (0 = off)
+    estimator: Literal["first_order", "zeroth_order", "blend"] = "first_order"
+    sigma: float = 0.3              # Gaussian-smoothing scale in u (zeroth order)
+    n_pairs: int = 2                # antithetic pairs per case (zeroth order)
+    directions: Literal["gaussian", "orthogonal"] = "orthogonal"  # per case: iid or orthogonal blocks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,7 +126,7 @@ class OptimizerSection:
     lr: float = 0.1
     clip_norm: float = 1.0
     steps: int = 20
-    select: Literal["best", "last"] = "best"
+    select: Literal["best", "last", "validation"] = "best"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +144,18 @@ class BaselineSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class RaceSection:
+    """`tune race`: every method gets the same device seconds (compiled calls, compile excluded)."""
+
+    methods: list[Literal["gradient", "blend", "cma", "random", "cma_gradient"]] = dataclasses.field(
+        default_factory=lambda: list(METHODS))
+    seeds: int = 3                  # runs per method (seeds 0 .. seeds-1 of the method's RNG)
+    budget_s: float = 60.0          # device seconds per run (training calls only)
+    eval_points: int = 2            # validations per run, at equal fractions of the budget
+    cma_share: float = 0.5          # cma_gradient: fraction of the budget for CMA-ES
+
+
+@dataclasses.dataclass(frozen=True)
 class TuneFile:
     """The top level of a tune file ([scenarios], [params] and [base_override] are maps
     checked per entry: case keys, schedule fields, a run config)."""
@@ -134,6 +169,7 @@ class TuneFile:
     base_override: dict[str, Any] = dataclasses.field(default_factory=dict)
     scenarios: dict[str, Any] | None = None
     train: TrainSection = dataclasses.field(default_factory=TrainSection)
+    validation: ValidationSection = dataclasses.field(default_factory=ValidationSection)
     heldout: HeldoutSection = dataclasses.field(default_factory=HeldoutSection)
     weights: WeightsSection | None = None  # absent: DEFAULT_WEIGHTS  # type: ignore[valid-type]
     objective: ObjectiveSection = dataclasses.field(default_factory=ObjectiveSection)
@@ -141,6 +177,7 @@ class TuneFile:
     optimizer: OptimizerSection = dataclasses.field(default_factory=OptimizerSection)
     checkpoint: CheckpointSection = dataclasses.field(default_factory=CheckpointSection)
     baseline: BaselineSection = dataclasses.field(default_factory=BaselineSection)
+    race: RaceSection = dataclasses.field(default_factory=RaceSection)
 
 
 FILE_SCHEMA = schema.Schema.of(TuneFile)
@@ -162,13 +199,15 @@ class TuneConfig:
     duration: float                 # training horizon [s]
     scenarios: Mapping[str, tuple[float, float]]  # case key -> [lo, hi], in file order
     train: TrainSection             # batch resolved (0 -> n)
-    heldout: HeldoutSection         # duration resolved
-    weights: Mapping[str, float]    # every metrics.SMOOTH_TERMS key
+    validation: ValidationSection   # duration resolved
+    heldout: HeldoutSection         # duration resolved (the test split)
+    weights: Mapping[str, float]    # every metrics.COST_TERMS key
     objective: ObjectiveSection
     params: ParamSpec
     optimizer: OptimizerSection
     checkpoint: CheckpointSection
     baseline: BaselineSection
+    race: RaceSection
     source: str = "<dict>"
     raw: Mapping = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
@@ -178,9 +217,17 @@ class TuneConfig:
     def heldout_horizon(self, dt: float = DEFAULT_DT) -> int:
         return max(round(self.heldout.duration / dt), 1)
 
+    def grad_from_steps(self, dt: float = DEFAULT_DT) -> int:
+        return round(self.objective.grad_from / dt)
+
+    def window_steps(self, dt: float = DEFAULT_DT) -> int:
+        return round(self.objective.window / dt)
+
     def train_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
-        """Reverse mode over the training horizon: remat on, no recorded signals."""
-        return RolloutSpec(horizon=self.horizon(dt), record_every=0, remat=True, opts=self.run.options)
+        """Reverse mode over the training horizon: remat on, no recorded signals, the untaped
+        prefix (objective.grad_from) and truncation windows (objective.window)."""
+        return RolloutSpec(horizon=self.horizon(dt), record_every=0, remat=True, opts=self.run.options,
+                           grad_from=self.grad_from_steps(dt), window=self.window_steps(dt))
 
     def forward_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
         """The same horizon, forward only (baselines, the rollout-cost factor)."""
@@ -189,6 +236,11 @@ class TuneConfig:
     def heldout_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
         return RolloutSpec(horizon=self.heldout_horizon(dt), record_every=0, remat=False,
                              opts=self.run.options)
+
+    def validation_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
+        """Validation rollouts (forward, tau = 0); the test spec when the durations agree (one compile)."""
+        return RolloutSpec(horizon=max(round(self.validation.duration / dt), 1), record_every=0, remat=False,
+                           opts=self.run.options)
 
     def tau_at(self, step: int) -> float:
         """Gate temperature of training step k: τ_k = τ (τ_final / τ)^(k / (steps − 1)), geometric
@@ -203,7 +255,7 @@ class TuneConfig:
     def digest(self) -> str:
         """Hash of what a checkpoint depends on (not steps/checkpoint/heldout/baseline/names)."""
         keep = {k: v for k, v in self.raw.items()
-                if k not in ("name", "description", "heldout", "baseline", "checkpoint")}
+                if k not in ("name", "description", "heldout", "baseline", "checkpoint", "race")}
         opt = dict(keep.get("optimizer", {}))
         opt.pop("steps", None)
         opt.pop("select", None)
@@ -303,10 +355,14 @@ def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | N
         train=dataclasses.replace(top.train, batch=top.train.batch or top.train.n),
         heldout=dataclasses.replace(top.heldout, duration=run.duration if top.heldout.duration is None
                                     else top.heldout.duration))
+    resolved = dataclasses.replace(resolved, validation=dataclasses.replace(
+        top.validation, duration=resolved.heldout.duration if top.validation.duration is None
+        else top.validation.duration))
     flat = schema.flatten(resolved)
     flat["train.batch"] = top.train.batch  # as written (0 = all): checked in [0, train.n]
     flat.update({f"weights.{k}": w for k, w in weights.items()})
     flat["sum of weights"] = sum(weights.values())
+    flat["race.methods (count)"] = len(top.race.methods)
     msgs = schema.check_rules(constraints.rows("tune"), flat, constraints.DERIVED, dt)
     if msgs:
         fail(source, msgs)
@@ -316,13 +372,33 @@ def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | N
     tuned_and_sampled = [n for n in pspec.names if f"controller.schedule.{n}" in scenarios]
     if tuned_and_sampled:
         fail(source, f"'scenarios.{tuned_and_sampled[0]}': a tuned field cannot also be a sampled case key")
+    early = [n for n in pspec.names if n in PRE_TOUCHDOWN_FIELDS]
+    if top.objective.grad_from > 0 and early:
+        fail(source, f"'objective.grad_from' must be 0 when tuning {early[0]}: it acts before touchdown")
+    if top.objective.grad_from > 0:
+        t_td = earliest_touchdown(run, scenarios)
+        if top.objective.grad_from > t_td + 1e-9:
+            fail(source, f"'objective.grad_from' = {top.objective.grad_from:g} s must be <= {t_td:g} s, the "
+                         "earliest possible touchdown (controller.step.t_start + controller.touchdown.arm_time "
+                         "at the lowest sampled t_start): the tuned fields act only after it")
     return TuneConfig(
         name=top.name if top.name is not None else default_name, description=top.description,
         base=top.base, base_path=str(base_path), run=run, tau=resolved.tau,
         tau_final=float(resolved.tau_final), duration=float(resolved.duration), scenarios=scenarios,
         train=resolved.train, heldout=resolved.heldout, weights=weights, objective=top.objective,
         params=pspec, optimizer=top.optimizer, checkpoint=top.checkpoint, baseline=top.baseline,
+        race=top.race, validation=resolved.validation,
         source=source, raw=json.loads(json.dumps(dict(data))))
+
+
+def earliest_touchdown(run: RunConfig, scenarios: Mapping[str, tuple[float, float]]) -> float:
+    """Earliest time the detector can latch a touchdown [s]: it arms only after the swing sole has
+    been unloaded for arm_time after lift-off at t_start (rollout._update_detector), so no
+    touchdown-gated field (every tunable schedule field but t_compliant and the pre/final gains,
+    which are not tunable here) acts before t_start + arm_time, at the lowest sampled values."""
+    lo = lambda key, base: scenarios.get(key, (base, base))[0]
+    return (lo("controller.step.t_start", run.params.step.t_start)
+            + lo("controller.touchdown.arm_time", run.params.touchdown.arm_time))
 
 
 def load_tune_config(path: str | Path, *, dt: float = DEFAULT_DT) -> TuneConfig:

@@ -117,7 +117,40 @@ def update_acc(acc: MetricsAcc, fc: FallCriteria, *, t, dt, cause_now, touched, 
 # Smooth surrogate terms (time integrals, accumulated in the scan carry; never the binary
 # survival). Each is ≥ 0, differentiable, and grows as the robot approaches a fall criterion.
 SMOOTH_TERMS = ("tilt", "height", "lC_post", "dcm_err", "cop", "torque", "arm")
+COST_TERMS = SMOOTH_TERMS + ("fall",)  # + the terminal fall penalty (`fall_penalty`, once per fall)
 SOFT_COP_SCALE = 0.005  # m: softplus width of the CoP-margin penalty
+# fall causes whose criterion is a continuous margin of the state (`fall_margins` order); the
+# others (flight time, divergence) have no crossing to interpolate
+MARGIN_CAUSES = (Cause.TORSO_LOW, Cause.TILT, Cause.BODY_CONTACT)
+
+
+def fall_margins(fc: FallCriteria, *, torso_z, torso_z0, torso_Rzz, site_clear) -> Array:
+    """(3,) signed distances to the fall criteria of MARGIN_CAUSES (> 0: not fallen by it):
+    (z − h z₀)/z₀, R_zz − cos max_tilt, min clearance − clearance [m]."""
+    cos_max = jnp.cos(jnp.deg2rad(fc.max_tilt_deg))
+    return jnp.stack([(torso_z - fc.height_ratio * torso_z0) / torso_z0, torso_Rzz - cos_max,
+                      jnp.min(site_clear) - fc.clearance])
+
+
+def fall_time(cause: Array, m_prev: Array, m_now: Array, t: Array, dt) -> Array:
+    """Interpolated crossing time t* ∈ (t − dt, t] of the criterion that fired at step t.
+
+    The fall is detected on the state at t; at t − dt every margin was > 0. For a margin cause
+    t* = t − dt + dt·m_prev/(m_prev − m_now) (linear crossing of the fired margin); its derivative
+    is the event-time sensitivity dt*/dθ = −(∂m/∂θ)/(dm/dt) to first order (implicit function
+    theorem), the smooth part of the otherwise latched fall time. Other causes: t* = t (constant).
+    """
+    k = jnp.clip(cause - Cause.TORSO_LOW, 0, len(MARGIN_CAUSES) - 1)
+    mp, mn = m_prev[k], m_now[k]
+    margin_cause = (cause >= Cause.TORSO_LOW) & (cause <= Cause.BODY_CONTACT) & (mp > 0) & (mn <= 0)
+    den = jnp.where(margin_cause, mp - mn, 1.0)
+    frac = jnp.clip(jnp.where(margin_cause, mp / den, 1.0), 0.0, 1.0)
+    return t - dt + dt * frac
+
+
+def fall_penalty(t_star: Array, t_end) -> Array:
+    """Terminal fall penalty (T − t*)/T ∈ [0, 1]: 1 for a fall at the start, → 0 at the end."""
+    return jnp.clip((t_end - t_star) / t_end, 0.0, 1.0)
 
 
 def smooth_terms(fc: FallCriteria, *, torso_z, torso_z0, torso_Rzz, touched, l_C, dcm_err,

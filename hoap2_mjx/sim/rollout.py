@@ -39,6 +39,15 @@ class RolloutSpec:
     remat: jax.checkpoint around each step (reverse mode through long horizons);
     iterations: Newton iterations of the constraint solver (mjx.Model.opt is static; the MJCF
     has 1, the setting reverse mode through mjx.step needs in MJX 3.17).
+
+    Reverse mode (tuning, issue 13): grad_from: the first grad_from steps run with the
+    parameters behind stop_gradient (no tape, no residuals: forward cost only), the state at that
+    step enters the rest as a constant; exact when nothing differentiated acts before that step
+    (the tuned schedule fields act only after the latched touchdown). window: truncated
+    backpropagation (SHAC): every `window` steps of the taped part the state (not the cost
+    integrals) passes through stop_gradient (0 = off). after_fall: the pre-issue-13 surrogate,
+    for the rank comparison only: the fallen robot keeps being simulated and its costs keep
+    integrating (no fall penalty).
     """
 
     horizon: int = 2500
@@ -46,12 +55,21 @@ class RolloutSpec:
     remat: bool = False
     opts: ControllerOptions = ControllerOptions()
     iterations: int = 1
+    grad_from: int = 0
+    window: int = 0
+    after_fall: bool = False
 
     def __post_init__(self):
         if self.horizon <= 0:
             raise ValueError(f"horizon must be a positive number of steps, got {self.horizon}")
         if self.record_every < 0 or (self.record_every and self.horizon % self.record_every):
             raise ValueError(f"record_every={self.record_every} must be 0 or divide horizon={self.horizon}")
+        if not 0 <= self.grad_from < self.horizon:
+            raise ValueError(f"grad_from={self.grad_from} must be in [0, horizon={self.horizon})")
+        if self.window < 0:
+            raise ValueError(f"window={self.window} must be >= 0 (0 = no truncation)")
+        if self.record_every and (self.grad_from or self.window):
+            raise ValueError("grad_from / window apply to metrics-only rollouts (record_every = 0)")
 
 
 @jax.tree_util.register_dataclass
@@ -186,7 +204,8 @@ class Carry:
     det: Detector
     acc: metrics.MetricsAcc
     diag: DamperDiag
-    cost: dict  # smooth surrogate terms, time integrals (metrics.SMOOTH_TERMS), held at a fall
+    margin: Array  # (3,) metrics.fall_margins of the last step's state (the fall-time crossing)
+    cost: dict  # surrogate terms (metrics.COST_TERMS): time integrals held at a fall + fall penalty
 
 
 def _signals(d, cmd: wbc.Command, cf: contacts.ContactForces, det: Detector, cop: Array) -> dict:
@@ -210,7 +229,29 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
     `mx` is the nominal model (the controller's); the scenario is applied to the plant.
     metrics: dict of scalars (see `summarize`); signals: dict of (horizon/record_every, ...)
     arrays, empty when spec.record_every == 0. Pure: jit / vmap (over params, scenario) / grad.
+    With spec.grad_from > 0 the first grad_from steps run on stop_gradient(params, scenario)
+    (forward only) and the rest continues from their final state (see RolloutSpec).
     """
+    if spec.grad_from:
+        sg = jax.lax.stop_gradient
+        mid, _, _ = _simulate(mx, idx, tables, sg(params), sg(scenario), sg(fall), spec, None,
+                              spec.grad_from)
+        final, signals, plan = _simulate(mx, idx, tables, params, scenario, fall, spec, sg(mid),
+                                         spec.horizon - spec.grad_from)
+    else:
+        final, signals, plan = _simulate(mx, idx, tables, params, scenario, fall, spec, None, spec.horizon)
+    return summarize(mx, idx, tables, final, fall, plan, params, scenario), signals
+
+
+def _cut(carry: Carry) -> Carry:
+    """The carry with its state behind stop_gradient and the cost integrals unchanged."""
+    return dataclasses.replace(jax.lax.stop_gradient(carry), cost=carry.cost)
+
+
+def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start: Carry | None,
+              length: int):
+    """`length` steps from `start` (None: the stand keyframe at t = 0) -> (final carry, signals,
+    plan). Truncation windows (spec.window) cut the gradient through the state every window steps."""
     dtype = mx.opt.timestep.dtype
     if spec.iterations != mx.opt.iterations:
         mx = mx.replace(opt=mx.opt.replace(iterations=spec.iterations))
@@ -248,6 +289,8 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
         torso_z = d.xpos[idx.torso_body, 2]
         cause = metrics.fall_cause(fall, torso_z, torso_z0, d.xmat[idx.torso_body, 2, 2], clear,
                                    carry.acc.flight_time, finite)
+        fall_m = metrics.fall_margins(fall, torso_z=torso_z, torso_z0=torso_z0,
+                                      torso_Rzz=d.xmat[idx.torso_body, 2, 2], site_clear=clear)
         loaded = cf.foot_force > fall.unloaded_force
         cop = contacts.cop_on_plane(cf.force, cf.pos)
         pts = support.support_points(cmd.feet.pos, cmd.feet.R, half, loaded)
@@ -267,7 +310,8 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
         # the detector and every cost integrand are frozen at their values there, so nothing
         # integrates a fallen robot (no limp flailing, no blow-up); the scan keeps its length.
         alive = ~acc.fallen
-        keep = lambda new, old: jnp.where(ok & alive, new, old)
+        live = alive | spec.after_fall  # after_fall: the pre-issue-13 surrogate (comparison only)
+        keep = lambda new, old: jnp.where(ok & live, new, old)
         # the schedule's damper window [t_td + δ, t_td + δ + Δ), also when the damper is off, so
         # that a run without the damper is measured over the same interval
         sc = params.schedule
@@ -282,30 +326,45 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
             cop_margin=margin, loaded=jnp.any(loaded), tau_raw=cmd.tau_raw,
             tau_lim=tau_lim,
             arm_dev=(theta - plan.theta0)[idx.arm_joints])
-        cost = {k: carry.cost[k] + dt * jnp.where(finite & ~carry.acc.fallen, v, 0.0)
-                for k, v in terms.items()}
+        integrate = finite & (~carry.acc.fallen | spec.after_fall)
+        cost = {k: carry.cost[k] + dt * jnp.where(integrate, v, 0.0) for k, v in terms.items()}
+        # one terminal penalty at the fall: (T − t*)/T, t* the interpolated crossing time
+        new_fall = acc.fallen & ~carry.acc.fallen & (not spec.after_fall)
+        t_star = metrics.fall_time(acc.cause, carry.margin, fall_m, d.time, dt)
+        cost["fall"] = carry.cost["fall"] + jnp.where(new_fall, metrics.fall_penalty(t_star, t_end), 0.0)
         new = Carry(qpos=keep(d2.qpos, carry.qpos), qvel=keep(d2.qvel, carry.qvel),
                     qacc_warmstart=keep(d2.qacc_warmstart, carry.qacc_warmstart),
                     time=d2.time, det=jax.tree.map(keep, det_new, det), acc=acc, diag=diag,
-                    cost=cost)
+                    margin=fall_m, cost=cost)
         sig = _signals(d, cmd, cf, det, cop) if spec.record_every else None
         return new, sig
 
     body = jax.checkpoint(step) if spec.remat else step
-    carry0 = Carry(qpos=d_nom.qpos, qvel=d_nom.qvel, qacc_warmstart=d_nom.qacc_warmstart,
-                   time=d_nom.time, det=_init_detector(dtype), acc=metrics.init_acc(dtype),
-                   diag=_init_diag(dtype),
-                   cost={k: jnp.zeros((), dtype) for k in metrics.SMOOTH_TERMS})
+    t_end = spec.horizon * dt  # the rollout ends at T (it starts at t = 0)
+    carry0 = start if start is not None else Carry(
+        qpos=d_nom.qpos, qvel=d_nom.qvel, qacc_warmstart=d_nom.qacc_warmstart,
+        time=d_nom.time, det=_init_detector(dtype), acc=metrics.init_acc(dtype),
+        diag=_init_diag(dtype), margin=jnp.ones(3, dtype),
+        cost={k: jnp.zeros((), dtype) for k in metrics.COST_TERMS})
     if spec.record_every:
         def outer(carry, _):
             carry, sig = jax.lax.scan(body, carry, None, length=spec.record_every)
             return carry, jax.tree.map(lambda x: x[-1], sig)
 
-        final, signals = jax.lax.scan(outer, carry0, None, length=spec.horizon // spec.record_every)
+        final, signals = jax.lax.scan(outer, carry0, None, length=length // spec.record_every)
+        return final, signals, plan
+    if spec.window and length > spec.window:
+        n_win, rest = divmod(length, spec.window)
+
+        def window(carry, _):
+            return jax.lax.scan(body, _cut(carry), None, length=spec.window)[0], None
+
+        final, _ = jax.lax.scan(window, carry0, None, length=n_win)
+        if rest:
+            final, _ = jax.lax.scan(body, _cut(final), None, length=rest)
     else:
-        final, _ = jax.lax.scan(body, carry0, None, length=spec.horizon)
-        signals = {}
-    return summarize(mx, idx, tables, final, fall, plan, params, scenario), signals
+        final, _ = jax.lax.scan(body, carry0, None, length=length)
+    return final, {}, plan
 
 
 def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: wbc.Plan,

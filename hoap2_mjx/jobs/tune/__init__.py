@@ -4,11 +4,29 @@ DESIGN §3 ("differentiable schedule") and §6.12. The tuned quantities are fiel
 `GainSchedule` (D_ω, damper delay/duration, post-impact gains, recovery length, ...), each a
 sigmoid of an unconstrained float (``lo + (hi − lo)·σ(u)``), so Adam steps in u can never leave
 the bounds. The objective is the smooth surrogate of the rollout (``metrics.smooth_terms``, time
-integrals, weighted), averaged over a batch of training scenarios drawn from a distribution of
-obstacle heights/offsets, swing descent times (hence impact speeds) and friction; the phase
-boundaries are smoothed with the gate temperature ``tau`` (≥ 3 dt). The binary survival is never
-differentiated: it is reported on the training batch and, at the end, on held-out scenarios
-(another seed) at ``tau = 0`` with the binary fall criterion, before (base schedule) and after.
+integrals, weighted, each held at the detected fall, plus one terminal fall penalty
+w_fall (T − t*)/T with t* the interpolated crossing time of the fall criterion), averaged over a
+batch of training scenarios drawn from a distribution of obstacle heights/offsets, swing descent
+times (hence impact speeds) and friction; the phase boundaries are smoothed with the gate
+temperature ``tau`` (≥ 3 dt). The binary survival is never differentiated. Three disjoint
+scenario splits (three seeds): training, validation (``tau = 0``, binary survival: selects the
+iterate, stops early) and the test split ([heldout], judged once at the end, never used for a
+choice), before (base schedule) and after.
+
+Issue 13 (gradients that earn their place; Suh et al. ICML 2022, Metz et al. 2021, SHAC: Xu et
+al. ICLR 2022, AHAC: Georgiev et al. ICML 2024, Onoda et al. 2026):
+  - the honest surrogate: no term integrates a fallen robot (rollout: state and integrals frozen
+    at the fall); the fall penalty's gradient is the event-time sensitivity dt*/dθ =
+    −(∂m/∂θ)/(dm/dt) of the fired margin m (metrics.fall_time), the only smooth part of a latched
+    fall time; the binary "fell or not" has no gradient (the zeroth-order estimate sees it);
+  - the forward split ([objective] grad_from): no tape before the earliest possible touchdown
+    (t_start + arm_time; the tuned fields act only after the latch, PRE_TOUCHDOWN_FIELDS are
+    refused), exact (tests: equals the full tape); truncation windows (objective.window, SHAC):
+    exact while the cuts precede touchdown, biased after (bias traded for variance);
+  - estimators ([objective] estimator, sigma, n_pairs, directions): first order, antithetic
+    zeroth order, their per-parameter inverse-variance blend (`estimators`);
+  - `race` (`tune compare`): equal device seconds, validation selection, one test judgement;
+  - `rank` (`tune rank`): Spearman agreement of the surrogate with binary survival.
 
 Modules (the public names below are re-exported here, use ``tune.X``; private helpers stay in
 their modules):
@@ -22,8 +40,12 @@ their modules):
     train      optimizer, TrainState, train_step, checkpoints, select_params, tuned-schedule TOML,
                evaluate (held-out, through `hoap2_mjx.sim.batch`), train
     figures    learning curves, held-out survival map, comparison plot
-    baselines  cma_search, random_search, compare (equal rollout budget)
-    checks     gradient_check (finite differences), bench_grad_step (timing, rollout-cost factor)
+    baselines  cma_search, random_search, compare_rollout_budget (the pre-issue-13 comparison)
+    estimators directions, zeroth_order, blend, estimate (first / zeroth order / blend)
+    race       race (= compare: equal device seconds), wilson
+    rank       rank_agreement, spearman
+    checks     gradient_check (finite differences), bench_grad_step (timing with the forward
+               split, rollout-cost factor, card)
 
 (The function names `train` and `objective` shadow their submodules as package attributes:
 reach the modules with ``from hoap2_mjx.jobs.tune.train import ...`` or ``importlib.import_module``.)
@@ -47,14 +69,21 @@ Layout of a tune config (TOML; unknown keys are errors, messages are one line na
     descent = [0.07, 0.12]            # s (controller.step.descent, sets the impact speed)
     friction = [0.8, 1.2]
     [train]      n, seed, batch (minibatch per step; 0 = all n)
-    [heldout]    n (0 = skip), seed (!= train.seed), duration [s] (default base), chunk
-    [weights]    tilt, height, lC_post, dcm_err, cop, torque, arm   (absent = 0)
+    [validation] n (0 = none), seed (!= train, heldout), every (steps), patience (0 = no early
+                 stop), duration [s] (default heldout.duration)
+    [heldout]    the test split: n (0 = skip), seed (!= train.seed), duration [s] (default base), chunk
+    [weights]    tilt, height, lC_post, dcm_err, cop, torque, arm, fall   (absent = 0)
     [objective]  transform ("none" | "log1p" of each case's cost), mask_nonfinite (true),
-                 case_clip_norm (0 = off: per-case gradient clip before the mean)
+                 case_clip_norm (0 = off: per-case gradient clip before the mean),
+                 grad_from [s] (untaped prefix), window [s] (truncation, 0 = off),
+                 estimator ("first_order" | "zeroth_order" | "blend"), sigma (in u), n_pairs,
+                 directions ("orthogonal" | "gaussian")
     [params]     name = [lo, hi]  or  name = true (DEFAULT_BOUNDS)
-    [optimizer]  lr, clip_norm, steps, select ("best" training loss or "last" iterate)
+    [optimizer]  lr, clip_norm, steps, select ("best" training loss, "last" iterate or
+                 "validation")
     [checkpoint] every (steps; 0 = only at the end)
     [baseline]   popsize, sigma0, seed, grad_rollout_factor, eval_points
+    [race]       methods, seeds, budget_s (device seconds per run), eval_points, cma_share
 
 Purity: `objective`, `apply`, `init_params`, the scenario sampling and the compiled functions are
 pure (jit/vmap/grad-safe). `train`, `compare`, `bench_grad_step` and `gradient_check` are
@@ -74,14 +103,11 @@ smoothed gates make training rollouts optimistic (survival 0.59 at tau = 5 ms vs
 for the same schedule and scenarios), and the surrogate loss does not rank schedules by held-out
 survival (CMA-ES: higher loss, higher survival).
 
-Rollout accounting for the budget comparison (gradient vs CMA-ES vs random search): one
-*rollout* = one forward simulation of one scenario over the training horizon. A gradient step
-over a batch of B scenarios costs ``B × grad_rollout_factor`` rollouts, the factor being the
-measured wall-time ratio of one value-and-grad call (forward + remat recompute + backward) to one
-forward call on the same batch and device (`bench_grad_step` measures it: 2.6 on 2 CPU cores,
-B = 8, 1000 steps; 3.78 on an H200, B = 1024, 2500 steps; the config carries the value
-used, default 3). A CMA-ES / random-search
-candidate evaluated on the n training scenarios costs n rollouts.
+Budget of the race (`race`, `tune compare`): device seconds of the compiled training calls on
+one card (wall clock, blocked until ready; compile excluded by one warm-up call of every compiled
+function), the same for every method; rollouts are reported beside them (a reverse pass counts
+as grad_rollout_factor, a zeroth-order or candidate rollout as 1). The pre-issue-13 comparison
+by rollouts with a fixed factor is `compare_rollout_budget`.
 """
 
 from __future__ import annotations
@@ -90,15 +116,20 @@ from hoap2_mjx.config.tune import (DEFAULT_BOUNDS, DEFAULT_SCENARIOS, DEFAULT_WE
                                    NOT_TUNABLE, TRANSFORMS, ParamSpec, TuneConfig, TuneFile, as_config,
                                    load_tune_config, parse_tune_config)
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, bounded, from_vector, init_params, to_vector
-from hoap2_mjx.jobs.tune.objective import (TRACE_COUNT, Context, engine, heldout_set, make_context, objective,
-                                      objective_value_and_grad, population_fn, scenario_loss, scenario_metrics,
-                                      training_set, value_and_grad_fn, weighted_cost)
-from hoap2_mjx.jobs.tune.figures import plot_compare, plot_heldout_map, plot_learning_curves
-from hoap2_mjx.jobs.tune.train import (CHECKPOINT, TUNED, TrainState, evaluate, init_state, load_checkpoint,
-                                  make_optimizer, save_checkpoint, select_params, toml_dumps, train,
-                                  train_step, tuned_run_config, write_tuned_schedule)
-from hoap2_mjx.jobs.tune.baselines import cma_search, compare, random_search
+from hoap2_mjx.jobs.tune.objective import (TRACE_COUNT, Context, case_losses, case_losses_fn, engine, heldout_set,
+                                      make_context, objective, objective_value_and_grad, population_fn, scenario_loss,
+                                      scenario_metrics, training_set, validation_set, value_and_grad_fn, weighted_cost)
+from hoap2_mjx.jobs.tune.figures import plot_compare, plot_heldout_map, plot_learning_curves, plot_race
+from hoap2_mjx.jobs.tune.train import (CHECKPOINT, TUNED, TrainState, early_stop, evaluate, init_state,
+                                  load_checkpoint, make_optimizer, save_checkpoint, select_params, toml_dumps, train,
+                                  train_step, tuned_run_config, validate, write_tuned_schedule)
+from hoap2_mjx.jobs.tune.baselines import cma_search, compare_rollout_budget, random_search
 from hoap2_mjx.jobs.tune.checks import bench_grad_step, gradient_check
+from hoap2_mjx.jobs.tune.estimators import blend, directions, estimate, zeroth_order
+from hoap2_mjx.jobs.tune.race import race, wilson
+from hoap2_mjx.jobs.tune.rank import rank_agreement, spearman
+
+compare = race  # `tune compare`: the equal-device-seconds race
 
 __all__ = [
     # config
@@ -107,17 +138,20 @@ __all__ = [
     # params
     "INIT_MARGIN", "apply", "bounded", "from_vector", "init_params", "to_vector",
     # objective
-    "TRACE_COUNT", "Context", "engine", "heldout_set", "make_context", "objective",
+    "TRACE_COUNT", "Context", "case_losses", "case_losses_fn", "validation_set", "engine", "heldout_set",
+    "make_context", "objective",
     "objective_value_and_grad", "population_fn", "scenario_loss", "scenario_metrics",
     "training_set", "value_and_grad_fn", "weighted_cost",
     # train
     "CHECKPOINT", "TUNED", "TrainState", "evaluate", "init_state", "load_checkpoint", "make_optimizer",
     "save_checkpoint", "select_params", "toml_dumps", "train", "train_step", "tuned_run_config",
-    "write_tuned_schedule",
+    "write_tuned_schedule", "validate", "early_stop",
     # figures
-    "plot_compare", "plot_heldout_map", "plot_learning_curves",
+    "plot_compare", "plot_heldout_map", "plot_learning_curves", "plot_race",
     # baselines
-    "cma_search", "compare", "random_search",
+    "cma_search", "compare", "compare_rollout_budget", "random_search",
     # checks
     "bench_grad_step", "gradient_check",
+    # estimators, race, rank
+    "blend", "directions", "estimate", "zeroth_order", "race", "wilson", "rank_agreement", "spearman",
 ]

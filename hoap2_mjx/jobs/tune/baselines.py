@@ -98,9 +98,11 @@ def _at_budget(trace: Sequence[Mapping], b: float):
     return ok[-1] if ok else None
 
 
-def compare(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress: bool = True,
-            measured_factor: float | None = None, log: Callable = print) -> dict:
-    """Gradient vs CMA-ES vs random search at equal simulation budget (host side, impure).
+def compare_rollout_budget(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, progress: bool = True,
+                           measured_factor: float | None = None, log: Callable = print) -> dict:
+    """The pre-issue-13 comparison, kept for reference: gradient vs CMA-ES vs random search at
+    equal *rollout* budget (a fixed cost factor per gradient step) and selection by training loss
+    (host side, impure). `tune compare` runs `race.race` instead (equal device seconds).
 
     Needs out_dir/history.json from `train` (runs it if absent). Budget = the gradient run's
     steps × batch × grad_rollout_factor rollouts. Each method's best-so-far (by training loss)

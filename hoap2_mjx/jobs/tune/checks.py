@@ -5,6 +5,7 @@ NumPy RNG); they call the same compiled functions as training.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -73,12 +74,15 @@ def gradient_check(cfg: TuneConfig | str | Path, points: Sequence[Mapping], batc
 
 
 def bench_grad_step(cfg_path: TuneConfig | str | Path, batch: int | None = None, repeats: int = 2,
-                    log: Callable = print) -> dict:
+                    log: Callable = print, full_tape: bool = False) -> dict:
     """Time one gradient step of a B-scenario objective over the training horizon (host side).
 
-    Reports lowering+compile time separately from the step time (best of `repeats`), the same
-    for a forward-only call on the same batch, their ratio (the gradient-rollout factor) and the
-    peak device memory (jax memory_stats where the backend has it; None on CPU).
+    The step is the training spec's: the untaped prefix up to objective.grad_from and the
+    truncation windows (reported: grad_from_s / grad_from_steps / window_steps). Reports
+    lowering+compile time separately from the step time (best of `repeats`), the same for a
+    forward-only call on the same batch, their ratio (the gradient-rollout factor), the device
+    (card) and the peak device memory (jax memory_stats where the backend has it; None on CPU).
+    `full_tape` also times the step with grad_from = 0, window = 0 (one more compile).
     """
     cfg = as_config(cfg_path)
     eng = engine()
@@ -109,14 +113,22 @@ def bench_grad_step(cfg_path: TuneConfig | str | Path, batch: int | None = None,
     except Exception:  # noqa: BLE001
         stats = {}
     dev = jax.devices()[0]
+    extra = {}
+    if full_tape:
+        fspec = dataclasses.replace(ctx.spec, grad_from=0, window=0)
+        lo_0, co_0, t_0 = timed(value_and_grad_fn(fspec), u, b, dataclasses.replace(ctx, spec=fspec))
+        extra = {"full_tape_step_s": t_0, "full_tape_compile_s": co_0, "split_speedup": t_0 / t_g}
     res = {"batch": B, "horizon": ctx.spec.horizon, "device": f"{dev.platform}:{dev.device_kind}",
+           "grad_from_s": cfg.objective.grad_from, "grad_from_steps": ctx.spec.grad_from,
+           "window_steps": ctx.spec.window, "estimator": cfg.objective.estimator, **extra,
            "lower_s": lo_g, "compile_s": co_g, "step_s": t_g,
            "forward_lower_s": lo_f, "forward_compile_s": co_f, "forward_s": t_f,
            "factor": t_g / t_f, "peak_bytes_in_use": stats.get("peak_bytes_in_use"),
            "bytes_limit": stats.get("bytes_limit"),
            "scenario_steps_per_s_grad": B * ctx.spec.horizon / t_g,
            "scenario_steps_per_s_forward": B * ctx.spec.horizon / t_f}
-    log(f"bench_grad_step: B={B} horizon={ctx.spec.horizon} on {res['device']}: grad step {t_g:.2f} s "
+    log(f"bench_grad_step: B={B} horizon={ctx.spec.horizon} (untaped first {ctx.spec.grad_from} steps, window "
+        f"{ctx.spec.window}) on {res['device']}: grad step {t_g:.2f} s "
         f"(lower {lo_g:.1f} s, compile {co_g:.1f} s), forward {t_f:.2f} s, factor {res['factor']:.2f}, "
         f"peak memory {res['peak_bytes_in_use']}")
     return res

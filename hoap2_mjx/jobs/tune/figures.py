@@ -110,3 +110,34 @@ def plot_compare(curves: Mapping, base: float, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_race(results: Sequence[Mapping], base: float, path: Path, title: str = "") -> Path:
+    """Test survival of the validation-selected candidate vs device seconds, per method: mean
+    over seeds (line) and min-max (band); the base schedule dotted."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    methods = list(dict.fromkeys(r["method"] for r in results))
+    for m in methods:
+        runs = [r for r in results if r["method"] == m and r.get("curve")]
+        if not runs:
+            continue
+        k = min(len(r["curve"]) for r in runs)
+        x = np.mean([[p["mark_s"] for p in r["curve"][:k]] for r in runs], axis=0)
+        y = np.asarray([[p["test_survival"] for p in r["curve"][:k]] for r in runs])
+        (line,) = ax.plot(x, y.mean(axis=0), "o-", label=f"{m} ({len(runs)} seeds)")
+        ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=line.get_color(), alpha=0.2)
+    ax.axhline(base, color="k", ls=":", label="base schedule")
+    ax.set_xlabel("device seconds of training calls (compile excluded)")
+    ax.set_ylabel("test survival (tau = 0), validation-selected")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -37,8 +37,15 @@ def training_set(cfg: TuneConfig) -> Cases:
 
 
 def heldout_set(cfg: TuneConfig) -> Cases:
-    """cfg.heldout.n cases from the same ranges, another seed (heldout.seed)."""
+    """cfg.heldout.n cases from the same ranges, another seed (heldout.seed): the test split,
+    judged once at the end, never used for a choice."""
     return cases.sample(cfg.scenarios, cfg.heldout.n, cfg.heldout.seed)
+
+
+def validation_set(cfg: TuneConfig) -> Cases:
+    """cfg.validation.n cases from the same ranges, a third seed (validation.seed): selects the
+    iterate and stops early."""
+    return cases.sample(cfg.scenarios, cfg.validation.n, cfg.validation.seed)
 
 
 # =========================================================================== objective (pure)
@@ -53,7 +60,7 @@ class Context:
     base: ControllerParams          # schedule.tau = the training tau
     scenario: Scenario              # the base scenario (cases overwrite their keys)
     fall: metrics.FallCriteria
-    weights: dict                   # term -> f32 weight (every SMOOTH_TERMS key)
+    weights: dict                   # term -> f32 weight (every metrics.COST_TERMS key)
     bounds: dict                    # name -> (lo, hi) f32
     spec: rollout.RolloutSpec
     transform: str = "none"         # φ of each case's cost: "none" | "log1p"
@@ -76,7 +83,7 @@ def make_context(cfg: TuneConfig, spec: rollout.RolloutSpec | None = None, tau: 
     ob = cfg.objective
     return Context(base=f32_tree(dataclasses.replace(base, schedule=sched)), scenario=f32_tree(cfg.run.scenario),
                    fall=f32_tree(cfg.run.fall),
-                   weights={k: jnp.float32(cfg.weights[k]) for k in metrics.SMOOTH_TERMS},
+                   weights={k: jnp.float32(cfg.weights[k]) for k in metrics.COST_TERMS},
                    bounds={n: (jnp.float32(lo), jnp.float32(hi)) for n, lo, hi in cfg.params.entries},
                    spec=spec if spec is not None else cfg.train_spec(), transform=ob.transform,
                    mask_nonfinite=ob.mask_nonfinite, case_clip_norm=ob.case_clip_norm)
@@ -99,8 +106,8 @@ def scenario_metrics(schedule: GainSchedule, case: Cases, ctx: Context) -> dict:
 
 
 def weighted_cost(m: Mapping, weights: Mapping) -> Array:
-    """Σ_k w_k cost_k per rollout (pure)."""
-    return sum(weights[k] * m[f"cost_{k}"] for k in metrics.SMOOTH_TERMS)
+    """Σ_k w_k cost_k per rollout, the fall penalty among the terms (pure)."""
+    return sum(weights[k] * m[f"cost_{k}"] for k in metrics.COST_TERMS)
 
 
 def scenario_loss(u: Mapping[str, Array], case: Cases, ctx: Context):
@@ -121,7 +128,7 @@ def _aux(per: Array, m: Mapping, ok: Array) -> dict:
             # not fallen within the horizon: the informative rate when the training horizon is
             # too short to settle (survival needs the robot settled at the end, DESIGN §6.6)
             "upright": jnp.mean(~jax.lax.stop_gradient(m["fallen"])).astype(jnp.float32),
-            "terms": {k: masked_mean(m[f"cost_{k}"], ok) for k in metrics.SMOOTH_TERMS},
+            "terms": {k: masked_mean(m[f"cost_{k}"], ok) for k in metrics.COST_TERMS},
             "per_scenario": per,
             "masked": jnp.sum(~ok).astype(jnp.int32),
             "diverged": jnp.sum(m["diverged"].astype(jnp.int32))}
@@ -150,7 +157,7 @@ def objective_value_and_grad(u: Mapping[str, Array], batch: Cases, ctx: Context)
     finite is left out of both the mean and its gradient (counted in aux["masked"]). With
     case_clip_norm = c > 0, each ∇ℓ_i is scaled to norm ≤ c before the mean (per-case clipping:
     through contact a few chaotic cases carry gradients 10³–10⁶ × the others). aux adds
-    case_grad_norm (N,) (pure)."""
+    case_grad_norm (N,), case_grads (name -> (N,)) and case_ok (N,) (pure)."""
     vg1 = jax.value_and_grad(scenario_loss, has_aux=True)
     (per, m), g = jax.vmap(vg1, in_axes=(None, 0, None))(u, batch, ctx)
     ok = jnp.isfinite(per)
@@ -165,6 +172,8 @@ def objective_value_and_grad(u: Mapping[str, Array], batch: Cases, ctx: Context)
     grads = jax.tree.map(lambda x: masked_mean(x, ok), g)
     aux = _aux(per, m, ok)
     aux["case_grad_norm"] = norms
+    aux["case_grads"] = g  # name -> (N,) per-case gradients (clipped as configured; the blend)
+    aux["case_ok"] = ok
     return (masked_mean(per, ok), aux), grads
 
 
@@ -192,6 +201,33 @@ def value_and_grad_fn(spec: rollout.RolloutSpec) -> Callable:
 def population_fn(spec: rollout.RolloutSpec) -> Callable:
     """jit(vmap over candidates of objective): (U[λ], batch, ctx) -> (loss[λ], aux[λ])."""
     return jax.jit(jax.vmap(objective, in_axes=(0, None, None)))
+
+
+def case_losses(U: Mapping[str, Array], batch: Cases, ctx: Context) -> dict:
+    """Per-candidate, per-case losses: U name -> (λ, N) (each case its own u) -> dict of (λ, N):
+    loss ℓ, survived, fallen, t_fall, costs (term -> (λ, N)) (pure). The one forward function of the zeroth-order estimate
+    (u ± σε per case), CMA-ES and random search (U broadcast over the cases)."""
+    def one(u, case):
+        loss, m = scenario_loss(u, case, ctx)
+        return {"loss": loss, "survived": m["survived"], "fallen": m["fallen"], "t_fall": m["t_fall"],
+                "costs": {k: m[f"cost_{k}"] for k in metrics.COST_TERMS}}
+
+    per_case = jax.vmap(one, in_axes=(0, 0))
+    return jax.vmap(per_case, in_axes=(0, None))(U, batch)
+
+
+@functools.cache
+def case_losses_fn(spec: rollout.RolloutSpec) -> Callable:
+    """jit(case_losses): (U name -> (λ, N), batch[N], ctx) -> dict of (λ, N). One per spec."""
+    key = f"case_losses:{hash(spec)}"
+
+    def f(U, batch, ctx):
+        TRACE_COUNT[key] = TRACE_COUNT.get(key, 0) + 1
+        return case_losses(U, batch, ctx)
+
+    g = jax.jit(f)
+    g.trace_key = key  # type: ignore[attr-defined]
+    return g
 
 
 def traces(fn) -> int:

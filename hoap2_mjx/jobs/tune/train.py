@@ -30,9 +30,9 @@ from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.config.tune import TuneConfig, as_config
 from hoap2_mjx.jobs.tune.figures import plot_heldout_map, plot_learning_curves
+from hoap2_mjx.jobs.tune.estimators import estimate
 from hoap2_mjx.jobs.tune.objective import (Context, cache_size, engine, f32_tree, heldout_set, make_context, traces,
-                                      training_set,
-                                      value_and_grad_fn)
+                                      training_set, validation_set, value_and_grad_fn)
 from hoap2_mjx.jobs.tune.params import apply, bounded, init_params
 
 CHECKPOINT = "checkpoint.npz"
@@ -72,6 +72,8 @@ class TrainState:
     nan_skips: int = 0
     rng: np.random.Generator = dataclasses.field(default_factory=np.random.default_rng)
     history: list = dataclasses.field(default_factory=list)
+    validation: list = dataclasses.field(default_factory=list)  # {step, survival, u} per validation
+    stopped: bool = False  # early stop (validation.patience)
 
 
 def init_state(cfg: TuneConfig) -> TrainState:
@@ -90,22 +92,30 @@ def _global_norm(tree) -> float:
     return float(np.sqrt(sum(float(np.sum(np.square(np.asarray(x, np.float64)))) for x in jax.tree.leaves(tree))))
 
 
-def train_step(cfg: TuneConfig, state: TrainState, batch: Cases, ctx: Context | None = None) -> dict:
+def forward_context(cfg: TuneConfig, ctx: Context) -> Context:
+    """The zeroth-order context: ctx's data (tau included) on the forward spec (no tape)."""
+    return dataclasses.replace(ctx, spec=cfg.forward_spec(engine().dt))
+
+
+def train_step(cfg: TuneConfig, state: TrainState, batch: Cases, ctx: Context | None = None,
+               estimator: str | None = None) -> dict:
     """One Adam step on `batch` (host side, impure: mutates `state`). Returns the history record.
 
+    The gradient comes from `estimators.estimate` (cfg.objective.estimator unless `estimator`).
     A non-finite loss or gradient is detected on the host, the update is skipped (params and
     optimizer state unchanged), `state.nan_skips` is incremented; nothing non-finite is ever
     applied. (`train` checks that the value-and-grad function is not traced again between steps.)
     """
     ctx = ctx if ctx is not None else make_context(cfg)
-    vg = value_and_grad_fn(ctx.spec)
     t0 = time.perf_counter()
-    (loss, aux), grads = vg(state.u, batch, ctx)
-    grads = jax.block_until_ready(grads)
+    loss, aux, grads, info = estimate(cfg, state.u, batch, ctx, forward_context(cfg, ctx), state.rng, estimator)
     wall = time.perf_counter() - t0
     gnorm = _global_norm(grads)
     finite = math.isfinite(gnorm) and math.isfinite(float(loss))
     u_before = {n: float(v) for n, v in state.u.items()}
+    prev = state.history[-1] if state.history else {"rollouts": 0.0, "device_s": 0.0}
+    fo = info["estimator"] in ("first_order", "blend")
+    rollouts = len(batch) * cfg.baseline.grad_rollout_factor * fo + (info["rollouts"] - len(batch) * fo)
     if finite:
         _, update = make_optimizer(cfg)
         state.u, state.opt_state = update(grads, state.opt_state, state.u)
@@ -120,7 +130,10 @@ def train_step(cfg: TuneConfig, state: TrainState, batch: Cases, ctx: Context | 
            "terms": {k: finite_or_none(v) for k, v in aux["terms"].items()},
            "u": u_before, "params": {n: float(v) for n, v in bounded(u_before, cfg.params).items()},
            "grad": {n: finite_or_none(g) for n, g in grads.items()}, "wall_s": wall,
-           "rollouts": (state.step + 1) * len(batch) * cfg.baseline.grad_rollout_factor}
+           "estimator": info["estimator"], "step_device_s": info["device_s"],
+           "device_s": prev.get("device_s", 0.0) + info["device_s"],
+           "rollouts": prev.get("rollouts", 0.0) + rollouts,
+           **{k: info[k] for k in ("w_fo", "var_fo", "var_zo", "mean_fo", "mean_zo", "zo_masked") if k in info}}
     state.step += 1
     state.history.append(rec)
     return rec
@@ -133,7 +146,8 @@ def save_checkpoint(path: str | Path, state: TrainState, cfg: TuneConfig) -> Pat
     for i, leaf in enumerate(jax.tree.leaves(state.opt_state)):
         arrays[f"opt__{i}"] = np.asarray(leaf)
     meta = {"step": state.step, "nan_skips": state.nan_skips, "rng": state.rng.bit_generator.state,
-            "history": state.history, "digest": cfg.digest(), "names": list(cfg.params.names)}
+            "history": state.history, "digest": cfg.digest(), "names": list(cfg.params.names),
+            "validation": state.validation, "stopped": state.stopped}
     arrays["meta"] = np.asarray(json.dumps(meta))
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
@@ -159,7 +173,8 @@ def load_checkpoint(path: str | Path, cfg: TuneConfig) -> TrainState:
     rng = np.random.default_rng()
     rng.bit_generator.state = meta["rng"]
     return TrainState(u=u, opt_state=jax.tree.unflatten(treedef, opt_leaves), step=int(meta["step"]),
-                      nan_skips=int(meta["nan_skips"]), rng=rng, history=list(meta["history"]))
+                      nan_skips=int(meta["nan_skips"]), rng=rng, history=list(meta["history"]),
+                      validation=list(meta.get("validation", [])), stopped=bool(meta.get("stopped", False)))
 
 
 def _minibatch(cfg: TuneConfig, train: Cases, state: TrainState) -> Cases:
@@ -169,11 +184,18 @@ def _minibatch(cfg: TuneConfig, train: Cases, state: TrainState) -> Cases:
 
 
 def select_params(cfg: TuneConfig, state: TrainState) -> tuple[dict, int]:
-    """(u, step) of the result: the best training loss seen ("best") or the last iterate.
+    """(u, step) of the result: the best validation survival ("validation": tau = 0, binary, on
+    the validation split; ties -> the earliest iterate), the best training loss seen ("best") or
+    the last iterate. The test split never enters.
 
     "best" compares the loss recorded at each iterate (with minibatches: a noisy estimate); the
     final iterate u_K has no recorded loss and is chosen only by "last".
     """
+    if cfg.optimizer.select == "validation":
+        if not state.validation:
+            return state.u, state.step
+        top = max(state.validation, key=lambda r: (r["survival"], -r["step"]))
+        return {n: jnp.float32(v) for n, v in top["u"].items()}, top["step"]
     if cfg.optimizer.select == "last" or not state.history:
         return state.u, state.step
     ok = [r for r in state.history if r["loss"] is not None]
@@ -291,6 +313,32 @@ def evaluate(cfg: TuneConfig, schedules: Mapping[str, GainSchedule], batch: Case
     return out
 
 
+# --------------------------------------------------------------------------- validation
+
+
+def validate(cfg: TuneConfig, state: TrainState, val: Cases) -> dict:
+    """Binary survival of the current iterate on the validation split (tau = 0, validation
+    duration), appended to state.validation (host side, impure). Validated once per step."""
+    if state.validation and state.validation[-1]["step"] == state.step:
+        return state.validation[-1]
+    sched = apply(state.u, cfg.run.params.schedule, cfg.params)
+    t0 = time.perf_counter()
+    ev = evaluate(cfg, {"it": sched}, val, spec=cfg.validation_spec(engine().dt))["it"]
+    rec = {"step": state.step, "survival": ev["survival"], "u": {n: float(v) for n, v in state.u.items()},
+           "wall_s": time.perf_counter() - t0}
+    state.validation.append(rec)
+    return rec
+
+
+def early_stop(cfg: TuneConfig, state: TrainState) -> bool:
+    """True after validation.patience validations without a gain over the best before them."""
+    k = cfg.validation.patience
+    if k <= 0 or len(state.validation) <= k:
+        return False
+    best_before = max(r["survival"] for r in state.validation[:-k])
+    return all(r["survival"] <= best_before for r in state.validation[-k:])
+
+
 # --------------------------------------------------------------------------- train
 
 
@@ -328,8 +376,16 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
     bar = tqdm(total=cfg.optimizer.steps, initial=min(state.step, cfg.optimizer.steps), unit="step", disable=not progress,
                desc=f"tune {cfg.name}")
     new = 0
+    val = validation_set(cfg) if cfg.validation.n > 0 else None
     try:
-        while state.step < cfg.optimizer.steps and (max_new_steps is None or new < max_new_steps):
+        while (state.step < cfg.optimizer.steps and not state.stopped
+               and (max_new_steps is None or new < max_new_steps)):
+            if val is not None and state.step % cfg.validation.every == 0:
+                validate(cfg, state, val)
+                if early_stop(cfg, state):
+                    state.stopped = True
+                    log(f"tune: early stop at step {state.step} (validation.patience {cfg.validation.patience})")
+                    break
             t0 = time.perf_counter()
             if cfg.tau_final != cfg.tau:  # annealed gate temperature: new data, same compile
                 ctx = make_context(cfg, ctx.spec, tau=cfg.tau_at(state.step))
@@ -354,12 +410,15 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
         assert traces(vg) == traces1, "value_and_grad recompiled across steps"
         c = cache_size(vg)
         assert c is None or cache1 is None or c == cache1, "value_and_grad recompiled across steps"
+    done = state.step >= cfg.optimizer.steps or state.stopped
+    if val is not None and done:
+        validate(cfg, state, val)  # the final iterate u_K
     save_checkpoint(ck, state, cfg)
     summary = {"name": cfg.name, "out_dir": str(out), "steps": state.step, "new_steps": new,
                "resumed_from": resumed_from, "nan_skips": state.nan_skips,
                "first_call_s": compile_s, "wall_s": time.perf_counter() - t_start,
                "traces": traces(vg) - traces0, "checkpoint": str(ck)}
-    if max_new_steps is not None and state.step < cfg.optimizer.steps:
+    if not done:
         summary["interrupted"] = True
         return summary
 
@@ -367,6 +426,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
     write_json_clean(out / "history.json", {"config": cfg.raw, "digest": cfg.digest(),
                                        "grad_rollout_factor": cfg.baseline.grad_rollout_factor,
                                        "nan_skips": state.nan_skips, "history": state.history,
+                                       "validation": state.validation, "stopped": state.stopped,
                                        "final_u": {n: float(v) for n, v in state.u.items()},
                                        "selected": {"step": step_sel, "rule": cfg.optimizer.select,
                                                     "u": {n: float(v) for n, v in u_sel.items()}}})
@@ -376,7 +436,8 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
     tuned = load_config(out / TUNED).params.schedule
     summary.update(tuned_schedule=str(out / TUNED),
                    tuned={n: float(getattr(tuned, n)) for n in cfg.params.names},
-                   selected_step=step_sel,
+                   selected_step=step_sel, select_rule=cfg.optimizer.select,
+                   validation_survival={r["step"]: r["survival"] for r in state.validation},
                    final_loss=state.history[-1]["loss"] if state.history else None)
     if cfg.heldout.n > 0:
         t0 = time.perf_counter()
