@@ -153,12 +153,18 @@ def _qacc_M(d, Jc, cent):
     return np.concatenate([Jc @ d.qacc + cent.com_acc_bias, R @ d.qacc[3:6], d.qacc[6:]])
 
 
+OUTSIDE_WINDOW_RTOL = 1e-5
+
+
 @pytest.mark.parametrize("case", [c for c in range(len(CASES)) if c != WINDOW])
 def test_crb_reading_changes_nothing_outside_the_window(commands, commands_crb, case):
     a, b = commands[2][case], commands_crb[2][case]
     assert b.gains.raa_gate == 0.0
+    # float32 rounding only: the crb path solves the levels for 4 right-hand sides at once
+    # (other matmul shapes, other summation order); measured 2.2e-6 relative, 4e-5 absolute
     for name in ("tau_raw", "qacc_M", "F", "Ldot"):
-        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-6, atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=OUTSIDE_WINDOW_RTOL, atol=1e-5,
+                                   err_msg=name)
 
 
 def test_crb_window_momentum_reference_is_seed_eq8(commands, commands_crb):

@@ -640,6 +640,26 @@ def test_schedule_vmaps_over_fields():
     np.testing.assert_array_equal(gate, [0, 0, 1, 1, 1])
 
 
+# Gauss-Jordan inverse of a damped, exactly rank-deficient G = AAᵀ + λ²I (duplicate row, λ² =
+# 1e-6‖A‖_F², condition ~1e6, as a conflicting level gives) vs float64: measured 4e-6 relative
+# (the unrolled Cholesky: 3e-3–7e-3 on the same matrices)
+GJ_SINGULAR_RTOL = 1e-4
+
+
+@pytest.mark.parametrize("m", [3, 6, 12])
+def test_gauss_jordan_solve_of_a_damped_singular_system_matches_float64(m):
+    from hoap2_mjx.controller import tasks as ctrl_tasks
+
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(m, 25)).astype(np.float32)
+    A[-1] = A[0]
+    G = A @ A.T + 1e-6 * np.sum(A * A) * np.eye(m, dtype=np.float32)
+    R = rng.normal(size=(m, 4)).astype(np.float32)
+    ref = np.linalg.solve(G.astype(np.float64), R.astype(np.float64))
+    y = np.asarray(ctrl_tasks.chol_solve(jnp.asarray(G), jnp.asarray(R), "gauss_jordan"))
+    assert np.abs(y - ref).max() <= GJ_SINGULAR_RTOL * np.abs(ref).max()
+
+
 def test_solver_is_a_static_option_and_both_solvers_agree():
     """The Cholesky variant is `ControllerOptions.solver` (recorded with every result), not an
     environment variable read at import; "unrolled" and "xla" give the same solution (float32:
@@ -657,7 +677,10 @@ def test_solver_is_a_static_option_and_both_solvers_agree():
     R = jnp.asarray(rng.standard_normal((6, 3)).astype(np.float32))
     y_u = ctrl_tasks.chol_solve(G, R, "unrolled")
     y_x = ctrl_tasks.chol_solve(G, R, "xla")
+    y_g = ctrl_tasks.chol_solve(G, R, "gauss_jordan")
     np.testing.assert_allclose(np.asarray(y_u), np.asarray(y_x), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(y_g), np.asarray(y_x), rtol=1e-4, atol=1e-5)
+    assert ctrl_params.ControllerOptions().solver == ctrl_tasks.DEFAULT_SOLVER
     with pytest.raises(ValueError, match="solver"):
         ctrl_params.ControllerOptions(solver="lapack")
     cfg = config.parse_config({"options": {"solver": "xla"}})

@@ -76,7 +76,7 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "controller.schedule.tau": ("s", "phase gate temperature; 0 = exact phase boundaries"),
     "options.dcm_gi_index": ("-", '"dcm" (measured DCM) or "vrp" (reference VRP): index point of the DCM-GI support share'),
     "options.momentum_reference": ("-", '"crb" = the authors\' damper: in the RAA window DCM-GI gets the CRB rate of seed eq. 8 and ω̇_B is re-solved (REFERENCE §5.3); "whole_body" = A_M q̈_M,ref + Ȧ_M q̇_M of the commanded motion'),
-    "options.solver": ("-", '"unrolled" (Cholesky as static vector steps) or "xla" (cho_factor / cho_solve): the small SPD solves of the controller'),
+    "options.solver": ("-", '"gauss_jordan" (in-place inverse by static fused steps, default), "unrolled" (Cholesky as static vector steps) or "xla" (cho_factor / cho_solve): the small SPD solves of the controller'),
     "options.torque": ("-", '"exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32)'),
     "options.hold_extra_joints": ("-", "hold waist, wrists and neck with the top-priority joint PD"),
     "options.priority": ("-", '"hierarchical" (strict priority, eq. 21) or "stacked"'),

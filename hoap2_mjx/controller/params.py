@@ -7,6 +7,7 @@ import dataclasses
 import jax
 
 from hoap2_mjx.controller.schedule import GainSchedule
+from hoap2_mjx.controller.tasks import SOLVERS
 
 
 def _pytree(cls):
@@ -95,9 +96,11 @@ class ControllerOptions:
       "whole_body" (this replica's first reading, DESIGN §6.2): A_M q̈_M,ref + Ȧ_M q̇_M of the
       commanded motion, so the feet are asked for the damper's reaction moment (~42 N·m in the
       first damped tick at the paper's point). Outside the window both are the whole-body rate.
-    solver: "unrolled" (Cholesky as m static vector steps, fused by XLA on a GPU) or "xla"
-      (jax.scipy.linalg.cho_factor / cho_solve) for the small SPD solves (controller.tasks);
-      the same maths, recorded with every result (options) like MJX's `impl`.
+    solver: the small SPD solves of the controller (controller.tasks, the same maths):
+      "gauss_jordan" (default: G⁻¹ by m static in-place Gauss-Jordan steps, each one fused
+      kernel on a GPU, then products), "unrolled" (Cholesky as m static vector steps and two
+      substitutions) or "xla" (jax.scipy.linalg.cho_factor / cho_solve, a library call);
+      recorded with every result (options) like MJX's `impl`.
     cop_margin: None = plain DCM-GI (no unilateral limit); a float [m] = clip each foot's
       CoP into its sole rectangle shrunk by this margin (REFERENCE §3's CoP limiter). The
       clipped moment is what the torque then asks of the ground; the unrealised part of the
@@ -112,12 +115,12 @@ class ControllerOptions:
     cop_margin: float | None = 0.005
     raa_damping: float = 1e-3
     raa_axes: tuple = (1.0, 1.0, 1.0)
-    solver: str = "unrolled"
+    solver: str = "gauss_jordan"
 
     def __post_init__(self):
         for name, allowed in (("dcm_gi_index", ("dcm", "vrp")), ("torque", ("exact", "paper")),
                               ("priority", ("hierarchical", "stacked")),
                               ("momentum_reference", ("crb", "whole_body")),
-                              ("solver", ("unrolled", "xla"))):
+                              ("solver", SOLVERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"controller option {name}={getattr(self, name)!r}: expected one of {allowed}")

@@ -82,13 +82,35 @@ def task_damping_sq(J: ArrayLike, lam_rel: float = LAM_REL, lam_abs: float = LAM
 # m static steps of vector ops (m ≤ 26 here), which XLA fuses on the GPU; "xla" calls
 # jax.scipy.linalg.cho_factor / cho_solve (a cuSolver/LAPACK call per batch). Same maths.
 # Chosen by the static option `ControllerOptions.solver` (recorded with every result).
-SOLVERS = ("unrolled", "xla")
+# "gauss_jordan" inverts G in place by m static Gauss-Jordan steps without pivoting (the pivots
+# of an SPD matrix are its Schur complements, all > 0), each one elementwise rank-1 update that
+# XLA fuses into one kernel, and then solves by products with G⁻¹: m sequential steps per level
+# instead of the Cholesky's m (factor) + 2m per substitution pair.
+SOLVERS = ("unrolled", "xla", "gauss_jordan")
+DEFAULT_SOLVER = "gauss_jordan"  # = ControllerOptions.solver's default (fastest on the GPU: docs/performance.md)
 
 
-def chol_factor(G: Array, solver: str = "unrolled"):
-    """Cholesky factor of SPD G (m, m): lower L (unrolled) or cho_factor's (c, lower) ("xla")."""
+def gauss_jordan_inverse(G: Array) -> Array:
+    """G⁻¹ of SPD G (m, m) by in-place Gauss-Jordan: for k = 1 … m, with p = G_kk,
+    r = G_k,: / p (r_k = 1/p) and c = G_:,k (c_k = 0): G ← G|col k = 0, row k = r − c rᵀ."""
+    m = G.shape[0]
+    rows = jnp.arange(m)
+    for k in range(m):
+        p = jnp.maximum(G[k, k], jnp.finfo(G.dtype).tiny)
+        r = jnp.where(rows == k, 1.0 / p, G[k, :] / p)
+        c = jnp.where(rows == k, 0.0, G[:, k])
+        base = jnp.where(rows[:, None] == k, r[None, :], jnp.where(rows[None, :] == k, 0.0, G))
+        G = base - c[:, None] * r[None, :]
+    return G
+
+
+def chol_factor(G: Array, solver: str = DEFAULT_SOLVER):
+    """Cholesky factor of SPD G (m, m): lower L (unrolled) or cho_factor's (c, lower) ("xla");
+    for "gauss_jordan" the inverse G⁻¹ itself."""
     if solver == "xla":
         return cho_factor(G, lower=True)
+    if solver == "gauss_jordan":
+        return gauss_jordan_inverse(G)
     m = G.shape[0]
     L = jnp.zeros_like(G)
     rows = jnp.arange(m)
@@ -99,10 +121,12 @@ def chol_factor(G: Array, solver: str = "unrolled"):
     return L
 
 
-def chol_subst(F, R: Array, solver: str = "unrolled") -> Array:
+def chol_subst(F, R: Array, solver: str = DEFAULT_SOLVER) -> Array:
     """Solve G y = R from G's factor F = chol_factor(G, solver); R (m,) or (m, k)."""
     if solver == "xla":
         return cho_solve(F, R)
+    if solver == "gauss_jordan":
+        return mm(F, R)
     L, m = F, F.shape[0]
     vec = R.ndim == 1
     Y = R[:, None] if vec else R
@@ -115,12 +139,12 @@ def chol_subst(F, R: Array, solver: str = "unrolled") -> Array:
     return X[:, 0] if vec else X
 
 
-def chol_solve(G: Array, R: Array, solver: str = "unrolled") -> Array:
+def chol_solve(G: Array, R: Array, solver: str = DEFAULT_SOLVER) -> Array:
     """Solve G y = R for SPD G (m, m), R (m,) or (m, k)."""
     return chol_subst(chol_factor(G, solver), R, solver)
 
 
-def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int, solver: str = "unrolled") -> Array:
+def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int, solver: str = DEFAULT_SOLVER) -> Array:
     """Iterated Tikhonov: y_0 = K R, y_{i+1} = K (R + λ² y_i), K = (AAᵀ + λ²I)⁻¹ (Cholesky).
 
     Aᵀy_i is the damped solution with filter factors 1 − (λ²/(σ² + λ²))^(i+1) instead of
@@ -136,7 +160,7 @@ def _refined_solve(A: Array, lam_sq: Array, R: Array, refine: int, solver: str =
     return y
 
 
-def damped_pinv(J: ArrayLike, lam: ArrayLike, solver: str = "unrolled") -> Array:
+def damped_pinv(J: ArrayLike, lam: ArrayLike, solver: str = DEFAULT_SOLVER) -> Array:
     """Damped right pseudo-inverse  J⁺_λ = Jᵀ(JJᵀ + λ²I)⁻¹  (n, m), by Cholesky.
 
     λ is absolute (units of J). In float32 use λ ≳ 3e-4‖J‖_F (e.g. √``task_damping_sq(J)``):
@@ -146,33 +170,36 @@ def damped_pinv(J: ArrayLike, lam: ArrayLike, solver: str = "unrolled") -> Array
     return _refined_solve(J, jnp.asarray(lam) ** 2, J, 0, solver).T
 
 
-def prioritized_solve(
+def prioritized_levels(
     tasks: Sequence[Task],
-    xi: ArrayLike | None = None,
+    x: ArrayLike | None = None,
+    N: ArrayLike | None = None,
     lam_rel: float = LAM_REL,
     lam_abs: float = LAM_ABS,
     gate_mode: str = "rows",
     refine: int = REFINE,
-    solver: str = "unrolled",
-) -> Array:
-    """Strict-priority solution x (n,) of the stack ``tasks`` (eq. 21, recursion above).
+    solver: str = DEFAULT_SOLVER,
+) -> tuple[Array, Array]:
+    """The recursion of the module docstring over ``tasks``, from (x, N) -> (x_K, N_K).
 
-    Args:
-      tasks: sequence of (J_k (m_k, n), b_k (m_k,), g_k ()) in priority order (static length).
-      xi: (n,) null-space input (e.g. −D_θ θ̇, eq. 30); None = 0.
-      lam_rel, lam_abs: damping, λ_k² = lam_rel²‖J_k‖_F² + lam_abs².
-      gate_mode: "rows" or "blend" (static; see the module docstring).
-      refine: iterated-Tikhonov refinements per level (static; see ``_refined_solve``).
-      solver: "unrolled" or "xla" Cholesky (static; SOLVERS).
-    Returns:
-      x = x_K + N_K ξ, (n,).
+    Starts from x_0 = 0, N_0 = I unless (x, N) continue an earlier stack: a lower block of
+    levels can be added to a solved higher block without redoing it.
+
+    Several right-hand sides: b_k may be (m_k, r) and x (n, r). For fixed J's every step is
+    linear in (b, x) (A_k, N_k and the factorisations do not depend on b), so the r columns
+    share every factorisation and column j is the solution for the b's j-th columns. (The
+    crb re-solve uses this for the solution and its derivative in one pass, controller.wbc.)
+    Args as ``prioritized_solve``.
     """
     if gate_mode not in ("rows", "blend"):
         raise ValueError(f"gate_mode must be 'rows' or 'blend', got {gate_mode!r}")
     n = jnp.asarray(tasks[0][0]).shape[1]
     dtype = jnp.result_type(*[jnp.asarray(t[0]) for t in tasks])
-    x = jnp.zeros((n,), dtype)
-    N = jnp.eye(n, dtype=dtype)
+    b_ndim = jnp.ndim(tasks[0][1])
+    if x is None:
+        cols = () if b_ndim == 1 else (jnp.shape(tasks[0][1])[1],)
+        x = jnp.zeros((n, *cols), dtype)
+    N = jnp.eye(n, dtype=dtype) if N is None else jnp.asarray(N)
     for task in tasks:
         J, b, g = task[:3]
         J = jnp.asarray(J)
@@ -188,11 +215,39 @@ def prioritized_solve(
             w = 1.0
         else:
             w = g
+        R = r[:, None] if r.ndim == 1 else r
+        k = R.shape[1]
         # A⁺r and A⁺A share one factorisation of AAᵀ + λ²I (one solve for [r, A]).
-        y = _refined_solve(A, lam_sq, jnp.concatenate([r[:, None], A], axis=1), refine, solver)
+        y = _refined_solve(A, lam_sq, jnp.concatenate([R, A], axis=1), refine, solver)
         # Left re-projection by N_{k−1} (a no-op in exact arithmetic, see module docstring).
-        x = x + w * _mm(N, _mm(A.T, y[:, 0]))
-        N = N - w * _mm(N, _mm(A.T, y[:, 1:]))
+        dx = _mm(N, _mm(A.T, y[:, :k]))
+        x = x + w * (dx[:, 0] if r.ndim == 1 else dx)
+        N = N - w * _mm(N, _mm(A.T, y[:, k:]))
+    return x, N
+
+
+def prioritized_solve(
+    tasks: Sequence[Task],
+    xi: ArrayLike | None = None,
+    lam_rel: float = LAM_REL,
+    lam_abs: float = LAM_ABS,
+    gate_mode: str = "rows",
+    refine: int = REFINE,
+    solver: str = DEFAULT_SOLVER,
+) -> Array:
+    """Strict-priority solution x (n,) of the stack ``tasks`` (eq. 21, recursion above).
+
+    Args:
+      tasks: sequence of (J_k (m_k, n), b_k (m_k,), g_k ()) in priority order (static length).
+      xi: (n,) null-space input (e.g. −D_θ θ̇, eq. 30); None = 0.
+      lam_rel, lam_abs: damping, λ_k² = lam_rel²‖J_k‖_F² + lam_abs².
+      gate_mode: "rows" or "blend" (static; see the module docstring).
+      refine: iterated-Tikhonov refinements per level (static; see ``_refined_solve``).
+      solver: one of SOLVERS (static).
+    Returns:
+      x = x_K + N_K ξ, (n,) (or (n, r) for r right-hand sides, see ``prioritized_levels``).
+    """
+    x, N = prioritized_levels(tasks, None, None, lam_rel, lam_abs, gate_mode, refine, solver)
     if xi is not None:
         x = x + _mm(N, jnp.asarray(xi))
     return x
@@ -204,7 +259,7 @@ def stacked_solve(
     lam_rel: float = LAM_REL,
     lam_abs: float = LAM_ABS,
     refine: int = REFINE,
-    solver: str = "unrolled",
+    solver: str = DEFAULT_SOLVER,
 ) -> Array:
     """Stacked damped min-norm solution  x = S⁺b + (I − S⁺S)ξ,  S = [g_k J_k], b = [g_k b_k]
     (REFERENCE §5.2, what the lab's walking configs run), same damping and refinement. Equals ``prioritized_solve`` up to
@@ -216,10 +271,15 @@ def stacked_solve(
     gs = jnp.concatenate(
         [jnp.broadcast_to(jnp.asarray(g, S0.dtype), (jnp.asarray(J).shape[0],)) for J, _, g in tasks])
     S = S0 * gs[:, None]
-    b = jnp.concatenate([jnp.asarray(bk) for _, bk, _ in tasks]) * gs
+    b = jnp.concatenate([jnp.asarray(bk) for _, bk, _ in tasks])
+    b = b * (gs if b.ndim == 1 else gs[:, None])  # b_k (m_k,) or (m_k, r): r right-hand sides
     lam_sq = task_damping_sq(S0, lam_rel, lam_abs)
     if xi is None:
         return _mm(S.T, _refined_solve(S, lam_sq, b, refine, solver))
     xi = jnp.asarray(xi)
-    y = _refined_solve(S, lam_sq, jnp.stack([b, _mm(S, xi)], axis=1), refine, solver)
-    return _mm(S.T, y[:, 0]) + xi - _mm(S.T, y[:, 1])
+    if b.ndim == 1:
+        y = _refined_solve(S, lam_sq, jnp.stack([b, _mm(S, xi)], axis=1), refine, solver)
+        return _mm(S.T, y[:, 0]) + xi - _mm(S.T, y[:, 1])
+    k = b.shape[1]
+    y = _refined_solve(S, lam_sq, jnp.concatenate([b, _mm(S, xi)], axis=1), refine, solver)
+    return _mm(S.T, y[:, :k]) + xi - _mm(S.T, y[:, k:])

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from hoap2_mjx.plant import dynamics, mixed
-from hoap2_mjx.controller import dcm, schedule, swing, tasks, wrench
+from hoap2_mjx.controller import dcm, precision, schedule, swing, tasks, wrench
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.plant.model import LEFT, RIGHT, ModelIndex
 
@@ -119,100 +119,130 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     """One tick of the whole-body controller (module docstring). Pure; jit/vmap/grad-safe."""
     st, sw, hp = params.step, params.swing, params.hold
     t = d.time
-    c = dynamics.centroidal(m, d, idx, tables)
-    ft = mixed.feet(m, d, idx, tables)
-    mm = mixed.mixed(m, d, idx, c, ft)
-    gn = schedule.gains_at(params.schedule, t, jax.lax.stop_gradient(t_td))
-    theta, dtheta = d.qpos[idx.joint_qadr], d.qvel[idx.joint_dadr]
-    n = theta.shape[0]
+    # named scopes "wbc_<stage>" label every op of the tick in the compiled HLO (jobs/gpu_trace)
+    with jax.named_scope("wbc_centroidal"):
+        c = dynamics.centroidal(m, d, idx, tables)
+    with jax.named_scope("wbc_feet_mixed"):
+        ft = mixed.feet(m, d, idx, tables)
+        mm = mixed.mixed(m, d, idx, c, ft)
+    with jax.named_scope("wbc_commands"):
+        gn = schedule.gains_at(params.schedule, t, jax.lax.stop_gradient(t_td))
+        theta, dtheta = d.qpos[idx.joint_qadr], d.qvel[idx.joint_dadr]
+        n = theta.shape[0]
 
-    # --- commands (eq. 22-26, 28)
-    r_X_des, dr_X_des = dcm.dcm_reference(plan.dcm, t, st.t_start, plan.shift, st.t_shift_start)
-    r_X, dr_X_ref, a_C = dcm.dcm_feedback(r_X_des, dr_X_des, c.com, c.com_vel, gn.K_X, plan.dcm.T_X)
-    r_vrp = dcm.vrp_ref(r_X, dr_X_ref, plan.dcm.T_X)
-    dw_B = gn.K_oB * quat_error(plan.quat_base, d.xquat[idx.torso_body]) - gn.K_wB * c.omega_B
-    Vdot_M = jnp.concatenate([a_C, dw_B])
-    p_des, v_des, a_des = swing.swing_reference(t, st.t_start, st.duration, st.duration - st.descent,
-                                                plan.swing_start, plan.swing_goal, st.apex)
-    twist_R = ft.twist[RIGHT]
-    acc_S = jnp.concatenate([
-        a_des + sw.K_v * (v_des - twist_R[:3]) + sw.K_p * (p_des - ft.pos[RIGHT]),
-        sw.K_o * quat_error(plan.quat_swing, d.xquat[idx.foot_body[RIGHT]]) - sw.K_w * twist_R[3:],
-    ])
-    d_omega = c.J_omega @ dtheta  # Δω = J_ω θ̇
-    ddomega_ref = -gn.D_omega * d_omega  # eq. 28
-
-    # --- joint accelerations by priority (eq. 21); right foot: contact before the step and
-    # after the latched touchdown, swing task in between (rows blended by the contact flag)
-    rc = jnp.where(t < st.t_start, 1.0, touched)
-    J_c = jnp.concatenate([mm.J_cM[LEFT], rc * mm.J_cM[RIGHT]])
-    raa_axes = jnp.asarray(opts.raa_axes, dtype=theta.dtype)
-    J_raa = c.J_omega * raa_axes[:, None]
-    S_h = jnp.eye(n)[idx.held_joints]
-    b_h = hp.K_p * (plan.theta0 - theta)[idx.held_joints] - hp.K_d * dtheta[idx.held_joints]
-    xi = -gn.D_theta * dtheta  # eq. 30
-    # materialise the task matrices before the solves: without the barrier XLA (CPU) fuses
-    # their producers into the Cholesky loops and recomputes them there (measured 33 ms vs
-    # 0.7 ms per batch-8 control tick)
-    J_c, J_R, J_raa, S_h, b_h, xi = jax.lax.optimization_barrier(
-        (J_c, mm.J_cM[RIGHT], J_raa, S_h, b_h, xi))
-    solve = tasks.prioritized_solve if opts.priority == "hierarchical" else tasks.stacked_solve
-    kw = {"solver": opts.solver} if opts.priority == "stacked" else {"gate_mode": "blend", "solver": opts.solver}
-
-    def motion_levels(Vdot: Array) -> list:
-        """[hold] → contact → swing levels for the CRB command V̇_M (b is affine in V̇_M)."""
-        base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot) + mm.h  # foot acc. from V̇_M and q̇
-        b_c = jnp.concatenate([-base_acc[LEFT], -rc * base_acc[RIGHT]])
-        levels = [(S_h, b_h, 1.0)] if opts.hold_extra_joints else []
-        return levels + [(J_c, b_c, 1.0), (J_R, acc_S - base_acc[RIGHT], 1.0 - rc)]
-
-    bias_w = dynamics.omega_dot_bias(c)  # J̇_ω θ̇
-    raa_level = (J_raa, (ddomega_ref - bias_w) * raa_axes, gn.raa_gate,
-                 opts.raa_damping)
-    g = gn.raa_gate
-    if opts.momentum_reference == "crb":
-        # The authors' damper (RAA_RNS + vrp_CRB, REFERENCE §5.3): in the window DCM-GI gets
-        # the CRB momentum rate of seed eq. 8, l̇_C,ref = I_C ω̇_B,ref + İ_C ω_B, and the CRB
-        # acceleration is re-solved ("fullBase") so that the contact + swing solution alone
-        # realises ω̇_C,ref = I_C⁻¹(l̇_C,ref − İ_C ω_C):  ω̇_B + J_ω θ̈_cm(ω̇_B) + J̇_ω θ̇ = ω̇_C,ref
-        # (affine in ω̇_B: one exact Newton step). v̇_C is unchanged (J_θM's linear rows are 0).
-        # The damper rows then act on top; the feet are not asked for their reaction.
-        dl_crb = c.I_C @ dw_B + c.I_C_dot @ c.omega_B
-        dw_C_ref = jnp.linalg.solve(c.I_C, dl_crb - c.I_C_dot @ c.omega_C)
-
-        def omega_C_dot(w: Array) -> Array:
-            th = solve(motion_levels(jnp.concatenate([a_C, w])), xi, **kw)
-            return w + c.J_omega @ th + bias_w
-
-        f0, Jf = omega_C_dot(dw_B), jax.jacfwd(omega_C_dot)(dw_B)
-        dw_B_crb = dw_B + jnp.linalg.solve(Jf, dw_C_ref - f0)
-        dw_B = dw_B + g * (dw_B_crb - dw_B)  # outside the window (g = 0) nothing changes
+        # --- commands (eq. 22-26, 28)
+        r_X_des, dr_X_des = dcm.dcm_reference(plan.dcm, t, st.t_start, plan.shift, st.t_shift_start)
+        r_X, dr_X_ref, a_C = dcm.dcm_feedback(r_X_des, dr_X_des, c.com, c.com_vel, gn.K_X, plan.dcm.T_X)
+        r_vrp = dcm.vrp_ref(r_X, dr_X_ref, plan.dcm.T_X)
+        dw_B = gn.K_oB * quat_error(plan.quat_base, d.xquat[idx.torso_body]) - gn.K_wB * c.omega_B
         Vdot_M = jnp.concatenate([a_C, dw_B])
-    ddtheta = solve(motion_levels(Vdot_M) + [raa_level], xi, **kw)
+        p_des, v_des, a_des = swing.swing_reference(t, st.t_start, st.duration, st.duration - st.descent,
+                                                    plan.swing_start, plan.swing_goal, st.apex)
+        twist_R = ft.twist[RIGHT]
+        acc_S = jnp.concatenate([
+            a_des + sw.K_v * (v_des - twist_R[:3]) + sw.K_p * (p_des - ft.pos[RIGHT]),
+            sw.K_o * quat_error(plan.quat_swing, d.xquat[idx.foot_body[RIGHT]]) - sw.K_w * twist_R[3:],
+        ])
+        d_omega = c.J_omega @ dtheta  # Δω = J_ω θ̇
+        ddomega_ref = -gn.D_omega * d_omega  # eq. 28
+
+    with jax.named_scope("wbc_priority_solve"):
+        # --- joint accelerations by priority (eq. 21); right foot: contact before the step and
+        # after the latched touchdown, swing task in between (rows blended by the contact flag)
+        rc = jnp.where(t < st.t_start, 1.0, touched)
+        J_c = jnp.concatenate([mm.J_cM[LEFT], rc * mm.J_cM[RIGHT]])
+        raa_axes = jnp.asarray(opts.raa_axes, dtype=theta.dtype)
+        J_raa = c.J_omega * raa_axes[:, None]
+        S_h = jnp.eye(n)[idx.held_joints]
+        b_h = hp.K_p * (plan.theta0 - theta)[idx.held_joints] - hp.K_d * dtheta[idx.held_joints]
+        xi = -gn.D_theta * dtheta  # eq. 30
+        # materialise the task matrices before the solves: without the barrier XLA (CPU) fuses
+        # their producers into the Cholesky loops and recomputes them there (measured 33 ms vs
+        # 0.7 ms per batch-8 control tick)
+        J_c, J_R, J_raa, S_h, b_h, xi = jax.lax.optimization_barrier(
+            (J_c, mm.J_cM[RIGHT], J_raa, S_h, b_h, xi))
+        kw = {"solver": opts.solver}
+        if opts.priority == "hierarchical":
+            kw["gate_mode"] = "blend"
+
+        def motion_levels(base_acc: Array, acc_S: Array, b_h: Array) -> list:
+            """[hold] → contact → swing levels; base_acc (2, 6[, r]) is the feet's acceleration
+            from V̇_M and q̇ (C_T V̇_M + h), acc_S (6[, r]) the swing command, b_h the hold PD: one
+            column per right-hand side (b is affine in V̇_M)."""
+            b_c = jnp.concatenate([-base_acc[LEFT], -rc * base_acc[RIGHT]])
+            levels = [(S_h, b_h, 1.0)] if opts.hold_extra_joints else []
+            return levels + [(J_c, b_c, 1.0), (J_R, acc_S - base_acc[RIGHT], 1.0 - rc)]
+
+        bias_w = dynamics.omega_dot_bias(c)  # J̇_ω θ̇
+        raa_level = (J_raa, (ddomega_ref - bias_w) * raa_axes, gn.raa_gate,
+                     opts.raa_damping)
+        g = gn.raa_gate
+        base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot_M) + mm.h
+        if opts.momentum_reference == "crb":
+            # The authors' damper (RAA_RNS + vrp_CRB, REFERENCE §5.3): in the window DCM-GI gets
+            # the CRB momentum rate of seed eq. 8, l̇_C,ref = I_C ω̇_B,ref + İ_C ω_B, and the CRB
+            # acceleration is re-solved ("fullBase") so that the contact + swing solution alone
+            # realises ω̇_C,ref = I_C⁻¹(l̇_C,ref − İ_C ω_C):  ω̇_B + J_ω θ̈_cm(ω̇_B) + J̇_ω θ̇ = ω̇_C,ref.
+            # θ̈_cm(ω̇_B) is affine: the levels are solved once for four right-hand sides, b(V̇_M)
+            # and its derivative along each ω̇_B axis (∂b/∂ω̇_B = −C_T[:, :, 3:]), giving θ̈_cm and
+            # ∂θ̈_cm/∂ω̇_B with one set of factorisations; one exact Newton step then solves for ω̇_B
+            # (v̇_C is unchanged: J_θM's linear rows are 0). The damper rows then act on top of the
+            # same levels; the feet are not asked for their reaction.
+            dl_crb = c.I_C @ dw_B + c.I_C_dot @ c.omega_B
+            dw_C_ref = c.I_C_inv @ (dl_crb - c.I_C_dot @ c.omega_C)
+            with_cols = lambda v, dv: jnp.concatenate([v[..., None], dv], axis=-1)
+            levels = motion_levels(with_cols(base_acc, mm.C_T[:, :, 3:]),
+                                   with_cols(acc_S, jnp.zeros((6, 3), acc_S.dtype)),
+                                   with_cols(b_h, jnp.zeros((b_h.shape[0], 3), b_h.dtype)))
+            if opts.priority == "hierarchical":
+                X, N_m = tasks.prioritized_levels(levels, **kw)
+                th0, dth_dw = X[:, 0] + precision.mm(N_m, xi), X[:, 1:]
+            else:
+                xi_cols = with_cols(xi, jnp.zeros((n, 3), xi.dtype))
+                X = tasks.stacked_solve(levels, xi_cols, **kw)
+                th0, dth_dw = X[:, 0], X[:, 1:]
+            f0 = dw_B + precision.mm(c.J_omega, th0) + bias_w
+            Jf = jnp.eye(3, dtype=f0.dtype) + precision.mm(c.J_omega, dth_dw)
+            step = g * (dynamics.inv3(Jf) @ (dw_C_ref - f0))  # outside the window (g = 0) nothing changes
+            dw_B = dw_B + step
+            Vdot_M = jnp.concatenate([a_C, dw_B])
+            if opts.priority == "hierarchical":
+                x_m = X[:, 0] + precision.mm(dth_dw, step)  # the levels' solution at the re-solved ω̇_B
+                x, N = tasks.prioritized_levels([raa_level], x_m, N_m, **kw)
+                ddtheta = x + precision.mm(N, xi)
+            else:
+                base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot_M) + mm.h
+                ddtheta = tasks.stacked_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
+        elif opts.priority == "hierarchical":
+            ddtheta = tasks.prioritized_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
+        else:
+            ddtheta = tasks.stacked_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
     qacc_M = jnp.concatenate([Vdot_M, ddtheta])
 
-    # --- momentum reference and DCM-GI (eq. 3, 12; DESIGN §6.2, §6.7)
-    # whole-body reading: l̇_C of the commanded motion, A_M q̈_M,ref + Ȧ_M q̇_M; in the damper
-    # window of the "crb" reading the CRB term of eq. 8 instead (blended by the RAA gate)
-    dl_C = c.I_C @ dw_B + c.H_C @ ddtheta + c.c_m
-    if opts.momentum_reference == "crb":
-        dl_C = dl_C + g * (dl_crb - dl_C)
-    Ldot = jnp.concatenate([c.mass * a_C, dl_C])
-    r_I = r_X if opts.dcm_gi_index == "dcm" else r_vrp
-    s = wrench.support_share(r_I[:2], ft.pos[LEFT, :2], ft.pos[RIGHT, :2])
-    a = jnp.stack([1.0 - rc + rc * s, rc * (1.0 - s)])
-    C_c = wrench.contact_map(ft.pos, c.com)
-    F = wrench.distribute(C_c, a, Ldot + wrench.gravity_wrench(c.mass, G), solver=opts.solver)
-    if opts.cop_margin is not None:  # optional CoP limiter (stated, tested; see ControllerOptions)
-        F, cop_clipped = wrench.limit_cop(F, ft.R, idx.sole_half_extent, opts.cop_margin)
-    else:
-        cop_clipped = jnp.zeros(2, bool)
+    with jax.named_scope("wbc_dcm_gi"):
+        # --- momentum reference and DCM-GI (eq. 3, 12; DESIGN §6.2, §6.7)
+        # whole-body reading: l̇_C of the commanded motion, A_M q̈_M,ref + Ȧ_M q̇_M; in the damper
+        # window of the "crb" reading the CRB term of eq. 8 instead (blended by the RAA gate)
+        dl_C = c.I_C @ dw_B + c.H_C @ ddtheta + c.c_m
+        if opts.momentum_reference == "crb":
+            dl_C = dl_C + g * (dl_crb - dl_C)
+        Ldot = jnp.concatenate([c.mass * a_C, dl_C])
+        r_I = r_X if opts.dcm_gi_index == "dcm" else r_vrp
+        s = wrench.support_share(r_I[:2], ft.pos[LEFT, :2], ft.pos[RIGHT, :2])
+        a = jnp.stack([1.0 - rc + rc * s, rc * (1.0 - s)])
+        C_c = wrench.contact_map(ft.pos, c.com)
+        F = wrench.distribute(C_c, a, Ldot + wrench.gravity_wrench(c.mass, G), solver=opts.solver)
+        if opts.cop_margin is not None:  # optional CoP limiter (stated, tested; see ControllerOptions)
+            F, cop_clipped = wrench.limit_cop(F, ft.R, idx.sole_half_extent, opts.cop_margin)
+        else:
+            cop_clipped = jnp.zeros(2, bool)
 
-    # --- torque, eq. 31: τ = H_Cᵀ ω̇_B + M_θC θ̈ + c_θC − J_cMᵀ F (joint rows, exact)
-    tau = mm.M_M[6:, :] @ qacc_M + mm.c_thetaC - jnp.einsum("kij,ki->j", mm.J_cM, F.reshape(2, 6))
-    if opts.torque == "paper":
-        tau = tau - c.J_com[:, idx.joint_dadr].T @ (c.mass * a_C)  # eq. 32 drops J_B2Cᵀ ṗ_ref
-    lim = m.actuator_ctrlrange[:, 1]  # the plant's motor limit (scenario.apply_scenario)
+    with jax.named_scope("wbc_torque"):
+        # --- torque, eq. 31: τ = H_Cᵀ ω̇_B + M_θC θ̈ + c_θC − J_cMᵀ F (joint rows, exact)
+        tau = mm.M_M[6:, :] @ qacc_M + mm.c_thetaC - jnp.einsum("kij,ki->j", mm.J_cM, F.reshape(2, 6))
+        if opts.torque == "paper":
+            tau = tau - c.J_com[:, idx.joint_dadr].T @ (c.mass * a_C)  # eq. 32 drops J_B2Cᵀ ṗ_ref
+        lim = m.actuator_ctrlrange[:, 1]  # the plant's motor limit (scenario.apply_scenario)
     return Command(tau=jnp.clip(tau, -lim, lim), tau_raw=tau, qacc_M=qacc_M, F=F, Ldot=Ldot,
                    share=s, r_X=r_X, r_X_des=r_X_des, r_vrp=r_vrp, swing_des=p_des, gains=gn,
                    cent=c, feet=ft, mixed=mm, right_contact=rc, cop_clipped=cop_clipped)

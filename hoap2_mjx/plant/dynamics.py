@@ -129,6 +129,7 @@ class Centroidal:
     com_acc_bias: J̇_C q̇ (3,), CoM acceleration at q̈ = 0 (MuJoCo coordinates).
     R_B:        torso orientation (3, 3); omega_B: ω_B world (3,).
     I_C:        CRB ("locked") inertia about the CoM, Σ_i (R_i Ī_i R_iᵀ − m_i [r_Ci×]²).
+    I_C_inv:    I_C⁻¹ (closed form, `inv3`): every I_C solve of the tick is a product.
     I_C_dot:    İ_C (3, 3).
     H_C:        coupling inertia (3, 25): l_C = I_C ω_B + H_C θ̇.
     J_omega:    J_ω = I_C⁻¹ H_C; relative angular velocity Δω = J_ω θ̇ = ω_C − ω_B.
@@ -145,6 +146,7 @@ class Centroidal:
     R_B: Array
     omega_B: Array
     I_C: Array
+    I_C_inv: Array
     I_C_dot: Array
     H_C: Array
     J_omega: Array
@@ -156,7 +158,7 @@ class Centroidal:
     @property
     def omega_C(self) -> Array:
         """System angular velocity ω_C = I_C⁻¹ l_C (seed eq. 17)."""
-        return jnp.linalg.solve(self.I_C, self.l_C)
+        return self.I_C_inv @ self.l_C
 
     @property
     def delta_omega(self) -> Array:
@@ -202,12 +204,23 @@ def centroidal(m: mjx.Model, d: mjx.Data, idx: ModelIndex | None = None,
     Iw_w = jnp.einsum("bij,bj->bi", I_w, bm.w)
     c_m = (mass_i[:, None] * jnp.cross(r, bm.a_bias) + jnp.einsum("bij,bj->bi", I_w, bm.alpha_bias)
            + jnp.cross(bm.w, Iw_w)).sum(0)
-    J_omega = jnp.linalg.solve(I_C, H_C)
+    I_C_inv = inv3(I_C)
+    J_omega = I_C_inv @ H_C
     return Centroidal(mass=M, com=com, com_vel=com_vel, com_acc_bias=com_acc_bias, R_B=R_B,
-                      omega_B=omega_B, I_C=I_C, I_C_dot=I_C_dot, H_C=H_C, J_omega=J_omega,
+                      omega_B=omega_B, I_C=I_C, I_C_inv=I_C_inv, I_C_dot=I_C_dot, H_C=H_C, J_omega=J_omega,
                       l_C=l_C, c_m=c_m, A_ang=A_ang, J_com=J_com)
 
 
 def omega_dot_bias(c: Centroidal) -> Array:
     """J̇_ω θ̇ = I_C⁻¹ (c_m − İ_C ω_C) (REFERENCE §1: J̇_ω = I_C⁻¹(Ḣ_C − İ_C J_ω))."""
-    return jnp.linalg.solve(c.I_C, c.c_m - c.I_C_dot @ c.omega_C)
+    return c.I_C_inv @ (c.c_m - c.I_C_dot @ c.omega_C)
+
+
+def inv3(A: Array) -> Array:
+    """Inverse of a 3×3 matrix by its adjugate, A⁻¹ = adj(A)/det(A) (rows of adj(A)ᵀ are
+    cross products of A's columns). Elementwise, so XLA fuses it into its neighbours; a
+    jnp.linalg.solve is an LU library call per batch on a GPU. For the well-conditioned 3×3
+    systems of the tick (I_C, the crb re-solve's Jacobian), not for near-singular ones."""
+    a0, a1, a2 = A[:, 0], A[:, 1], A[:, 2]
+    rows = jnp.stack([jnp.cross(a1, a2), jnp.cross(a2, a0), jnp.cross(a0, a1)])  # adj(A)
+    return rows / jnp.dot(a0, rows[0])
