@@ -296,12 +296,13 @@ def test_blended_estimator_mean_matches_central_differences(cfg, ctx, split_poin
     # identity: g_ZO . q_p equals the central difference along q_p (the same compiled function)
     fn = T.case_losses_fn(forward_context(cfg, ctx).spec)
     x = np.asarray([float(u[n]) for n in names])
-    U = np.concatenate([x + FD_STEP * q, x - FD_STEP * q])  # (2d, d)
+    sigma = zcfg.objective.sigma
+    U = np.concatenate([x + sigma * eps[0], x - sigma * eps[0]])  # (2d, d): the estimator's inputs, h = FD_STEP
     out = fn({n: jnp.asarray(U[:, j:j + 1], jnp.float32) for j, n in enumerate(names)}, batch,
              forward_context(cfg, ctx))
     lo = np.asarray(out["loss"][:, 0], np.float64)
-    fd_q = (lo[:d] - lo[d:]) / (2 * FD_STEP)
-    np.testing.assert_allclose(q.T @ zo, fd_q, rtol=ZO_IDENTITY_TOL, atol=ZO_IDENTITY_TOL * np.abs(fd_q).max())
+    fd_q = (lo[:d] - lo[d:]) / (2 * FD_STEP)  # central differences along the rows q_p
+    np.testing.assert_allclose(q @ zo, fd_q, rtol=ZO_IDENTITY_TOL, atol=ZO_IDENTITY_TOL * np.abs(fd_q).max())
     # the blend along the FD test's direction (seed-0 random unit vector) vs central differences
     v = np.random.default_rng(0).standard_normal(d)
     v /= np.linalg.norm(v)
@@ -346,7 +347,9 @@ def test_test_split_never_enters_selection(cfg, tmp_path, monkeypatch):
     """Selection and early stopping read only the validation split: a recording stand-in for the
     evaluator returns a made-up survival per call; every call on the test split comes after the
     tuned schedule (the selection) is written, and the selected iterate is the validation argmax."""
-    from hoap2_mjx.jobs.tune import train as train_module
+    import importlib
+
+    train_module = importlib.import_module("hoap2_mjx.jobs.tune.train")  # (tune.train is the function)
 
     vcfg = T.parse_tune_config({**cfg.raw, "validation": {"n": 2, "seed": 3, "every": 1, "patience": 1},
                                 "heldout": {"n": 3, "seed": 1},
@@ -372,7 +375,7 @@ def test_test_split_never_enters_selection(cfg, tmp_path, monkeypatch):
     monkeypatch.setattr(train_module, "evaluate", fake_evaluate)
     monkeypatch.setattr(train_module, "plot_heldout_map", lambda *a, **k: None)
     res = T.train(vcfg, tmp_path / "v", progress=False)
-    assert [c[0] for c in calls] == ["validation"] * 3 + ["test"] * 2, calls  # test: before/after, once
+    assert [c[0] for c in calls] == ["validation"] * 3 + ["test"], calls  # test: one call (before + after)
     assert all(written for split, written in calls if split == "test")  # the selection was final
     assert not any(written for split, written in calls if split == "validation")
     assert res["selected_step"] == 1 and res["steps"] == 2  # validation argmax; stopped early
