@@ -37,6 +37,8 @@ from hoap2_mjx.config.tune import TuneConfig
 from hoap2_mjx.sim.cases import Cases
 from hoap2_mjx.jobs.tune.objective import Context, case_losses_fn, value_and_grad_fn
 
+Array = jax.Array
+
 
 def directions(rng: np.random.Generator, n_cases: int, n_pairs: int, dim: int,
                kind: str = "orthogonal") -> np.ndarray:
