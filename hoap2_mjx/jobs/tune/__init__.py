@@ -105,8 +105,9 @@ survival (CMA-ES: higher loss, higher survival).
 
 Budget of the race (`race`, `tune compare`): device seconds of the compiled training calls on
 one card (wall clock, blocked until ready; compile excluded by one warm-up call of every compiled
-function), the same for every method; rollouts are reported beside them (a reverse pass counts
-as grad_rollout_factor, a zeroth-order or candidate rollout as 1). The pre-issue-13 comparison
+function), the same for every method; the scenario rollouts simulated are reported beside them
+(in the race a reverse pass counts as one rollout; `train`'s history charges it
+grad_rollout_factor). The pre-issue-13 comparison
 by rollouts with a fixed factor is `compare_rollout_budget`.
 """
 
