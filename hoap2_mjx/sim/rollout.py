@@ -370,7 +370,10 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
 def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: wbc.Plan,
               params: ControllerParams, scenario: scen.Scenario) -> dict:
     """Per-rollout metrics from the final carry (all scalars)."""
-    d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=final.qpos, qvel=final.qvel))
+    # kinematics and CoM velocities only (all `centroidal` and the sole sites read): no
+    # collision, constraint or solve stages to trace and compile for the end-of-run metrics
+    d = mjx.make_data(mx).replace(qpos=final.qpos, qvel=final.qvel)
+    d = mjx.com_vel(mx, mjx.com_pos(mx, mjx.kinematics(mx, d)))
     c = dynamics.centroidal(mx, d, idx, tables)
     feet = d.site_xpos[idx.sole_site]
     R = d.site_xmat[idx.sole_site]
