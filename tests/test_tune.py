@@ -306,7 +306,7 @@ def test_blended_estimator_mean_matches_central_differences(cfg, ctx, split_poin
     # the blend along the FD test's direction (seed-0 random unit vector) vs central differences
     v = np.random.default_rng(0).standard_normal(d)
     v /= np.linalg.norm(v)
-    U = np.stack([x + FD_STEP * v, x - FD_STEP * v])
+    U = np.stack([x + FD_STEP * v, x - FD_STEP * v] + [x] * (2 * d - 2))  # padded to the compiled (2d, 1)
     out = fn({n: jnp.asarray(U[:, j:j + 1], jnp.float32) for j, n in enumerate(names)}, batch,
              forward_context(cfg, ctx))
     fd = float(out["loss"][0, 0] - out["loss"][1, 0]) / (2 * FD_STEP)
