@@ -12,6 +12,7 @@
     hoap2-mjx tune bench-grad CONFIG             gradient-step cost, rollout-cost factor, memory
     hoap2-mjx fidelity [STUDY] [--out DIR]       each replica decision alone vs the paper's claims
     hoap2-mjx profile [--batch N] [--out DIR]    per-stage cost of one closed-loop tick (ablation)
+    hoap2-mjx trace [--batch N] [--out DIR]      per-stage device time from a profiler trace
 
 Exit codes: 0 ok; 2 usage error (click) or invalid config/sweep file (one-line message naming
 the key); 3 rendering unavailable (the other outputs are still written; the message on stderr
@@ -378,7 +379,7 @@ def tune_bench_grad_cmd(config: str, batch: int | None, repeats: int, full_tape:
 @click.option("--batch", "batches", type=int, multiple=True, default=(64,), show_default=True,
               help="Batch sizes (repeatable), e.g. --batch 1024 --batch 8192.")
 @click.option("--steps", type=int, default=200, show_default=True, help="Steps per timed call.")
-@click.option("--solver", type=click.Choice(["unrolled", "xla"]), default="unrolled", show_default=True,
+@click.option("--solver", type=click.Choice(["gauss_jordan", "unrolled", "xla"]), default="gauss_jordan", show_default=True,
               help="Cholesky of the controller's small solves (options.solver).")
 @click.option("--priority", type=click.Choice(["hierarchical", "stacked"]), default="hierarchical",
               show_default=True, help="Task priority (options.priority).")
@@ -395,6 +396,25 @@ def bench_cmd(batches, steps, solver, priority, out_dir) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "bench.json", res)
     click.echo(f"device {res['provenance']['device']}; wrote {out_dir / 'bench.json'}")
+
+
+@main.command("trace")
+@click.option("--batch", type=int, default=8192, show_default=True, help="Rollouts per traced call.")
+@click.option("--steps", type=int, default=50, show_default=True, help="Steps per traced call.")
+@click.option("--grad-batch", type=int, default=0, show_default=True,
+              help="> 0: also trace one reverse pass of a schedule gradient over this many rollouts.")
+@click.option("--grad-steps", type=int, default=50, show_default=True)
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/trace"), show_default=True)
+def trace_cmd(batch, steps, grad_batch, grad_steps, out_dir) -> None:
+    """Device time per stage of a closed-loop step from a profiler trace; gpu_trace.json."""
+    from hoap2_mjx.jobs import gpu_trace
+    from hoap2_mjx.sim.engine import write_json
+
+    res = gpu_trace.run_trace(batch, steps, grad_batch=grad_batch, grad_steps=grad_steps, log=click.echo)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "gpu_trace.json", res)
+    click.echo(f"device {res['provenance']['device']}; wrote {out_dir / 'gpu_trace.json'}")
 
 
 @main.command("profile")

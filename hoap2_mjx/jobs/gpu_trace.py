@@ -6,8 +6,8 @@ The compiled rollout is run under `jax.profiler.trace`; every device kernel (GPU
 same executable gives each instruction its `op_name` metadata, which carries the JAX named
 scopes: the controller's `wbc_<stage>` scopes (controller.wbc) and MJX's own (fwd_position,
 fwd_velocity, fwd_actuation, fwd_acceleration, solve, euler). A kernel is charged to the
-innermost stage named in its op_name (for a fusion without metadata: the most common stage
-of the instructions it fuses); ops outside every scope (detector, metrics, costs, the scan
+innermost stage named in its op_name (a fusion: the most common stage of the instructions
+it fuses); ops outside every scope (detector, metrics, costs, the scan
 itself) are "other". Backward-pass ops (op_name with transpose(...)) get a "bwd:" prefix.
 
 Reported per stage: device time per step (summed kernel durations / (batch-steps) ), share
@@ -58,8 +58,8 @@ def stage_of(op_name: str) -> str:
 def instruction_stages(hlo_text: str) -> dict[str, tuple[str, str]]:
     """HLO instruction name -> (stage, op_name), from the optimised module's text (`compiled.as_text()`).
 
-    Names are normalised ('.' and '-' -> '_') the way the runtime names kernels. A fusion with
-    no op_name of its own takes the most common stage of its fused computation."""
+    Names are normalised ('.' and '-' -> '_') the way the runtime names kernels. A fusion takes
+    the most common stage of its fused computation's instructions."""
     comp_stages: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     own: dict[str, str | None] = {}
     names: dict[str, str] = {}
@@ -88,7 +88,9 @@ def instruction_stages(hlo_text: str) -> dict[str, tuple[str, str]]:
             calls[name] = mcall.group(1)
     out = {}
     for name, st in own.items():
-        if st is None and name in calls and comp_stages.get(calls[name]):
+        # a fusion is charged by what it fuses (its own op_name is its root's, which can be a
+        # cheap epilogue of another scope); a plain instruction by its own op_name
+        if name in calls and comp_stages.get(calls[name]) and st != "control_flow":
             st = comp_stages[calls[name]].most_common(1)[0][0]
         out[_norm(name)] = (st or "other", names[name])
     return out
@@ -158,13 +160,22 @@ def trace_compiled(fn, args, steps: int, label: str, log=print) -> dict:
             jax.block_until_ready(compiled(*args))
         events, span = kernel_events(Path(tmp))
     rows = attribute(events, stages, steps)
+    by_name = collections.Counter()
+    for e in events:
+        by_name[(e["name"][:80], e["args"].get("hlo_op", ""))] += e["dur"] * 1e-6
+    kernels_top = [{"kernel": k, "hlo_op": op, "s_per_call": v,
+                    "stage": stages.get(_norm(op), ("unmatched", ""))[0]}
+                   for (k, op), v in by_name.most_common(40)]
+    matched = sum(1 for e in events if _norm(e["args"]["hlo_op"]) in stages)
     busy = sum(r["device_s_per_step"] for r in rows) * steps
     res = {"label": label, "lower_s": t_lower, "compile_s": t_compile, "run_s": t_run,
            "trace_span_s": span, "device_busy_s": busy, "kernels": len(events),
-           "hlo_instructions": len(stages), "steps": steps, "rows": rows}
+           "hlo_instructions": len(stages), "steps": steps, "rows": rows,
+           "matched_events": matched, "kernels_top": kernels_top,
+           "event_args_sample": [e["args"] for e in events[:10]]}
     log(f"[{label}] lower {t_lower:.1f} s, compile {t_compile:.1f} s, run {t_run * 1e3:.1f} ms; "
         f"trace: {len(events)} kernels, busy {busy * 1e3:.1f} of {span * 1e3:.1f} ms span; "
-        f"{len(stages)} HLO instructions")
+        f"{len(stages)} HLO instructions, {matched} events matched")
     for r in rows:
         log(f"  {r['stage']:24s} {r['device_s_per_step'] * 1e6:9.1f} us/step {r['share'] * 100:6.1f} %  "
             f"{r['kernels_per_step']:7.1f} kernels/step")

@@ -1,0 +1,35 @@
+"""The profiler-trace attribution (jobs/gpu_trace): kernels are charged to the innermost named
+scope of their HLO op, on a function whose cost split is known by construction."""
+
+import jax
+import jax.numpy as jnp
+
+from hoap2_mjx.jobs import gpu_trace
+
+HEAVY_SHARE = 0.7  # of the traced device time; the heavy scope is ~100× the light one in flops
+
+
+def test_stage_of_takes_the_innermost_known_scope_and_marks_the_backward_pass():
+    assert gpu_trace.stage_of("jit(f)/while/body/fwd_position/vmap(wbc_centroidal)/dot") == "wbc_centroidal"
+    assert gpu_trace.stage_of("jit(f)/transpose(jvp(wbc_priority_solve))/mul") == "bwd:wbc_priority_solve"
+    assert gpu_trace.stage_of("jit(f)/while/body/reduce_sum") == "other"
+    assert gpu_trace.stage_of("jit(f)/mywbc_solve/add") == "other"  # whole words only
+
+
+def test_trace_attributes_device_time_to_named_scopes():
+    """A heavy scope (32 chained 256×256 matmuls, ~1 GFLOP) and a light one (an add and a sum):
+    the heavy one must get most of the traced time (measured on the CPU: > 0.9)."""
+    def f(x):
+        with jax.named_scope("wbc_heavy"):
+            y = x
+            for _ in range(32):
+                y = jnp.tanh(y @ x)
+        with jax.named_scope("wbc_light"):
+            return (y + 1.0).sum()
+
+    fn = jax.jit(jax.vmap(f))
+    res = gpu_trace.trace_compiled(fn, (jnp.ones((4, 256, 256)) * 0.01,), steps=1, label="test", log=lambda *_: None)
+    shares = {r["stage"]: r["share"] for r in res["rows"]}
+    assert res["matched_events"] == res["kernels"] > 0
+    assert shares.get("wbc_heavy", 0.0) > HEAVY_SHARE, shares
+    assert shares.get("wbc_heavy", 0.0) > 10 * shares.get("wbc_light", 0.0), shares
