@@ -51,6 +51,11 @@ from hoap2_mjx.jobs.tune.train import (evaluate, finite_or_none, forward_context
 RACE_DIR = "race"
 
 
+# how a run's result is selected (recorded; a kept result must match): the validation argmax over
+# the start and the budget marks, earliest on ties
+SELECTION = "validation_argmax_with_start"
+
+
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """Wilson score interval of a binomial rate k/n (95 % for z = 1.96)."""
     if n <= 0:
@@ -96,9 +101,11 @@ def _losses(cfg, U: np.ndarray, batch: Cases, fctx) -> tuple[np.ndarray, float]:
 class _Run:
     """One method × seed: training calls on the clock, validations at budget fractions."""
 
-    def __init__(self, cfg: TuneConfig, method: str, seed: int, ctx, fctx, train_b: Cases, val: Cases, log):
+    def __init__(self, cfg: TuneConfig, method: str, seed: int, ctx, fctx, train_b: Cases, val: Cases, log,
+                 memo: dict | None = None):
         self.cfg, self.method, self.seed, self.ctx, self.fctx = cfg, method, seed, ctx, fctx
         self.train_b, self.val, self.log = train_b, val, log
+        self.memo = {} if memo is None else memo  # validation of the start, shared by the runs
         self.rng = np.random.default_rng([cfg.baseline.seed, seed, list(cfg.race.methods).index(method)])
         self.clock = _Clock(cfg.race.budget_s)
         self.marks = [cfg.race.budget_s * (k + 1) / cfg.race.eval_points for k in range(cfg.race.eval_points)]
@@ -124,6 +131,16 @@ class _Run:
                                     "survival": surv, "x": [float(v) for v in x]})
             if not final:
                 break
+
+    def start_record(self) -> dict:
+        """The starting schedule as a validation candidate (mark 0, nothing spent): a run never
+        selects a schedule that validates worse than the one it started from, and keeps the
+        start on ties (as `train` validates step 0). Validated once for all runs (memo)."""
+        if "start" not in self.memo:
+            self.memo["start"] = evaluate(self.cfg, {"c": self.schedule(self.x0)}, self.val,
+                                          spec=self.cfg.validation_spec(engine().dt))["c"]["survival"]
+        return {"mark_s": 0.0, "spent_s": 0.0, "calls": 0, "survival": self.memo["start"],
+                "x": [float(v) for v in self.x0]}
 
     # ---------------------------------------------------------------- methods
 
@@ -189,6 +206,7 @@ class _Run:
     def run(self) -> dict:
         m, cfg = self.method, self.cfg
         t0 = time.perf_counter()
+        self.validation.append(self.start_record())
         if m == "gradient":  # plain first order, per-case clipping as configured (objective.case_clip_norm)
             x = self.gradient("first_order", clip=cfg.objective.case_clip_norm)
         elif m == "blend":
@@ -259,6 +277,7 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
     device = f"{dev.platform}:{dev.device_kind}"
     warm = None
     test_cache: dict[tuple, float] = {}
+    start_memo: dict = {}
 
     def judge(x) -> dict:
         """Test survival of a selected candidate (memoised; never read by any selection)."""
@@ -275,13 +294,14 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
             path = out / RACE_DIR / f"{method}_s{seed}.json"
             if path.is_file():
                 rec = json.loads(path.read_text())
-                if rec.get("digest") == cfg.digest() and rec.get("budget_s") == cfg.race.budget_s:
+                if (rec.get("digest") == cfg.digest() and rec.get("budget_s") == cfg.race.budget_s
+                        and rec.get("selection") == SELECTION):
                     log(f"race: {method} seed {seed}: kept {path}")
                     results.append(rec)
                     continue
             if warm is None:
                 warm = _warm(cfg, ctx, fctx, train_b, val, test, cfg.race.methods, log)
-            rec = _Run(cfg, method, seed, ctx, fctx, train_b, val, log).run()
+            rec = _Run(cfg, method, seed, ctx, fctx, train_b, val, log, start_memo).run()
             # the selection is final: now (and only now) the test split judges it
             s = judge(rec["selected"]["x"])
             k = int(round(s * len(test)))
@@ -291,7 +311,7 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
                 sel = max(rec["validation"][:i + 1], key=lambda r: (r["survival"], -r["spent_s"]))
                 curve.append({"mark_s": v["mark_s"], "spent_s": v["spent_s"], "test_survival": judge(sel["x"])})
             rec["curve"] = curve
-            rec.update(digest=cfg.digest(), device=device)
+            rec.update(digest=cfg.digest(), device=device, selection=SELECTION)
             write_json_clean(path, rec)
             log(f"race: {method} seed {seed}: {rec['calls']} calls, {rec['spent_s']:.1f} device s, "
                 f"validation {rec['selected']['survival']:.3f}, test {s:.3f}")
