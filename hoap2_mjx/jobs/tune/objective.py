@@ -183,18 +183,23 @@ def objective_value_and_grad(u: Mapping[str, Array], batch: Cases, ctx: Context)
 TRACE_COUNT: dict[str, int] = {}  # name -> times traced (recompilation check; tests read it)
 
 
-@functools.cache
-def value_and_grad_fn(spec: rollout.RolloutSpec) -> Callable:
-    """jit(objective_value_and_grad): (u, batch, ctx) -> ((loss, aux), grads). One per spec."""
-    key = f"value_and_grad:{hash(spec)}"
+def counted_jit(name: str, spec: rollout.RolloutSpec, fn: Callable) -> Callable:
+    """jax.jit(fn) that counts its traces in TRACE_COUNT[f"{name}:{hash(spec)}"] (`traces`)."""
+    key = f"{name}:{hash(spec)}"
 
-    def f(u, batch, ctx):
+    def f(*args):
         TRACE_COUNT[key] = TRACE_COUNT.get(key, 0) + 1
-        return objective_value_and_grad(u, batch, ctx)
+        return fn(*args)
 
     g = jax.jit(f)
     g.trace_key = key  # type: ignore[attr-defined]
     return g
+
+
+@functools.cache
+def value_and_grad_fn(spec: rollout.RolloutSpec) -> Callable:
+    """jit(objective_value_and_grad): (u, batch, ctx) -> ((loss, aux), grads). One per spec."""
+    return counted_jit("value_and_grad", spec, objective_value_and_grad)
 
 
 @functools.cache
@@ -219,15 +224,7 @@ def case_losses(U: Mapping[str, Array], batch: Cases, ctx: Context) -> dict:
 @functools.cache
 def case_losses_fn(spec: rollout.RolloutSpec) -> Callable:
     """jit(case_losses): (U name -> (λ, N), batch[N], ctx) -> dict of (λ, N). One per spec."""
-    key = f"case_losses:{hash(spec)}"
-
-    def f(U, batch, ctx):
-        TRACE_COUNT[key] = TRACE_COUNT.get(key, 0) + 1
-        return case_losses(U, batch, ctx)
-
-    g = jax.jit(f)
-    g.trace_key = key  # type: ignore[attr-defined]
-    return g
+    return counted_jit("case_losses", spec, case_losses)
 
 
 def traces(fn) -> int:
