@@ -37,8 +37,9 @@ their modules):
     objective  training_set / heldout_set (`hoap2_mjx.sim.cases` sampled from [scenarios]), Context,
                objective, objective_value_and_grad, the compiled value_and_grad_fn / population_fn
                and TRACE_COUNT
-    train      optimizer, TrainState, train_step, checkpoints, select_params, tuned-schedule TOML,
+    train      optimizer, TrainState, train_step, checkpoints, select_params, validate,
                evaluate (held-out, through `hoap2_mjx.sim.batch`), train
+    files      the output files: tuned-schedule TOML (a run config), JSON without non-finite floats
     figures    learning curves, held-out survival map, comparison plot
     baselines  cma_search, random_search, compare_rollout_budget (the pre-issue-13 comparison)
     estimators directions, zeroth_order, blend, estimate (first / zeroth order / blend)
@@ -121,9 +122,10 @@ from hoap2_mjx.jobs.tune.objective import (TRACE_COUNT, Context, case_losses, ca
                                       make_context, objective, objective_value_and_grad, population_fn, scenario_loss,
                                       scenario_metrics, training_set, validation_set, value_and_grad_fn, weighted_cost)
 from hoap2_mjx.jobs.tune.figures import plot_compare, plot_heldout_map, plot_learning_curves, plot_race
+from hoap2_mjx.jobs.tune.files import toml_dumps, tuned_run_config, write_tuned_schedule
 from hoap2_mjx.jobs.tune.train import (CHECKPOINT, TUNED, TrainState, early_stop, evaluate, init_state,
-                                  load_checkpoint, make_optimizer, save_checkpoint, select_params, toml_dumps, train,
-                                  train_step, tuned_run_config, validate, write_tuned_schedule)
+                                  load_checkpoint, make_optimizer, save_checkpoint, select_params, train,
+                                  train_step, validate)
 from hoap2_mjx.jobs.tune.baselines import cma_search, compare_rollout_budget, random_search
 from hoap2_mjx.jobs.tune.checks import bench_grad_step, gradient_check
 from hoap2_mjx.jobs.tune.estimators import blend, directions, estimate, zeroth_order

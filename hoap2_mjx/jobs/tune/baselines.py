@@ -22,7 +22,8 @@ from hoap2_mjx.jobs.tune.figures import plot_compare
 from hoap2_mjx.jobs.tune.objective import (Context, engine, heldout_set, make_context, population_fn,
                                       training_set)
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
-from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, train, write_json_clean
+from hoap2_mjx.jobs.tune.files import write_json_clean
+from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, train
 
 
 def _population_losses(cfg, U: np.ndarray, batch: Cases, ctx: Context) -> np.ndarray:

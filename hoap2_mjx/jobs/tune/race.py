@@ -45,8 +45,8 @@ from hoap2_mjx.jobs.tune.figures import plot_race
 from hoap2_mjx.jobs.tune.objective import (case_losses_fn, engine, heldout_set, make_context, training_set,
                                            validation_set, value_and_grad_fn)
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
-from hoap2_mjx.jobs.tune.train import (evaluate, finite_or_none, forward_context, make_optimizer,
-                                       write_json_clean, write_tuned_schedule)
+from hoap2_mjx.jobs.tune.files import write_json_clean, write_tuned_schedule
+from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, forward_context, make_optimizer
 
 RACE_DIR = "race"
 

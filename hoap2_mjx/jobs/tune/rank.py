@@ -32,7 +32,7 @@ from hoap2_mjx.config.tune import TuneConfig, as_config
 from hoap2_mjx.sim import metrics
 from hoap2_mjx.jobs.tune.objective import case_losses_fn, engine, make_context, training_set
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN, init_params, to_vector
-from hoap2_mjx.jobs.tune.train import write_json_clean
+from hoap2_mjx.jobs.tune.files import write_json_clean
 
 FALL_WEIGHTS = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 

@@ -1,5 +1,5 @@
 """The training loop (host side, impure): optax Adam with NaN-step skipping, checkpoints,
-parameter selection, held-out evaluation and the output files (tuned schedule TOML, JSON).
+parameter selection, validation and held-out evaluation (the files it writes: jobs/tune/files).
 
 Only the jitted optimizer update is pure; everything else touches files, timers, progress bars
 or NumPy RNG state.
@@ -12,9 +12,7 @@ import functools
 import json
 import math
 import os
-import re
 import time
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Callable
@@ -25,7 +23,7 @@ import numpy as np
 
 from hoap2_mjx.sim import batch as chunked
 from hoap2_mjx.sim.cases import Cases
-from hoap2_mjx.config import ConfigError, load_config, parse_config
+from hoap2_mjx.config import ConfigError, load_config
 from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.config.tune import TuneConfig, as_config
@@ -33,6 +31,7 @@ from hoap2_mjx.jobs.tune.figures import plot_heldout_map, plot_learning_curves
 from hoap2_mjx.jobs.tune.estimators import estimate
 from hoap2_mjx.jobs.tune.objective import (Context, cache_size, engine, f32_tree, heldout_set, make_context, traces,
                                       training_set, validation_set, value_and_grad_fn)
+from hoap2_mjx.jobs.tune.files import write_json_clean, write_tuned_schedule
 from hoap2_mjx.jobs.tune.params import apply, bounded, init_params
 
 CHECKPOINT = "checkpoint.npz"
@@ -203,87 +202,6 @@ def select_params(cfg: TuneConfig, state: TrainState) -> tuple[dict, int]:
         return state.u, state.step
     best = min(ok, key=lambda r: r["loss"])
     return {n: jnp.float32(v) for n, v in best["u"].items()}, best["step"]
-
-
-# --------------------------------------------------------------------------- outputs
-
-
-def _toml_key(k: str) -> str:
-    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ValueError(f"toml: non-finite value {v}")
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"toml: cannot write {type(v).__name__}")
-
-
-def toml_dumps(d: Mapping, _prefix: tuple = ()) -> str:
-    """A minimal TOML writer for nested tables of scalars and lists (what RunConfig.to_dict gives)."""
-    lines = [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, Mapping)]
-    out = "\n".join(lines)
-    for k, v in d.items():
-        if isinstance(v, Mapping):
-            p = _prefix + (k,)
-            scalars = any(not isinstance(x, Mapping) for x in v.values())
-            body = toml_dumps(v, p)
-            head = f"[{'.'.join(_toml_key(x) for x in p)}]\n" if scalars or not v else ""
-            out += ("\n\n" if out else "") + head + body
-    return out.strip("\n") + "\n" if _prefix == () else out
-
-
-def tuned_run_config(cfg: TuneConfig, schedule: GainSchedule, note: str = "") -> dict:
-    """The base run config (overrides applied) with the tuned schedule, tau = 0 (validation)."""
-    run = dataclasses.replace(cfg.run, name=f"{cfg.name}_tuned",
-                              description=f"schedule tuned by hoap2_mjx.jobs.tune from {cfg.source}" + note,
-                              params=dataclasses.replace(cfg.run.params,
-                                                         schedule=dataclasses.replace(schedule, tau=0.0)))
-    return run.to_dict()
-
-
-def write_tuned_schedule(path: str | Path, cfg: TuneConfig, u: Mapping, note: str = "") -> Path:
-    sched = apply({n: jnp.float32(v) for n, v in u.items()}, cfg.run.params.schedule, cfg.params)
-    sched = jax.tree.map(float, sched)
-    d = tuned_run_config(cfg, sched, note)
-    text = (f"# Tuned gain schedule (hoap2_mjx.jobs.tune): a run config for `hoap2-mjx simulate`;\n"
-            f"# sweeps read its [controller.schedule] table (file = \"{Path(path).name}\").\n"
-            f"# Tuned fields: {', '.join(cfg.params.names)}. tau = 0 (exact phase boundaries).\n"
-            + toml_dumps(d))
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    parse_config(tomllib.loads(text), str(path))  # never write a file load_config would refuse
-    os.replace(tmp, path)
-    return path
-
-
-def write_json_clean(path: Path, obj) -> Path:
-    """JSON of obj with non-finite floats as null, written atomically (tmp + rename)."""
-    from hoap2_mjx.sim.engine import json_default
-
-    def clean(o):
-        if isinstance(o, float) and not math.isfinite(o):
-            return None
-        if isinstance(o, Mapping):
-            return {k: clean(v) for k, v in o.items()}
-        if isinstance(o, (list, tuple)):
-            return [clean(v) for v in o]
-        return o
-
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(clean(json.loads(json.dumps(obj, default=json_default))), indent=2))
-    os.replace(tmp, path)
-    return path
 
 
 # --------------------------------------------------------------------------- held-out evaluation
