@@ -8,7 +8,9 @@
 #                          "tune compare tune_gpu --out out/tune_gpu --factor-from out/tune_gpu/bench_grad.json"
 #
 # Each argument is one `hoap2-mjx` command line, run in order; every one is timed and logged to
-# $OUT/log.txt. Needs the wheels in .whl (bash ../shared/gpu/wheels.sh + pydantic wheels)
+# $OUT/log.txt. Needs the wheels in .whl (bash ../shared/gpu/wheels.sh pydantic pydantic-core
+# annotated-types typing-inspection typing-extensions click tqdm xarray pandas cma packaging
+# python-dateutil pytz tzdata six, then python3 scripts/slim_wheels.py to fit the 64 MiB carry)
 # carried along. State between device calls travels in gpu_carry/ (ignored; name it in
 # `carry`): the JAX compilation cache (gpu_carry/jaxcache.tgz) and out/ (gpu_carry/out.tar);
 # both are packed back under $OUT at the end. LIMIT (s, default 570) bounds the whole call: a
