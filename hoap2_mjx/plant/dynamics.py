@@ -180,10 +180,24 @@ def centroidal(m: mjx.Model, d: mjx.Data, idx: ModelIndex | None = None,
     Rm = d.ximat[1:]
     I_w = jnp.einsum("bij,bj,bkj->bik", Rm, m.body_inertia[1:], Rm)
     S = _skew(r)
-    I_C = (I_w - mass_i[:, None, None] * S @ S).sum(0)
-    # centroidal angular momentum matrix: Σ m_i [r_Ci×] Jp_i + I_i Jr_i
-    A_ang = (mass_i[:, None, None] * S @ bm.Jp + I_w @ bm.Jr).sum(0)
-    J_com = (mass_i[:, None, None] * bm.Jp).sum(0) / M
+    # per-body rotational inertia about the CoM, P_i = I_i − m_i [r_Ci×]², and first moment m_i r_Ci
+    P = I_w - mass_i[:, None, None] * S @ S
+    I_C = P.sum(0)
+    # Centroidal momentum matrix by composite inertias. Column j is the momentum about the CoM
+    # of the bodies dof j moves (anc[i, j] = 1) when that subtree moves with the c-frame twist
+    # cdof_j = (ω_j, v_j) (velocity of the point at the CoM): L = I_j ω_j + c_j × v_j,
+    # p = m_j v_j + ω_j × c_j, with I_j = Σ_i anc_ij P_i, c_j = Σ_i anc_ij m_i r_Ci,
+    # m_j = Σ_i anc_ij m_i. Same sums as Σ_i m_i [r_Ci×] Jp_i + I_i Jr_i, without the per-body
+    # (3, nv) Jacobians. The subtree sums are masked sums, not dots: exact float32 on every
+    # backend (a GPU dot of default precision may round its inputs to TF32).
+    sub = jnp.asarray(tables.ancestor[1:].T, dtype=r.dtype)  # (nv, nb): sub[j, i] = anc[i, j]
+    first = mass_i[:, None] * r
+    I_dof = (sub[:, :, None, None] * P).sum(1)
+    c_dof = (sub[:, :, None] * first).sum(1)
+    m_dof = (sub * mass_i).sum(1)
+    w_dof, v_dof = d.cdof[:, :3], d.cdof[:, 3:]
+    A_ang = (jnp.einsum("jkl,jl->jk", I_dof, w_dof) + jnp.cross(c_dof, v_dof)).T
+    J_com = (m_dof[:, None] * v_dof + jnp.cross(w_dof, c_dof)).T / M
     com_vel = J_com @ d.qvel
     com_acc_bias = (mass_i[:, None] * bm.a_bias).sum(0) / M
     R_B = d.xmat[root]
