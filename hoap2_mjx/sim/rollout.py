@@ -15,6 +15,7 @@ timed switch at step end + `fallback`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -243,6 +244,29 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
     return summarize(mx, idx, tables, final, fall, plan, params, scenario), signals
 
 
+def nominal_state(mx: mjx.Model, idx: ModelIndex) -> mjx.Data:
+    """The `stand` keyframe at rest, t = 0, through the stages the plan and the start read:
+    kinematics, CoM positions and velocities (sites, xquat, centroidal; `summarize` does the
+    same). qvel = qacc_warmstart = 0, as `mjx.forward` leaves them; its collision, constraint
+    and solve stages are not traced (they were ~25 % of a rollout's trace, CPU)."""
+    d = mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, mx.opt.timestep.dtype))
+    return mjx.com_vel(mx, mjx.com_pos(mx, mjx.kinematics(mx, d)))
+
+
+def _batched_like(tree, ref):
+    """`tree` with the batch axis of `ref` under vmap (values unchanged; a no-op outside vmap).
+
+    vmap's rule for lax.scan batches the body again whenever a leaf of the initial carry is
+    unbatched but the body's output leaf is batched (its fixpoint over the carry). The start
+    state and the zero accumulators are constants, and one step makes every leaf depend on the
+    batched params or scenario: selecting each leaf by a predicate computed from `ref` gives
+    it the batch axis up front and saves that second pass over the step (the trace of a rollout
+    went from 20-24 s to 14-19 s, CPU)."""
+    leaves = jax.tree.leaves(ref)
+    pred = functools.reduce(jnp.logical_and, [jnp.all(x == x) for x in leaves], True)
+    return jax.tree.map(lambda x: jnp.where(pred, x, x), tree)
+
+
 def _cut(carry: Carry) -> Carry:
     """The carry with its state behind stop_gradient and the cost integrals unchanged."""
     return dataclasses.replace(jax.lax.stop_gradient(carry), cost=carry.cost)
@@ -255,7 +279,7 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
     dtype = mx.opt.timestep.dtype
     if spec.iterations != mx.opt.iterations:
         mx = mx.replace(opt=mx.opt.replace(iterations=spec.iterations))
-    d_nom = mjx.forward(mx, mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, dtype)))
+    d_nom = nominal_state(mx, idx)
     plan = wbc.make_plan(mx, d_nom, idx, params, tables)
     plant = scen.apply_scenario(mx, scenario, idx, plan.landing_heel_x)
     template = mjx.make_data(plant)
@@ -346,6 +370,7 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         time=d_nom.time, det=_init_detector(dtype), acc=metrics.init_acc(dtype),
         diag=_init_diag(dtype), margin=jnp.ones(3, dtype),
         cost={k: jnp.zeros((), dtype) for k in metrics.COST_TERMS})
+    carry0 = _batched_like(carry0, (params, scenario))
     if spec.record_every:
         def outer(carry, _):
             carry, sig = jax.lax.scan(body, carry, None, length=spec.record_every)
