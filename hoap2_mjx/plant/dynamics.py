@@ -21,6 +21,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from hoap2_mjx.controller.precision import solve_precision
 from hoap2_mjx.plant.model import ModelIndex
 
 Array = jax.Array
@@ -188,15 +189,18 @@ def centroidal(m: mjx.Model, d: mjx.Data, idx: ModelIndex | None = None,
     # cdof_j = (ω_j, v_j) (velocity of the point at the CoM): L = I_j ω_j + c_j × v_j,
     # p = m_j v_j + ω_j × c_j, with I_j = Σ_i anc_ij P_i, c_j = Σ_i anc_ij m_i r_Ci,
     # m_j = Σ_i anc_ij m_i. Same sums as Σ_i m_i [r_Ci×] Jp_i + I_i Jr_i, without the per-body
-    # (3, nv) Jacobians. The subtree sums are masked sums, not dots: exact float32 on every
-    # backend (a GPU dot of default precision may round its inputs to TF32).
+    # (3, nv) Jacobians. The subtree sums are products with the constant 0/1 mask: one GEMM over
+    # the batch, at HIGHEST precision off the CPU (a default-precision GPU dot may round its
+    # inputs to TF32). Not masked multiply-reduces: XLA's CPU SPMD partitioner computed
+    # (sub[:, :, None, None] * P).sum(1) wrongly with one rollout per device (tests/test_sharding).
     sub = jnp.asarray(tables.ancestor[1:].T, dtype=r.dtype)  # (nv, nb): sub[j, i] = anc[i, j]
     first = mass_i[:, None] * r
-    I_dof = (sub[:, :, None, None] * P).sum(1)
-    c_dof = (sub[:, :, None] * first).sum(1)
-    m_dof = (sub * mass_i).sum(1)
+    hp = solve_precision()
+    I_dof = jnp.einsum("ji,ikl->jkl", sub, P, precision=hp)
+    c_dof = jnp.matmul(sub, first, precision=hp)
+    m_dof = jnp.matmul(sub, mass_i, precision=hp)
     w_dof, v_dof = d.cdof[:, :3], d.cdof[:, 3:]
-    A_ang = (jnp.einsum("jkl,jl->jk", I_dof, w_dof) + jnp.cross(c_dof, v_dof)).T
+    A_ang = ((I_dof * w_dof[:, None, :]).sum(-1) + jnp.cross(c_dof, v_dof)).T
     J_com = (m_dof[:, None] * v_dof + jnp.cross(w_dof, c_dof)).T / M
     com_vel = J_com @ d.qvel
     com_acc_bias = (mass_i[:, None] * bm.a_bias).sum(0) / M
