@@ -55,7 +55,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from hoap2_mjx.controller.precision import mm
+from hoap2_mjx.plant.precision import mm
 
 ArrayLike = jax.typing.ArrayLike
 Array = jax.Array

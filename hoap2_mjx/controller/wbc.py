@@ -36,8 +36,8 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from hoap2_mjx.plant import dynamics, mixed
-from hoap2_mjx.controller import dcm, precision, schedule, swing, tasks, wrench
+from hoap2_mjx.plant import dynamics, mixed, precision
+from hoap2_mjx.controller import dcm, schedule, swing, tasks, wrench
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.plant.model import LEFT, RIGHT, ModelIndex
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from hoap2_mjx.controller.precision import solve_precision
+from hoap2_mjx.plant.precision import solve_precision
 from hoap2_mjx.controller.tasks import chol_solve
 
 ArrayLike = jax.typing.ArrayLike

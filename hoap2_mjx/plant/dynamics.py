@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from hoap2_mjx.controller.precision import solve_precision
+from hoap2_mjx.plant.precision import solve_precision
 from hoap2_mjx.plant.model import ModelIndex
 
 Array = jax.Array

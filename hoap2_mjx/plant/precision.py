@@ -1,4 +1,4 @@
-"""Matmul precision of the controller's solves (DESIGN §6.9).
+"""Matmul precision of the controller's solves and the centroidal subtree sums (DESIGN §6.9).
 
 On GPUs JAX's default float32 matmul may use TF32 (10-bit mantissa), too coarse for the
 damped task solves, so we ask for HIGHEST there. On the CPU float32 matmuls are exact at any
