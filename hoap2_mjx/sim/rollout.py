@@ -248,7 +248,7 @@ def nominal_state(mx: mjx.Model, idx: ModelIndex) -> mjx.Data:
     """The `stand` keyframe at rest, t = 0, through the stages the plan and the start read:
     kinematics, CoM positions and velocities (sites, xquat, centroidal; `summarize` does the
     same). qvel = qacc_warmstart = 0, as `mjx.forward` leaves them; its collision, constraint
-    and solve stages are not traced (they were ~25 % of a rollout's trace, CPU)."""
+    and solve stages are not traced."""
     d = mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, mx.opt.timestep.dtype))
     return mjx.com_vel(mx, mjx.com_pos(mx, mjx.kinematics(mx, d)))
 
@@ -260,8 +260,8 @@ def _batched_like(tree, ref):
     unbatched but the body's output leaf is batched (its fixpoint over the carry). The start
     state and the zero accumulators are constants, and one step makes every leaf depend on the
     batched params or scenario: selecting each leaf by a predicate computed from `ref` gives
-    it the batch axis up front and saves that second pass over the step (the trace of a rollout
-    went from 20-24 s to 14-19 s, CPU)."""
+    it the batch axis up front and saves that second pass over the step. With `nominal_state`:
+    trace of the 2,500-step batched rollout 15-18 s -> 12.6-15.7 s (CPU, docs/performance.md)."""
     leaves = jax.tree.leaves(ref)
     pred = functools.reduce(jnp.logical_and, [jnp.all(x == x) for x in leaves], True)
     return jax.tree.map(lambda x: jnp.where(pred, x, x), tree)
