@@ -144,3 +144,23 @@ def test_fallen_rollout_is_frozen_at_the_fall(batch_rollout):
     for k, v in out.items():
         if v.dtype.kind == "f" and not k.startswith("final_") and k != "t_fall":
             assert np.all(np.isfinite(v)), k
+
+
+NOMINAL_TOL = 1e-7  # same operations, compiled separately: at most float32 rounding of O(1) values
+NOMINAL_FIELDS = ("qpos", "qvel", "qacc_warmstart", "time", "xpos", "xquat", "xmat", "ximat", "xipos",
+                  "site_xpos", "site_xmat", "subtree_com", "cdof", "cvel", "cdof_dot")
+
+
+def test_nominal_state_is_what_forward_gives_for_every_field_the_start_reads(mx, idx):
+    """rollout.nominal_state traces only kinematics + com stages instead of mjx.forward; every
+    field the plan, the initial carry and the centroidal quantities read must be equal (the
+    same operations), and forward must leave qvel and qacc_warmstart at zero."""
+    from mujoco import mjx
+
+    d0 = mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, jnp.float32))
+    full = jax.jit(mjx.forward)(mx, d0)
+    short = jax.jit(lambda m: R.nominal_state(m, idx))(mx)
+    for name in NOMINAL_FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(short, name)), np.asarray(getattr(full, name)),
+                                   rtol=0, atol=NOMINAL_TOL, err_msg=name)
+    assert not np.any(np.asarray(full.qacc_warmstart)) and not np.any(np.asarray(full.qvel))
