@@ -249,7 +249,14 @@ def nominal_state(mx: mjx.Model, idx: ModelIndex) -> mjx.Data:
     kinematics, CoM positions and velocities (sites, xquat, centroidal; `summarize` does the
     same). qvel = qacc_warmstart = 0, as `mjx.forward` leaves them; its collision, constraint
     and solve stages are not traced."""
-    d = mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, mx.opt.timestep.dtype))
+    return kinematic_state(mx, jnp.asarray(idx.stand_qpos, mx.opt.timestep.dtype), None)
+
+
+def kinematic_state(mx: mjx.Model, qpos: Array, qvel: Array | None) -> mjx.Data:
+    """mjx.Data at (qpos, qvel) (qvel None: zero) through kinematics, com_pos and com_vel only:
+    everything `centroidal`, the sole sites and the plan read, no collision/constraint/solve."""
+    d = mjx.make_data(mx).replace(qpos=qpos)
+    d = d if qvel is None else d.replace(qvel=qvel)
     return mjx.com_vel(mx, mjx.com_pos(mx, mjx.kinematics(mx, d)))
 
 
@@ -397,8 +404,7 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
     """Per-rollout metrics from the final carry (all scalars)."""
     # kinematics and CoM velocities only (all `centroidal` and the sole sites read): no
     # collision, constraint or solve stages to trace and compile for the end-of-run metrics
-    d = mjx.make_data(mx).replace(qpos=final.qpos, qvel=final.qvel)
-    d = mjx.com_vel(mx, mjx.com_pos(mx, mjx.kinematics(mx, d)))
+    d = kinematic_state(mx, final.qpos, final.qvel)
     c = dynamics.centroidal(mx, d, idx, tables)
     feet = d.site_xpos[idx.sole_site]
     R = d.site_xmat[idx.sole_site]
