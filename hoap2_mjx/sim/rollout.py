@@ -386,14 +386,16 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         final, signals = jax.lax.scan(outer, carry0, None, length=length // spec.record_every)
         return final, signals, plan
     if spec.window and length > spec.window:
-        n_win, rest = divmod(length, spec.window)
+        # one scan, the cut inside it: at steps i = 0, W, 2W, ... the carry is
+        # where(cut, _cut(carry), carry): the same values (bitwise), and d/dcarry is 0 there and 1
+        # elsewhere, i.e. truncated backpropagation. Nested scans plus a remainder scan (the
+        # first form) traced and compiled the step, forward and backward, twice.
+        def taped(carry, i):
+            cut = (i % spec.window) == 0
+            carry = jax.tree.map(lambda a, b: jnp.where(cut, a, b), _cut(carry), carry)
+            return body(carry, None)
 
-        def window(carry, _):
-            return jax.lax.scan(body, _cut(carry), None, length=spec.window)[0], None
-
-        final, _ = jax.lax.scan(window, carry0, None, length=n_win)
-        if rest:
-            final, _ = jax.lax.scan(body, _cut(final), None, length=rest)
+        final, _ = jax.lax.scan(taped, carry0, jnp.arange(length, dtype=jnp.int32))
     else:
         final, _ = jax.lax.scan(body, carry0, None, length=length)
     return final, {}, plan
