@@ -60,7 +60,7 @@ LONGEST_FIRST = ("test_tune", "test_rollout", "nb:03_tune_damper", "test_control
 
 
 def _unit(item) -> str:
-    if item.originalname == "test_notebook_executes":
+    if item.get_closest_marker("notebooks"):  # a notebook execution: a kernel of its own
         return f"nb:{item.callspec.id}"
     return item.module.__name__.rpartition(".")[2]
 

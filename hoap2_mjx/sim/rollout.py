@@ -386,10 +386,9 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         final, signals = jax.lax.scan(outer, carry0, None, length=length // spec.record_every)
         return final, signals, plan
     if spec.window and length > spec.window:
-        # one scan, the cut inside it: at steps i = 0, W, 2W, ... the carry is
-        # where(cut, _cut(carry), carry): the same values (bitwise), and d/dcarry is 0 there and 1
-        # elsewhere, i.e. truncated backpropagation. Nested scans plus a remainder scan (the
-        # first form) traced and compiled the step, forward and backward, twice.
+        # one scan, the cut inside it (the step is traced and compiled once): at steps
+        # i = 0, W, 2W, ... the carry is where(cut, _cut(carry), carry): the same values
+        # (bitwise), d/dcarry = 0 there and 1 elsewhere, i.e. truncated backpropagation.
         def taped(carry, i):
             cut = (i % spec.window) == 0
             carry = jax.tree.map(lambda a, b: jnp.where(cut, a, b), _cut(carry), carry)
