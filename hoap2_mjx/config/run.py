@@ -47,6 +47,7 @@ from hoap2_mjx.controller import schedule
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.sim.metrics import FallCriteria
+from hoap2_mjx.plant import bodies
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario, plant
 from hoap2_mjx.config.schema import ConfigError, fail, field_specs
 
@@ -101,6 +102,8 @@ def _build_schema() -> schema.Schema:
         elif cls is Scenario:  # overrides on top of a named plant: absent = the plant's value
             fields = s.dataclass_fields(path, cls, overrides=True)
             fields["plant"] = (Literal[tuple(PLANTS)], DEFAULT_PLANT)
+            # a body model by name in files (the Scenario holds its code: data, batchable)
+            fields["body_model"] = (typing.Optional[Literal[bodies.BODY_MODELS]], None)
         else:
             fields = s.dataclass_fields(path, cls)
         section_models[sec] = s.model(path, fields)
@@ -164,6 +167,7 @@ class RunConfig:
                            if all(getattr(self.scenario, k) == v for k, v in fields.items())), None)
         if plant_name is not None:  # informative only, as the schedule preset
             scen = {"plant": plant_name, **scen}
+        scen["body_model"] = bodies.BODY_MODELS[int(round(self.scenario.body_model))]
         return {"name": self.name, "description": self.description,
                 "sim": {"duration": float(self.duration), "record_every": int(self.record_every),
                         "iterations": int(self.iterations)},
@@ -236,6 +240,8 @@ def parse_config(data: Mapping, source: str = "<dict>", *, dt: float = DEFAULT_D
 def _scenario_of(values: dict) -> Scenario:
     """The named plant with the given (non-None) field overrides."""
     name = values.pop("plant")
+    if isinstance(values.get("body_model"), str):
+        values["body_model"] = float(bodies.code(values["body_model"]))
     return plant(name, **{k: v for k, v in values.items() if v is not None})
 
 

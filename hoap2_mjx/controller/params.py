@@ -105,6 +105,12 @@ class ControllerOptions:
       CoP into its sole rectangle shrunk by this margin (REFERENCE §3's CoP limiter). The
       clipped moment is what the torque then asks of the ground; the unrealised part of the
       commanded motion shows up as base rotation, which the compliant base gains allow.
+    controller_model: the body the controller's model has (centroidal inertia I_C, the mixed
+      mass matrix, gravity and bias forces). "plant" (default): the simulated body, as in the
+      authors' setup, where controller and simulator read one body file. "nominal": the default
+      body model (plant.bodies.DEFAULT_BODY_MODEL, unscaled torso) whatever the plant's body
+      model and torso mass: a model-error study. Costs the kinematics / com_pos / crb / com_vel / rne
+      stages once more per tick.
     """
 
     dcm_gi_index: str = "dcm"
@@ -116,9 +122,11 @@ class ControllerOptions:
     raa_damping: float = 1e-3
     raa_axes: tuple = (1.0, 1.0, 1.0)
     solver: str = "gauss_jordan"
+    controller_model: str = "plant"
 
     def __post_init__(self):
         for name, allowed in (("dcm_gi_index", ("dcm", "vrp")), ("torque", ("exact", "paper")),
+                              ("controller_model", ("plant", "nominal")),
                               ("priority", ("hierarchical", "stacked")),
                               ("momentum_reference", ("crb", "whole_body")),
                               ("solver", SOLVERS)):

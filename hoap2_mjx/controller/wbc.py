@@ -71,20 +71,31 @@ class Plan:
     landing_heel_x: Array  # () nominal landing heel x (obstacle placement)
 
 
+def swing_goal(d: mjx.Data, idx: ModelIndex, st) -> Array:
+    """(3,) right sole target: the start sole moved `st.length` forward, on the nominal floor.
+    Kinematic: the same for every body model."""
+    goal = d.site_xpos[idx.sole_site][RIGHT] + jnp.array([1.0, 0.0, 0.0]) * st.length
+    return goal.at[2].set(0.0)
+
+
+def landing_heel_x(d: mjx.Data, idx: ModelIndex, st) -> Array:
+    """() world x of the nominal landing heel (where the obstacle is placed)."""
+    return swing_goal(d, idx, st)[0] - idx.sole_half_extent[0]
+
+
 def make_plan(m: mjx.Model, d: mjx.Data, idx: ModelIndex, params: ControllerParams,
               tables: dynamics.BodyTables) -> Plan:
     """DCM plan of eq. 13-16 on t' = t − t_start (DESIGN §6.1), from the state at t = 0."""
     st = params.step
     c = dynamics.centroidal(m, d, idx, tables)
     sole = d.site_xpos[idx.sole_site]
-    goal = sole[RIGHT] + jnp.array([1.0, 0.0, 0.0]) * st.length
-    goal = goal.at[2].set(0.0)
+    goal = swing_goal(d, idx, st)
     r_a = 0.5 * (sole[LEFT] + goal)
     r_a = r_a.at[2].set(0.0)
     shift = jnp.stack([st.com_shift_x, st.com_shift_y, 0.0 * st.com_shift_y])
     z_bar = c.com[2]
     plan = dcm.plan_step(c.com + shift, r_a, z_bar, st.duration, G)
-    heel = goal[0] - idx.sole_half_extent[0]
+    heel = landing_heel_x(d, idx, st)
     return Plan(dcm=plan, shift=shift, swing_start=sole[RIGHT], swing_goal=goal,
                 quat_base=d.xquat[idx.torso_body], quat_swing=d.xquat[idx.foot_body[RIGHT]],
                 theta0=d.qpos[idx.joint_qadr], landing_heel_x=heel)

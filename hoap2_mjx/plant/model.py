@@ -78,10 +78,14 @@ class ModelIndex:
     joint_group: np.ndarray  # (25,) 0 = legs, 1 = arms (shoulders, elbows, wrists), 2 = torso (waist, neck)
     sole_half_extent: np.ndarray  # (2,) x, y half-size of the sphere-grid rectangle, centred on the sole site
     stand_qpos: np.ndarray  # (nq,)
+    # the inertial sets a scenario's `body_model` picks (bodies.BODY_MODELS), stacked per field
+    body_models: "bodies.BodyModelTable" = dataclasses.field(default=None, repr=False)
 
 
-def index(m: mujoco.MjModel) -> ModelIndex:
-    """Resolve every name the controller and the metrics need."""
+def index(m: mujoco.MjModel, spec_factory=None) -> ModelIndex:
+    """Resolve every name the controller and the metrics need; compile the body models from
+    `spec_factory` (default: the packaged MJCF), which must describe the same tree as `m`."""
+    from hoap2_mjx.plant import bodies
     jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
     hinge_names = [m.joint(j).name for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
     assert len(hinge_names) == N_JOINTS, hinge_names
@@ -121,7 +125,18 @@ def index(m: mujoco.MjModel) -> ModelIndex:
                               for n in hinge_names]),
         sole_half_extent=half,
         stand_qpos=m.key_qpos[key].copy(),
+        body_models=_body_models(m, spec_factory or bodies.default_spec),
     )
+
+
+def _body_models(m: mujoco.MjModel, spec_factory):
+    from hoap2_mjx.plant import bodies
+
+    tab = bodies.table(spec_factory)
+    if tab.fields["body_mass"].shape[1] != m.nbody:
+        raise ValueError(f"the body models have {tab.fields['body_mass'].shape[1]} bodies, "
+                         f"the model {m.nbody}: pass the spec of this model (spec_factory)")
+    return tab
 
 
 def summary(m: mujoco.MjModel) -> dict:

@@ -5,11 +5,15 @@ the `mjx.Model`; it only writes `jax.Array` fields, so it vmaps over a batch of 
 without recompiling (NumPy fields of mjx.Model are structural and are never touched here).
 
 Varied fields:
+  body_mass, body_ipos, body_iquat, body_inertia and every field MuJoCo derives from them
+                        the body model `body_model` (plant/bodies.py: a code into the stacked
+                        table of compiled inertial sets)
   geom_pos[obstacle]    top face at `obstacle_height` (0 = flat: sunk 1 cm below the floor)
   geom_size[obstacle]   half length along x (`obstacle_length` / 2); also geom_rbound
   pair_friction         tangential friction of every sole pair
   pair_solref           contact time constant and damping ratio of every sole pair
-  body_mass, body_inertia  the torso scaled by `torso_mass_scale` (plant only)
+  body_mass, body_inertia  the torso scaled by `torso_mass_scale` after the body model (the
+                        compiler-derived fields, e.g. body_invweight0, stay the body model's)
   actuator_ctrlrange    ±(motor torque limit) per joint: min(torque_limit, its group's limit)
   dof_armature          every hinge's rotor inertia `armature`
   dof_damping           every hinge's viscous damping `joint_damping`
@@ -32,6 +36,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
+from hoap2_mjx.plant import bodies
 from hoap2_mjx.plant.model import ModelIndex
 
 OBSTACLE_HALF_HEIGHT = 0.05  # m; the box is 0.1 m tall, only its top face matters
@@ -53,7 +58,10 @@ class Scenario:
     friction:          sole-floor / sole-obstacle tangential friction coefficient.
     contact_timeconst: solref time constant (s); >= 2 dt for stability.
     contact_dampratio: solref damping ratio.
-    torso_mass_scale:  plant torso mass (and inertia) multiplier; the controller keeps nominal.
+    body_model:        code of the body model (bodies.BODY_MODELS; the config names it): the
+                       inertials of every body. Default: the authors' model as their simulator
+                       ran it.
+    torso_mass_scale:  plant torso mass (and inertia) multiplier, after the body model.
     torque_limit:      motor torque limit of every joint (N·m); inf = none (the authors' plant).
     torque_limit_legs, torque_limit_arms, torque_limit_torso: per-group limits (N·m; legs =
                        12 leg joints, arms = shoulders, elbows, wrists, torso = waist and neck);
@@ -68,6 +76,7 @@ class Scenario:
     friction: float = 1.0
     contact_timeconst: float = 0.005
     contact_dampratio: float = 1.0
+    body_model: float = float(bodies.code(bodies.DEFAULT_BODY_MODEL))
     torso_mass_scale: float = 1.0
     torque_limit: float = math.inf
     torque_limit_legs: float = math.inf
@@ -142,6 +151,7 @@ def apply_scenario(mx: mjx.Model, scenario: Scenario, idx: ModelIndex,
     pair_friction = mx.pair_friction.at[:, 0].set(mu).at[:, 1].set(mu)
     pair_solref = (mx.pair_solref.at[:, 0].set(scenario.contact_timeconst)
                    .at[:, 1].set(scenario.contact_dampratio))
+    mx = bodies.apply(mx, idx.body_models, scenario.body_model)
     b = idx.torso_body
     s = jnp.asarray(scenario.torso_mass_scale)
     body_mass = mx.body_mass.at[b].multiply(s)
@@ -158,13 +168,32 @@ def apply_scenario(mx: mjx.Model, scenario: Scenario, idx: ModelIndex,
                       dof_damping=dof_damping)
 
 
+def controller_model(mx: mjx.Model, plant: mjx.Model, scenario: Scenario, idx: ModelIndex,
+                     landing_heel_x, which: str) -> mjx.Model:
+    """The model the controller computes with (ControllerOptions.controller_model): "plant" =
+    the simulated body; "nominal" = the plant with the default body model and an unscaled torso
+    (motor limits, armature, damping stay the plant's: the controller knows its motors)."""
+    if which == "plant":
+        return plant
+    nominal = dataclasses.replace(scenario, body_model=float(bodies.code(bodies.DEFAULT_BODY_MODEL)),
+                                  torso_mass_scale=1.0)
+    return apply_scenario(mx, nominal, idx, landing_heel_x)
+
+
+def inertial_state(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """`d` with the stages that depend on the inertials redone on model `m`: kinematics (body
+    COM frames xipos / ximat come from body_ipos / body_iquat), subtree COMs and c-frame
+    inertias (com_pos), the joint-space inertia qM (crb, armature included), c-frame
+    velocities (com_vel), bias forces (rne): everything the controller reads."""
+    return mjx.rne(m, mjx.com_vel(m, mjx.crb(m, mjx.com_pos(m, mjx.kinematics(m, d)))))
+
+
 def apply_scenario_mj(m, scenario: Scenario, idx: ModelIndex, landing_heel_x: float):
     """The same edit on a copy of a CPU `mujoco.MjModel` (rendering, MuJoCo C checks)."""
-    import copy
 
     import numpy as np
 
-    out = copy.deepcopy(m)
+    out = bodies.apply_mj(m, idx.body_models, int(round(float(scenario.body_model))))
     center, half = obstacle_box(scenario, landing_heel_x)
     g = idx.obstacle_geom
     out.geom_pos[g] = np.asarray(center)

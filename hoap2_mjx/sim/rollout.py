@@ -286,9 +286,13 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
     dtype = mx.opt.timestep.dtype
     if spec.iterations != mx.opt.iterations:
         mx = mx.replace(opt=mx.opt.replace(iterations=spec.iterations))
-    d_nom = nominal_state(mx, idx)
-    plan = wbc.make_plan(mx, d_nom, idx, params, tables)
-    plant = scen.apply_scenario(mx, scenario, idx, plan.landing_heel_x)
+    # the obstacle sits at the nominal landing heel (kinematic: the same for every body model);
+    # the plan is the controller's, computed on its model (the plant's body, or the nominal one)
+    heel = wbc.landing_heel_x(nominal_state(mx, idx), idx, params.step)
+    plant = scen.apply_scenario(mx, scenario, idx, heel)
+    ctrl = scen.controller_model(mx, plant, scenario, idx, heel, spec.opts.controller_model)
+    d_nom = nominal_state(ctrl, idx)
+    plan = wbc.make_plan(ctrl, d_nom, idx, params, tables)
     template = mjx.make_data(plant)
     torso_z0 = d_nom.xpos[idx.torso_body, 2]
     dt = plant.opt.timestep
@@ -303,7 +307,8 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         d = mjx.fwd_position(plant, d)
         d = mjx.fwd_velocity(plant, d)
         det = carry.det
-        cmd = wbc.control(plant, d, idx, tables, params, plan, det.touched, det.t_td, spec.opts)
+        d_ctrl = d if ctrl is plant else scen.inertial_state(ctrl, d)
+        cmd = wbc.control(ctrl, d_ctrl, idx, tables, params, plan, det.touched, det.t_td, spec.opts)
         d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
         d1 = mjx.fwd_acceleration(plant, d1)
         d1 = mjx.solve(plant, d1)
@@ -405,8 +410,9 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
     """Per-rollout metrics from the final carry (all scalars)."""
     # kinematics and CoM velocities only (all `centroidal` and the sole sites read): no
     # collision, constraint or solve stages to trace and compile for the end-of-run metrics
-    d = kinematic_state(mx, final.qpos, final.qvel)
-    c = dynamics.centroidal(mx, d, idx, tables)
+    plant = scen.apply_scenario(mx, scenario, idx, plan.landing_heel_x)  # the true body's CoM
+    d = kinematic_state(plant, final.qpos, final.qvel)
+    c = dynamics.centroidal(plant, d, idx, tables)
     feet = d.site_xpos[idx.sole_site]
     R = d.site_xmat[idx.sole_site]
     dcm = c.com + plan.dcm.T_X * c.com_vel
