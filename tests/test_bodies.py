@@ -20,6 +20,7 @@ from mujoco import mjx
 from hoap2_mjx.plant import bodies as B
 from hoap2_mjx.plant import dynamics as D
 from hoap2_mjx.plant import mixed as X
+from hoap2_mjx.plant import model
 from hoap2_mjx.plant import scenario as S
 
 # authors_model.yaml: summary.total_mass_kg; links ROOT mass, com_project_frame, inertia;
@@ -40,7 +41,7 @@ F32_TOL = 2e-6  # MJX float32 against MuJoCo C float64, entries of O(0.01-1)
 @pytest.fixture(scope="module")
 def compiled():
     """MuJoCo's compile of every body model (MjModel per name)."""
-    return {n: B.compile_set(B.default_spec, n) for n in B.BODY_MODELS}
+    return {n: B.compile_set(model.spec, n) for n in B.BODY_MODELS}
 
 
 def _zero_pose(m):
@@ -72,7 +73,7 @@ def test_total_masses(compiled):
         assert abs(compiled[name].body_mass.sum() - AUTHORS_TOTAL_MASS) < MASS_TOL + hands
     assert abs(compiled["webots"].body_mass.sum() - WEBOTS_TOTAL_MASS) < 1e-4
     # and the table written into mjx.Model carries the same masses
-    tab = B.table()
+    tab = B.table(model.spec)
     for k, name in enumerate(tab.names):
         np.testing.assert_allclose(tab.fields["body_mass"][k], compiled[name].body_mass, rtol=1e-6)
 

@@ -143,12 +143,6 @@ def compile_set(spec_factory, name: str) -> mujoco.MjModel:
     return spec.compile()
 
 
-def default_spec() -> mujoco.MjSpec:
-    from hoap2_mjx.plant import model
-
-    return mujoco.MjSpec.from_file(model.asset_path())
-
-
 @dataclasses.dataclass(frozen=True)
 class BodyModelTable:
     """The mjx.Model array fields that differ between body models, stacked (K, ...) (NumPy;
@@ -171,8 +165,9 @@ def _leaves(mx: mjx.Model) -> dict[str, np.ndarray]:
     return out
 
 
-def table(spec_factory=default_spec, names: tuple[str, ...] = BODY_MODELS) -> BodyModelTable:
-    """Compile every body model and keep the array fields that differ (host side, ~0.1 s)."""
+def table(spec_factory, names: tuple[str, ...] = BODY_MODELS) -> BodyModelTable:
+    """Compile every body model from `spec_factory()` (a fresh MjSpec of the scene, e.g.
+    model.spec) and keep the array fields that differ (host side, ~0.2 s)."""
     leaves = [_leaves(mjx.put_model(compile_set(spec_factory, n), impl="jax")) for n in names]
     fields = {}
     for k in leaves[0]:

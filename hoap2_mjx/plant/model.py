@@ -15,6 +15,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from hoap2_mjx.plant import bodies
+
 ASSET = "hoap2.xml"
 N_JOINTS = 25
 LEFT, RIGHT = 0, 1  # foot order everywhere: (left = stance, right = swing)
@@ -39,6 +41,11 @@ FALL_SITE_RADIUS = (0.0,) * 8 + (0.022, 0.022, 0.0, 0.0, 0.038)
 
 def asset_path() -> str:
     return str(resources.files("hoap2_mjx") / "assets" / ASSET)
+
+
+def spec() -> mujoco.MjSpec:
+    """A fresh `mujoco.MjSpec` of the default scene (to edit and compile)."""
+    return mujoco.MjSpec.from_file(asset_path())
 
 
 def load() -> mujoco.MjModel:
@@ -79,13 +86,12 @@ class ModelIndex:
     sole_half_extent: np.ndarray  # (2,) x, y half-size of the sphere-grid rectangle, centred on the sole site
     stand_qpos: np.ndarray  # (nq,)
     # the inertial sets a scenario's `body_model` picks (bodies.BODY_MODELS), stacked per field
-    body_models: "bodies.BodyModelTable" = dataclasses.field(default=None, repr=False)
+    body_models: bodies.BodyModelTable = dataclasses.field(default=None, repr=False)
 
 
 def index(m: mujoco.MjModel, spec_factory=None) -> ModelIndex:
     """Resolve every name the controller and the metrics need; compile the body models from
-    `spec_factory` (default: the packaged MJCF), which must describe the same tree as `m`."""
-    from hoap2_mjx.plant import bodies
+    `spec_factory` (default: `spec`, the packaged MJCF), which must describe the same tree as `m`."""
     jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
     hinge_names = [m.joint(j).name for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
     assert len(hinge_names) == N_JOINTS, hinge_names
@@ -125,13 +131,11 @@ def index(m: mujoco.MjModel, spec_factory=None) -> ModelIndex:
                               for n in hinge_names]),
         sole_half_extent=half,
         stand_qpos=m.key_qpos[key].copy(),
-        body_models=_body_models(m, spec_factory or bodies.default_spec),
+        body_models=_body_models(m, spec_factory or spec),
     )
 
 
-def _body_models(m: mujoco.MjModel, spec_factory):
-    from hoap2_mjx.plant import bodies
-
+def _body_models(m: mujoco.MjModel, spec_factory) -> bodies.BodyModelTable:
     tab = bodies.table(spec_factory)
     if tab.fields["body_mass"].shape[1] != m.nbody:
         raise ValueError(f"the body models have {tab.fields['body_mass'].shape[1]} bodies, "
