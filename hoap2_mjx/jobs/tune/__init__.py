@@ -99,7 +99,7 @@ loop is chaotic: the loss changes by ~0.5 % between two XLA compilations of the 
 FD at h = 1e-3…1e-1 disagree with each other in sign, per-case gradient norms reach 1e2–1e9.
 Hence the defaults: log1p of each case's cost, per-case masking of non-finite gradients, global
 norm clipping before Adam, a per-case clip (``case_clip_norm``, 0.1 in the shipped configs;
-0 = off), and the "best" iterate. Measured on the GPU study (README "Tuning the schedule"): the
+0 = off), and the "best" iterate. Measured on the GPU study (docs/tuning.md): the
 smoothed gates make training rollouts optimistic (survival 0.59 at tau = 5 ms vs 0.34 at tau = 0
 for the same schedule and scenarios), and the surrogate loss does not rank schedules by held-out
 survival (CMA-ES: higher loss, higher survival).
