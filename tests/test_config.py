@@ -189,13 +189,10 @@ def test_cop_margin_none_and_raa_axes():
     assert parse_config({"options": {"cop_margin": 0}}).options.cop_margin == 0.0
 
 
-def test_load_by_name_and_packaged_copies_match_the_repo():
+def test_load_by_name_equals_load_by_path():
     assert config.packaged_configs() == sorted(PAPER_CONFIGS)
     for name in PAPER_CONFIGS:
-        repo_file = REPO / "configs" / f"{name}.toml"
-        pkg_file = REPO / "hoap2_mjx" / "configs" / f"{name}.toml"
-        assert pkg_file.read_text() == repo_file.read_text(), f"hoap2_mjx/configs/{name}.toml is stale"
-        assert load_config(name) == load_config(repo_file)
+        assert load_config(name) == load_config(REPO / "configs" / f"{name}.toml")
     assert config.default_config().params == load_config("paper_obstacle").params
     assert config.default_config().scenario == load_config("paper_obstacle").scenario
 

@@ -151,15 +151,22 @@ def test_one_constraints_table_for_every_kind_and_defaults_pass():
     tune_config.parse_tune_config(TUNE, "ok.toml")
 
 
-def test_packaged_files_of_every_kind_load_by_name_and_match_the_repo():
-    for name in tune_config.schema.packaged("tune_configs"):
-        assert (REPO / "hoap2_mjx" / "tune_configs" / f"{name}.toml").read_text() == \
-            (REPO / "configs" / f"{name}.toml").read_text(), f"hoap2_mjx/tune_configs/{name}.toml is stale"
+def test_packaged_files_of_every_kind_load_by_name():
+    tune_names = tune_config.schema.packaged("configs", with_table="scenarios")
+    assert tune_names and not set(tune_names) & set(config.packaged_configs())
+    for name in tune_names:
         assert tune_config.load_tune_config(name).name == name
     for name in schema.packaged("sweeps", without_table="variants"):  # (fidelity studies share the folder)
-        assert (REPO / "hoap2_mjx" / "sweeps" / f"{name}.toml").read_text() == \
-            (REPO / "sweeps" / f"{name}.toml").read_text(), f"hoap2_mjx/sweeps/{name}.toml is stale"
         sweep_config.load_sweep(name)
+
+
+def test_top_level_configs_and_sweeps_are_the_package_folders():
+    """One copy of each packaged TOML: the repository's configs/ and sweeps/ are links to the
+    package data, so a path and a bare name load the same file."""
+    for top, pkg in (("configs", "configs"), ("sweeps", "sweeps")):
+        assert (REPO / top).resolve() == (REPO / "hoap2_mjx" / pkg).resolve(), top
+    assert (REPO / "configs" / "tune_default.toml").resolve() == \
+        tune_config.schema.resolve("tune_default", "configs", "tune config").resolve()
 
 
 def test_reference_covers_every_file_kind_and_every_row():

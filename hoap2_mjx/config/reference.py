@@ -255,7 +255,7 @@ def config_reference_markdown() -> str:
                      f"| {cell(unit)} | {cell(doc)} |")
     lines += ["", "## Tune files", "",
               "A tune file (`configs/tune_*.toml`, packaged: "
-              + ", ".join(sweep_config.schema.packaged("tune_configs"))
+              + ", ".join(sweep_config.schema.packaged("configs", with_table="scenarios"))
               + ") tunes schedule fields through the simulation; load one with "
               "`hoap2_mjx.jobs.tune.load_tune_config`. Absent [weights]: tune.DEFAULT_WEIGHTS; a "
               "[weights] table sets the listed terms, the others are 0.", "",

@@ -240,8 +240,9 @@ def _scenario_of(values: dict) -> Scenario:
 
 
 def packaged_configs() -> list[str]:
-    """Names of the configs shipped with the package (load_config(name) loads them)."""
-    return schema.packaged("configs")
+    """Names of the run configs shipped with the package (load_config(name) loads them; the tune
+    files beside them have a [scenarios] table)."""
+    return schema.packaged("configs", without_table="scenarios")
 
 
 def resolve(path: str | Path, rel_to: Path | None = None) -> Path:

@@ -310,14 +310,17 @@ def read_toml(path: Path, source: str) -> dict:
         raise ConfigError(f"{source}: invalid TOML: {e}".replace("\n", " ")) from None
 
 
-def packaged(folder: str, without_table: str | None = None) -> list[str]:
-    """Names of the TOML files shipped in hoap2_mjx/<folder> (`without_table`: leave out the
-    files that have this top-level table, another file kind sharing the folder)."""
+def packaged(folder: str, without_table: str | None = None, with_table: str | None = None) -> list[str]:
+    """Names of the TOML files shipped in hoap2_mjx/<folder>; two file kinds share a folder, so
+    `without_table` / `with_table` keep the files without / with this top-level table."""
     from importlib import resources
+
+    def keep(tables: dict) -> bool:
+        return (without_table is None or without_table not in tables) and (with_table is None or with_table in tables)
 
     d = resources.files("hoap2_mjx") / folder
     return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".toml")
-                  and (without_table is None or without_table not in tomllib.loads(p.read_text(encoding="utf-8"))))
+                  and keep(tomllib.loads(p.read_text(encoding="utf-8"))))
 
 
 def resolve(path: str | Path, folder: str, kind: str, rel_to: Path | None = None) -> Path:

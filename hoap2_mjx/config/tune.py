@@ -403,7 +403,7 @@ def earliest_touchdown(run: RunConfig, scenarios: Mapping[str, tuple[float, floa
 
 def load_tune_config(path: str | Path, *, dt: float = DEFAULT_DT) -> TuneConfig:
     """Load a tune config from a path, or a packaged one by bare name ("tune_default")."""
-    p = schema.resolve(path, "tune_configs", "tune config")
+    p = schema.resolve(path, "configs", "tune config")
     return parse_tune_config(schema.read_toml(p, str(path)), str(path), rel_to=p.parent,
                              default_name=p.stem, dt=dt)
 
