@@ -31,6 +31,7 @@ import click
 # render first: it sets MUJOCO_GL before mujoco is imported. (The package's __init__ keeps
 # mujoco.mjx's "Failed to import warp" message off the terminal.)
 from hoap2_mjx.outputs import render  # noqa: I001  (first: sets MUJOCO_GL)
+from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.plant import model as model_lib
 
 EXIT_RENDER_UNAVAILABLE = 3
@@ -104,7 +105,7 @@ def model_cmd(out_dir: Path, width: int, height: int, camera: str) -> None:
     s = model_lib.summary(m)
     click.echo(format_summary(s))
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    write_json(out_dir / "summary.json", s)
     click.echo(f"wrote {out_dir / 'summary.json'}")
     try:
         png = render.snapshot(m, model_lib.index(m).stand_qpos, out_dir / "stand.png",
@@ -366,7 +367,6 @@ def tune_bench_grad_cmd(config: str, batch: int | None, repeats: int, full_tape:
     """Time one gradient step (with the config's forward split) vs one forward call (the
     rollout-cost factor), on the card it names; bench_grad.json."""
     from hoap2_mjx.jobs import tune
-    from hoap2_mjx.sim.engine import write_json
 
     res = _tune_jobs(lambda: tune.bench_grad_step(config, batch=batch, repeats=repeats, log=click.echo,
                                                   full_tape=full_tape))
@@ -389,7 +389,6 @@ def bench_cmd(batches, steps, solver, priority, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
-    from hoap2_mjx.sim.engine import write_json
 
     res = bench.run_bench(batches, steps, log=click.echo,
                           opts=ControllerOptions(solver=solver, priority=priority))
@@ -409,7 +408,6 @@ def bench_cmd(batches, steps, solver, priority, out_dir) -> None:
 def trace_cmd(batch, steps, grad_batch, grad_steps, out_dir) -> None:
     """Device time per stage of a closed-loop step from a profiler trace; gpu_trace.json."""
     from hoap2_mjx.jobs import gpu_trace
-    from hoap2_mjx.sim.engine import write_json
 
     res = gpu_trace.run_trace(batch, steps, grad_batch=grad_batch, grad_steps=grad_steps, log=click.echo)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -425,7 +423,6 @@ def trace_cmd(batch, steps, grad_batch, grad_steps, out_dir) -> None:
 def profile_cmd(batch, repeats, out_dir) -> None:
     """Per-stage cost of one closed-loop tick by ablation, vs bare mjx.step; stage_profile.json."""
     from hoap2_mjx.jobs import stage_profile
-    from hoap2_mjx.sim.engine import write_json
 
     res = stage_profile.run_profile(batch, repeats, log=click.echo)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
+
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
+import xarray as xr
 
 from hoap2_mjx.outputs import plots, signals_io
 
@@ -185,3 +188,26 @@ def test_damper_diagnostics_figure_and_summary_block(tmp_path):
     assert block["delta_omega_at_touchdown_rad_s"]["arms"] == pytest.approx([0.3] * 3)
     path = plots.damper_diagnostics([("run", met)], sm.DOMEGA_GROUPS, limits, tmp_path / "d.png")
     assert path.stat().st_size > 10_000
+
+
+def test_json_writer_is_strict_with_null_for_non_finite(tmp_path):
+    """The one JSON writer: NaN/inf become null (strict JSON any tool reads), arrays become lists."""
+    from hoap2_mjx.outputs.json_io import write_json
+
+    p = write_json(tmp_path / "x.json", {"a": float("nan"), "b": [np.float32(1.5), np.inf],
+                                         "c": np.arange(3), "d": {"e": -np.inf}})
+    text = p.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"a": None, "b": [1.5, None], "c": [0, 1, 2], "d": {"e": None}}
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_map_axis_labels_take_the_unit_from_the_results():
+    from hoap2_mjx.outputs.maps import axis_label
+
+    da = xr.DataArray(np.zeros((2, 2)), coords={"descent": [0.06, 0.07], "friction": [0.6, 1.0]},
+                      dims=("descent", "friction"))
+    da["descent"].attrs["units"] = "s"
+    da["friction"].attrs["units"] = "-"
+    assert axis_label(da, "descent") == "swing descent time (s)"
+    assert axis_label(da, "friction") == "friction"

@@ -14,6 +14,7 @@ import hashlib
 import json
 from collections.abc import Mapping
 from pathlib import Path
+import typing
 from typing import Any, Literal
 
 from hoap2_mjx.sim import cases
@@ -25,18 +26,18 @@ from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.config.schema import fail
 
-# Default bounds of the tunable schedule fields (a config may give its own, inside the
-# physical constraints of config.CONSTRAINTS).
+# Default bounds of the tunable schedule fields, in each field's unit (docs/config_reference.md;
+# a config may give its own, inside the physical constraints of config.CONSTRAINTS).
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
-    "D_omega": (0.0, 300.0),            # 1/s
-    "damper_delay": (0.0, 0.05),        # s
-    "damper_duration": (0.005, 0.2),    # s
-    "K_X_impact": (0.5, 100.0),         # 1/s
-    "K_oB_impact": (1.0, 300.0),        # 1/s²
-    "K_wB_impact": (1.0, 300.0),        # 1/s
-    "recovery_duration": (0.1, 1.0),    # s
-    "impact_duration": (0.0, 0.1),      # s
-    "D_theta": (0.0, 300.0),            # 1/s
+    "D_omega": (0.0, 300.0),
+    "damper_delay": (0.0, 0.05),
+    "damper_duration": (0.005, 0.2),
+    "K_X_impact": (0.5, 100.0),
+    "K_oB_impact": (1.0, 300.0),
+    "K_wB_impact": (1.0, 300.0),
+    "recovery_duration": (0.1, 1.0),
+    "impact_duration": (0.0, 0.1),
+    "D_theta": (0.0, 300.0),
 }
 NOT_TUNABLE = ("tau",)  # the gate temperature is set by the tune config, not learnt
 # Schedule fields that act before the latched touchdown (schedule.gains_at: the pre-touchdown
@@ -46,9 +47,13 @@ NOT_TUNABLE = ("tau",)  # the gate temperature is set by the tune config, not le
 PRE_TOUCHDOWN_FIELDS = ("K_X_pre", "K_oB_stiff", "K_wB_stiff", "t_compliant", "K_oB_swing", "K_wB_swing",
                         "D_theta")
 MIN_TAU_STEPS = 3  # tuning uses tau >= 3 dt (DESIGN §6.12; constraints row "3*dt")
-TRANSFORMS = ("none", "log1p")  # φ of each case's weighted cost ([objective] transform)
-ESTIMATORS = ("first_order", "zeroth_order", "blend")  # [objective] estimator
-METHODS = ("gradient", "blend", "cma", "random", "cma_gradient")  # [race] methods
+# The option names, written once as the types the tune file is parsed with (tuples derived).
+Transform = Literal["none", "log1p"]  # φ of each case's weighted cost ([objective] transform)
+Estimator = Literal["first_order", "zeroth_order", "blend"]  # [objective] estimator
+Method = Literal["gradient", "blend", "cma", "random", "cma_gradient"]  # [race] methods
+TRANSFORMS: tuple[str, ...] = typing.get_args(Transform)
+ESTIMATORS: tuple[str, ...] = typing.get_args(Estimator)
+METHODS: tuple[str, ...] = typing.get_args(Method)
 DEFAULT_WEIGHTS = {"tilt": 1.0, "height": 1.0, "lC_post": 1.0, "dcm_err": 10.0, "cop": 10.0,
                    "torque": 1e-5, "arm": 0.01, "fall": 0.0}
 # [scenarios] when the table is absent: case key -> [lo, hi] (lo = hi: fixed)
@@ -110,12 +115,12 @@ WeightsSection = dataclasses.make_dataclass(  # one weight per cost term (absent
 
 @dataclasses.dataclass(frozen=True)
 class ObjectiveSection:
-    transform: Literal["none", "log1p"] = "none"  # φ of each case's weighted cost
+    transform: Transform = "none"  # φ of each case's weighted cost
     mask_nonfinite: bool = True     # leave non-finite cases out of the mean and its gradient
     case_clip_norm: float = 0.0     # > 0: per-case gradient-norm clip before the mean (0 = off)
     grad_from: float = 0.0          # s: forward without a tape up to here (<= earliest touchdown)
     window: float = 0.0             # s: truncated backprop, stop-gradient through the state every window (0 = off)
-    estimator: Literal["first_order", "zeroth_order", "blend"] = "first_order"
+    estimator: Estimator = "first_order"
     sigma: float = 0.3              # Gaussian-smoothing scale in u (zeroth order)
     n_pairs: int = 2                # antithetic pairs per case (zeroth order)
     directions: Literal["gaussian", "orthogonal"] = "orthogonal"  # per case: iid or orthogonal blocks
@@ -147,7 +152,7 @@ class BaselineSection:
 class RaceSection:
     """`tune race`: every method gets the same device seconds (compiled calls, compile excluded)."""
 
-    methods: list[Literal["gradient", "blend", "cma", "random", "cma_gradient"]] = dataclasses.field(
+    methods: list[Method] = dataclasses.field(
         default_factory=lambda: list(METHODS))
     seeds: int = 3                  # runs per method (seeds 0 .. seeds-1 of the method's RNG)
     budget_s: float = 60.0          # device seconds per run (training calls only)

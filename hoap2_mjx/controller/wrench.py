@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from hoap2_mjx.plant.precision import solve_precision
+from hoap2_mjx.controller.dcm import G
 from hoap2_mjx.controller.tasks import chol_solve
 
 ArrayLike = jax.typing.ArrayLike
@@ -125,7 +126,7 @@ def distribute(
     return jnp.matmul(CW.T, y, precision=solve_precision())
 
 
-def gravity_wrench(M: ArrayLike, g: ArrayLike = 9.81) -> Array:
+def gravity_wrench(M: ArrayLike, g: ArrayLike = G) -> Array:
     """G = (0, 0, +M g, 0, 0, 0): the paper's gravity term moved to the right-hand side,
     so that Σ f_k = ṗ_ref + M g e_z (DESIGN §6.7). Returns (6,)."""
     M = jnp.asarray(M, dtype=float)

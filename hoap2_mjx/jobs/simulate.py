@@ -15,7 +15,8 @@ import numpy as np
 from hoap2_mjx.outputs import plots, render, signals_io
 from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.config import RunConfig
-from hoap2_mjx.sim.engine import Engine, provenance, to_numpy, write_json
+from hoap2_mjx.outputs.json_io import write_json
+from hoap2_mjx.sim.engine import Engine, provenance, to_numpy
 from hoap2_mjx.sim.rollout import DOMEGA_GROUPS, MOTOR_GROUPS
 
 

@@ -89,7 +89,7 @@ def _tick(mx, d, idx, tables, prm, plan, touched, t_td, opts):
 if __name__ == "__main__":  # python -m hoap2_mjx.jobs.stage_profile [batch]  (or: hoap2-mjx profile)
     import sys
 
-    from hoap2_mjx.sim.engine import write_json
+    from hoap2_mjx.outputs.json_io import write_json
 
     out = run_profile(int(sys.argv[1]) if len(sys.argv) > 1 else 8192)
     write_json(sys.argv[2] if len(sys.argv) > 2 else "stage_profile.json", out)

@@ -22,7 +22,9 @@ import xarray as xr
 from hoap2_mjx.sim import batch, cases
 from hoap2_mjx.config import schema
 from hoap2_mjx.config import ConfigError
-from hoap2_mjx.sim.engine import Engine, provenance, write_json
+from hoap2_mjx.config.reference import FIELD_DOCS
+from hoap2_mjx.outputs.json_io import write_json
+from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.config.sweep import Axis, SweepSpec, load_sweep, parse_sweep
 
 __all__ = ["Axis", "Engine", "SweepSpec", "assemble", "cell_inputs", "chunk_function", "load_sweep",
@@ -137,6 +139,8 @@ def assemble(sw: SweepSpec, out: Path) -> Path:
             v = v.astype(np.int32)
         data[m] = (dims, v)
     ds = xr.Dataset(data, coords=coords)
+    for a in sw.axes:  # the unit of each axis, from the one table of units (the config reference)
+        ds[a.name].attrs["units"] = FIELD_DOCS[a.key][0] if a.key in FIELD_DOCS else "-"
     ds.attrs.update({"sweep_name": sw.name, "sweep_file": sw.text,
                      "axis_keys": json.dumps({a.name: a.key for a in sw.axes}),
                      "schedules": json.dumps({n: schema.plain(s) for n, s in sw.schedules}),

@@ -18,11 +18,19 @@ import numpy as np  # noqa: E402
 import xarray as xr  # noqa: E402
 
 PAPER_POINT = {"obstacle_height": 0.02, "descent": 0.09}  # Table 2: 0.02 m, impact 1.045 m/s
-LABELS = {"obstacle_height": "obstacle height (m)", "descent": "swing descent time (s)",
-          "D_omega": "D_ω (1/s)", "damper_duration": "damper duration (s)",
-          "damper_delay": "damper delay (s)", "K_X_impact": "post-impact K_X (1/s)",
-          "friction": "friction", "contact_timeconst": "contact time constant (s)",
-          "obstacle_offset": "obstacle rear edge − heel (m)", "apex": "swing apex (m)"}
+# Axis names for the plots; the unit comes from the results (each axis coordinate's "units"
+# attribute, written by the sweep from the config reference).
+LABELS = {"obstacle_height": "obstacle height", "descent": "swing descent time",
+          "D_omega": "D_ω", "damper_duration": "damper duration",
+          "damper_delay": "damper delay", "K_X_impact": "post-impact K_X",
+          "friction": "friction", "contact_timeconst": "contact time constant",
+          "obstacle_offset": "obstacle rear edge − heel", "apex": "swing apex"}
+
+
+def axis_label(da: xr.DataArray, name: str) -> str:
+    """`LABELS[name] (unit)`, the unit from the coordinate's "units" attribute (none for "-")."""
+    unit = da[name].attrs.get("units", "-") if name in da.coords else "-"
+    return LABELS.get(name, name) + ("" if unit in ("", "-") else f" ({unit})")
 
 
 def parse_select(items) -> dict:
@@ -64,8 +72,8 @@ def _panel(ax, da, x, y, vmin, vmax, cmap, title, speed=None):
         ax.plot([px], [py], marker="*", ms=14, mfc="w", mec="k", ls="none", label="paper (Table 2)")
         ax.legend(loc="upper right", fontsize=7)
     ax.set_title(title)
-    ax.set_xlabel(LABELS.get(x, x))
-    ax.set_ylabel(LABELS.get(y, y))
+    ax.set_xlabel(axis_label(da, x))
+    ax.set_ylabel(axis_label(da, y))
     return im
 
 

@@ -22,7 +22,7 @@ from hoap2_mjx.jobs.tune.figures import plot_compare
 from hoap2_mjx.jobs.tune.objective import (Context, engine, heldout_set, make_context, population_fn,
                                       training_set)
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
-from hoap2_mjx.jobs.tune.files import write_json_clean
+from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, train
 
 
@@ -163,7 +163,7 @@ def compare_rollout_budget(cfg_path: TuneConfig | str | Path, out_dir: str | Pat
     result = {"budget_rollouts": budget, "grad_rollout_factor_used": cfg.baseline.grad_rollout_factor,
               "grad_rollout_factor_measured": measured_factor, "heldout_n": cfg.heldout.n,
               "heldout_survival_base": ev_base, "table": table, "curves": curves, "search_s": search_s}
-    write_json_clean(out / "compare.json", result)
+    write_json(out / "compare.json", result)
     md = ["| method | rollouts spent | best training loss | held-out survival |", "|---|---|---|---|",
           f"| base schedule | 0 | - | {ev_base:.3f} |"]
     fmt = lambda x: "-" if x is None else format(x, ".4g")

@@ -1,6 +1,6 @@
 """The tuner's output files (host side, impure: writes files): the tuned schedule as a run
-config TOML that `load_config` accepts (`write_tuned_schedule`, `toml_dumps`), and JSON with
-non-finite floats as null (`write_json_clean`); both written atomically (tmp + rename).
+config TOML that `load_config` accepts (`write_tuned_schedule`, `toml_dumps`), written
+atomically (tmp + rename). JSON files: `hoap2_mjx.outputs.json_io.write_json`.
 """
 
 from __future__ import annotations
@@ -79,24 +79,5 @@ def write_tuned_schedule(path: str | Path, cfg: TuneConfig, u: Mapping, note: st
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     parse_config(tomllib.loads(text), str(path))  # never write a file load_config would refuse
-    os.replace(tmp, path)
-    return path
-
-
-def write_json_clean(path: Path, obj) -> Path:
-    """JSON of obj with non-finite floats as null, written atomically (tmp + rename)."""
-    from hoap2_mjx.sim.engine import json_default
-
-    def clean(o):
-        if isinstance(o, float) and not math.isfinite(o):
-            return None
-        if isinstance(o, Mapping):
-            return {k: clean(v) for k, v in o.items()}
-        if isinstance(o, (list, tuple)):
-            return [clean(v) for v in o]
-        return o
-
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(clean(json.loads(json.dumps(obj, default=json_default))), indent=2))
     os.replace(tmp, path)
     return path

@@ -45,7 +45,8 @@ from hoap2_mjx.jobs.tune.figures import plot_race
 from hoap2_mjx.jobs.tune.objective import (case_losses_fn, engine, heldout_set, make_context, training_set,
                                            validation_set, value_and_grad_fn)
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
-from hoap2_mjx.jobs.tune.files import write_json_clean, write_tuned_schedule
+from hoap2_mjx.jobs.tune.files import write_tuned_schedule
+from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, forward_context, make_optimizer
 
 RACE_DIR = "race"
@@ -312,7 +313,7 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
                 curve.append({"mark_s": v["mark_s"], "spent_s": v["spent_s"], "test_survival": judge(sel["x"])})
             rec["curve"] = curve
             rec.update(digest=cfg.digest(), device=device, selection=SELECTION)
-            write_json_clean(path, rec)
+            write_json(path, rec)
             log(f"race: {method} seed {seed}: {rec['calls']} calls, {rec['spent_s']:.1f} device s, "
                 f"validation {rec['selected']['survival']:.3f}, test {s:.3f}")
             results.append(rec)
@@ -340,7 +341,7 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
            "train_batch": cfg.train.batch, "train_n": len(train_b), "test_base": base,
            "test_base_wilson95": wilson(kb, len(test)), "warm_up": warm, "table": table,
            "grad_rollout_factor_measured": measured_factor, "runs": [f"{r['method']}_s{r['seed']}" for r in results]}
-    write_json_clean(out / "compare.json", res)
+    write_json(out / "compare.json", res)
     md = [f"Device: {device}. Budget: {cfg.race.budget_s:g} device seconds of compiled training calls per run "
           f"(compile excluded), {cfg.race.seeds} seeds per method; calls score {cfg.train.batch} of "
           f"{len(train_b)} training scenarios; selection by validation ({len(val)} scenarios, tau = 0, "

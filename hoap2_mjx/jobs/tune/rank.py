@@ -32,7 +32,7 @@ from hoap2_mjx.config.tune import TuneConfig, as_config
 from hoap2_mjx.sim import metrics
 from hoap2_mjx.jobs.tune.objective import case_losses_fn, engine, make_context, training_set
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN, init_params, to_vector
-from hoap2_mjx.jobs.tune.files import write_json_clean
+from hoap2_mjx.outputs.json_io import write_json
 
 FALL_WEIGHTS = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
 
@@ -137,7 +137,7 @@ def rank_agreement(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, sc
            "rho_upright_vs_survival": spearman(upright, surv),
            "per_schedule": {"x": X.tolist(), "survival": surv.tolist(),
                             **{f"loss_{k}": v.tolist() for k, v in losses.items()}}}
-    write_json_clean(out / "rank.json", res)
+    write_json(out / "rank.json", res)
     _plot(losses, surv, rho, out / "rank.png", f"{res['device']}: {schedules} schedules x {n} scenarios")
     log("rank: " + ", ".join(f"{k} rho {v['rho']:.3f}" for k, v in rho.items()))
     return res

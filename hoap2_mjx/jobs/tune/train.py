@@ -31,7 +31,8 @@ from hoap2_mjx.jobs.tune.figures import plot_heldout_map, plot_learning_curves
 from hoap2_mjx.jobs.tune.estimators import estimate
 from hoap2_mjx.jobs.tune.objective import (Context, cache_size, engine, f32_tree, heldout_set, make_context, traces,
                                       training_set, validation_set, value_and_grad_fn)
-from hoap2_mjx.jobs.tune.files import write_json_clean, write_tuned_schedule
+from hoap2_mjx.jobs.tune.files import write_tuned_schedule
+from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.jobs.tune.params import apply, bounded, init_params
 
 CHECKPOINT = "checkpoint.npz"
@@ -341,7 +342,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
         return summary
 
     u_sel, step_sel = select_params(cfg, state)
-    write_json_clean(out / "history.json", {"config": cfg.raw, "digest": cfg.digest(),
+    write_json(out / "history.json", {"config": cfg.raw, "digest": cfg.digest(),
                                        "grad_rollout_factor": cfg.baseline.grad_rollout_factor,
                                        "nan_skips": state.nan_skips, "history": state.history,
                                        "validation": state.validation, "stopped": state.stopped,
@@ -367,17 +368,17 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
             "fall": dataclasses.asdict(cfg.run.fall), "scenarios": ho.to_dict(),
             "before": {"label": f"base schedule ({cfg.base})", **ev["before"]},
             "after": {"label": f"tuned ({TUNED})", **ev["after"]}}
-        write_json_clean(out / "heldout.json", heldout)
+        write_json(out / "heldout.json", heldout)
         plot_heldout_map(heldout, out / "heldout_map.png")
         summary.update(heldout_survival_before=ev["before"]["survival"],
                        heldout_survival_after=ev["after"]["survival"], heldout_s=time.perf_counter() - t0)
         log(f"tune: held-out survival {ev['before']['survival']:.3f} (base) -> "
             f"{ev['after']['survival']:.3f} (tuned) on {cfg.heldout.n} scenarios")
     else:
-        write_json_clean(out / "heldout.json", {"n": 0, "skipped": "heldout.n = 0"})
+        write_json(out / "heldout.json", {"n": 0, "skipped": "heldout.n = 0"})
     from hoap2_mjx.sim.engine import provenance
 
     summary["run_config"] = cfg.run.to_dict()  # the base run with its options (solver, ...)
     summary["provenance"] = provenance()
-    write_json_clean(out / "summary.json", summary)
+    write_json(out / "summary.json", summary)
     return summary
