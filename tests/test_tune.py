@@ -438,3 +438,54 @@ def test_new_tune_keys_are_validated():
         assert key in msg and "\n" not in msg, (key, msg)
     ok = T.parse_tune_config({**base, "objective": {"grad_from": 0.5, "window": 0.1, "estimator": "blend"}}, "t.toml")
     assert ok.train_spec().grad_from == 500 and ok.train_spec().window == 100
+
+
+# --- the search loop, the budgets and the minibatch draw (host side, no compile) ---------------
+
+def test_search_keeps_the_first_best_and_stops_at_the_rollout_budget():
+    from hoap2_mjx.jobs.tune import search
+
+    x0 = np.zeros(2)
+    strat = search.random_strategy(x0, popsize=4, rng=np.random.default_rng(0))
+    seen = []
+
+    def score(U):
+        seen.append(U.copy())
+        return np.sum(U ** 2, axis=1), 0.0, 4 * 3  # 4 candidates x 3 cases
+
+    budget = search.RolloutBudget(50, per_generation=12)
+    loss, x = search.search(strat, score, budget, x0)
+    assert len(seen) == 4 and budget.spent == 48  # a fifth generation (60 > 50) does not fit
+    assert np.array_equal(seen[0][0], x0)  # the first candidate is the start ...
+    assert loss == 0.0 and np.array_equal(x, x0)  # ... and nothing beats its loss 0
+    assert all(np.all(np.abs(U[1:]) > 0) for U in seen)
+
+
+def test_device_seconds_budget_stops_before_a_call_that_would_overrun():
+    from hoap2_mjx.jobs.tune import search
+
+    clock = search.DeviceSeconds(1.0)
+    calls = 0
+    while clock.fits():
+        clock.add(0.3, 10)
+        calls += 1
+    assert calls == 3 and clock.rollouts == 30 and clock.spent == pytest.approx(0.9)
+
+
+def test_minibatch_draws_without_replacement_or_takes_all():
+    from hoap2_mjx.jobs.tune.objective import minibatch
+
+    class Rows:
+        def __init__(self, ids):
+            self.ids = np.asarray(ids)
+
+        def __len__(self):
+            return len(self.ids)
+
+        def take(self, idx):
+            return Rows(self.ids[idx])
+
+    rows = Rows(np.arange(10))
+    got = minibatch(rows, 4, np.random.default_rng(1)).ids
+    assert len(set(got)) == 4 and np.all(np.diff(got) > 0)
+    assert minibatch(rows, 10, np.random.default_rng(1)) is rows

@@ -35,13 +35,15 @@ their modules):
                load_tune_config (through the one config mechanism, `hoap2_mjx.config.schema`)
     params     the bounded sigmoid reparameterisation: init_params, bounded, apply, to/from_vector
     objective  training_set / heldout_set (`hoap2_mjx.sim.cases` sampled from [scenarios]), Context,
-               objective, objective_value_and_grad, the compiled value_and_grad_fn / population_fn
-               and TRACE_COUNT
+               objective, objective_value_and_grad, the compiled value_and_grad_fn / population_fn,
+               minibatch (the one minibatch draw) and TRACE_COUNT
     train      optimizer, TrainState, train_step, checkpoints, select_params, validate,
                evaluate (held-out, through `hoap2_mjx.sim.batch`), train
-    files      the output files: tuned-schedule TOML (a run config), JSON without non-finite floats
+    files      the tuned-schedule TOML (a run config)
     figures    learning curves, held-out survival map, comparison plot
-    baselines  cma_search, random_search, compare_rollout_budget (the pre-issue-13 comparison)
+    search     CMA-ES and random search in one loop within a budget (rollouts or device seconds),
+               population_losses (the one population evaluator)
+    baselines  cma_search, random_search, compare_rollout_budget (the equal-rollout comparison)
     estimators directions, zeroth_order, blend, estimate (first / zeroth order / blend)
     race       race (= compare: equal device seconds), wilson
     rank       rank_agreement, spearman

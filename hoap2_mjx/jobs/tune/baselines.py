@@ -1,6 +1,6 @@
-"""Gradient-free baselines (CMA-ES, random search) and the equal-budget comparison with the
-gradient run (host side, impure: NumPy RNG, timers, files). Candidates are scored by the pure,
-compiled `objective.population_fn`.
+"""Gradient-free baselines (CMA-ES, random search: `search`) at a rollout budget and the
+equal-rollout comparison with the gradient run (host side, impure: NumPy RNG, timers, files).
+Candidates are scored by `search.population_losses`.
 """
 
 from __future__ import annotations
@@ -12,86 +12,63 @@ from pathlib import Path
 from typing import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from hoap2_mjx.config import ConfigError
 from hoap2_mjx.config.tune import TuneConfig, as_config
 from hoap2_mjx.sim.cases import Cases
 from hoap2_mjx.jobs.tune.figures import plot_compare
-from hoap2_mjx.jobs.tune.objective import (Context, engine, heldout_set, make_context, population_fn,
-                                      training_set)
-from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
+from hoap2_mjx.jobs.tune import search
+from hoap2_mjx.jobs.tune.objective import Context, engine, heldout_set, make_context, training_set
+from hoap2_mjx.jobs.tune.params import apply, from_vector, init_params, to_vector
 from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, train
 
 
-def _population_losses(cfg, U: np.ndarray, batch: Cases, ctx: Context) -> np.ndarray:
-    """Losses of candidates U[λ, d] (u-space) on the batch; non-finite -> +inf (host side)."""
-    f = population_fn(ctx.spec)
-    Uj = {n: jnp.asarray(U[:, i], jnp.float32) for i, n in enumerate(cfg.params.names)}
-    loss, _ = f(Uj, batch, ctx)
-    loss = np.asarray(loss, np.float64)
-    return np.where(np.isfinite(loss), loss, np.inf)
+def _search(method: str, cfg: TuneConfig, budget_rollouts: float, batch: Cases | None, ctx: Context | None) -> dict:
+    """`search.search` of CMA-ES or random search on the full training set within a rollout
+    budget; trace: the best loss by rollouts spent (host side)."""
+    cfg = as_config(cfg)
+    batch = batch if batch is not None else training_set(cfg)
+    ctx = ctx or make_context(cfg, cfg.forward_spec(engine().dt), tau=cfg.tau_final)
+    x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
+    lam, n = cfg.baseline.popsize, len(batch)
+    strategy = (search.cma_strategy(x0, cfg.baseline.sigma0, lam, cfg.baseline.seed + 1) if method == "cma"
+                else search.random_strategy(x0, lam, np.random.default_rng(cfg.baseline.seed)))
+    budget = search.RolloutBudget(budget_rollouts, lam * n)
+    trace, timing = [], {"generations": 0, "wall_s": 0.0, "wall_rollouts": 0.0}
 
+    def score(U):
+        losses, dt = search.population_losses(cfg.params.names, U, batch, ctx)
+        if timing["generations"]:  # the first generation includes the compile
+            timing["wall_s"] += dt
+            timing["wall_rollouts"] += lam * n
+        timing["generations"] += 1
+        return losses, dt, lam * n
 
-def _track(best, U, losses, spent):
-    k = int(np.argmin(losses))
-    if losses[k] < best["loss"]:
-        best.update(loss=float(losses[k]), x=np.array(U[k]))
-    best["trace"].append({"rollouts": spent, "best_loss": best["loss"], "x": best["x"].tolist()})
+    def record(U, losses, best):
+        trace.append({"rollouts": budget.spent, "best_loss": best[0], "x": best[1].tolist()})
+
+    loss, x = search.search(strategy, score, budget, x0, record)
+    out = {"method": method, "budget": budget_rollouts, "spent": budget.spent, "loss": loss, "x": x.tolist(),
+           "trace": trace}
+    if method == "cma":
+        out.update(wall_s=timing["wall_s"], wall_rollouts=timing["wall_rollouts"])
+    return out
 
 
 def cma_search(cfg: TuneConfig, budget_rollouts: float, batch: Cases | None = None,
                ctx: Context | None = None) -> dict:
     """CMA-ES (pycma) in u-space from the base schedule, candidates scored on the full
     training set; stops when the next generation would exceed the rollout budget (host side)."""
-    import cma
-
-    cfg = as_config(cfg)
-    batch = batch if batch is not None else training_set(cfg)
-    ctx = ctx or make_context(cfg, cfg.forward_spec(engine().dt), tau=cfg.tau_final)
-    x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
-    es = cma.CMAEvolutionStrategy(x0, cfg.baseline.sigma0, {"popsize": cfg.baseline.popsize, "seed": cfg.baseline.seed + 1,
-                                                   "verbose": -9})
-    n = len(batch)
-    spent = 0.0
-    best = {"loss": np.inf, "x": x0, "trace": []}
-    wall, timed = 0.0, 0.0
-    while spent + cfg.baseline.popsize * n <= budget_rollouts + 1e-9:
-        U = np.asarray(es.ask())
-        t0 = time.perf_counter()
-        losses = _population_losses(cfg, U, batch, ctx)
-        if spent > 0:  # the first generation includes the compile
-            wall, timed = wall + time.perf_counter() - t0, timed + cfg.baseline.popsize * n
-        es.tell(list(U), [float(x) if np.isfinite(x) else 1e30 for x in losses])
-        spent += cfg.baseline.popsize * n
-        _track(best, U, losses, spent)
-    return {"method": "cma", "budget": budget_rollouts, "spent": spent, **best, "x": best["x"].tolist(),
-            "wall_s": wall, "wall_rollouts": timed}
+    return _search("cma", cfg, budget_rollouts, batch, ctx)
 
 
 def random_search(cfg: TuneConfig, budget_rollouts: float, batch: Cases | None = None,
                   ctx: Context | None = None) -> dict:
     """Uniform random search in the bounded box (first candidate: the base schedule), in groups
     of `baseline.popsize` (one compiled function with CMA-ES), within the budget (host side)."""
-    cfg = as_config(cfg)
-    batch = batch if batch is not None else training_set(cfg)
-    ctx = ctx or make_context(cfg, cfg.forward_spec(engine().dt), tau=cfg.tau_final)
-    rng = np.random.default_rng(cfg.baseline.seed)
-    x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
-    n, lam = len(batch), cfg.baseline.popsize
-    spent, first = 0.0, True
-    best = {"loss": np.inf, "x": x0, "trace": []}
-    while spent + lam * n <= budget_rollouts + 1e-9:
-        frac = rng.uniform(INIT_MARGIN, 1 - INIT_MARGIN, size=(lam, len(x0)))
-        U = np.log(frac / (1 - frac))
-        if first:
-            U[0], first = x0, False
-        losses = _population_losses(cfg, U, batch, ctx)
-        spent += lam * n
-        _track(best, U, losses, spent)
-    return {"method": "random", "budget": budget_rollouts, "spent": spent, **best, "x": best["x"].tolist()}
+    return _search("random", cfg, budget_rollouts, batch, ctx)
 
 
 def _at_budget(trace: Sequence[Mapping], b: float):

@@ -34,7 +34,6 @@ from pathlib import Path
 from typing import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from hoap2_mjx.config import ConfigError
@@ -42,9 +41,10 @@ from hoap2_mjx.config.tune import TuneConfig, as_config
 from hoap2_mjx.sim.cases import Cases
 from hoap2_mjx.jobs.tune.estimators import estimate
 from hoap2_mjx.jobs.tune.figures import plot_race
-from hoap2_mjx.jobs.tune.objective import (case_losses_fn, engine, heldout_set, make_context, training_set,
+from hoap2_mjx.jobs.tune import search
+from hoap2_mjx.jobs.tune.objective import (engine, heldout_set, make_context, minibatch, training_set,
                                            validation_set, value_and_grad_fn)
-from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, from_vector, init_params, to_vector
+from hoap2_mjx.jobs.tune.params import apply, from_vector, init_params, to_vector
 from hoap2_mjx.jobs.tune.files import write_tuned_schedule
 from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, forward_context, make_optimizer
@@ -68,37 +68,6 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, mid - half), min(1.0, mid + half))
 
 
-class _Clock:
-    """Device seconds of the compiled training calls of one run (host side)."""
-
-    def __init__(self, budget: float):
-        self.budget, self.spent, self.last, self.calls, self.rollouts = budget, 0.0, 0.0, 0, 0.0
-
-    def fits(self) -> bool:
-        return self.spent + self.last <= self.budget + 1e-9 if self.calls else self.spent < self.budget
-
-    def add(self, seconds: float, rollouts: float):
-        self.spent += seconds
-        self.last = seconds
-        self.calls += 1
-        self.rollouts += rollouts
-
-
-def _losses(cfg, U: np.ndarray, batch: Cases, fctx) -> tuple[np.ndarray, float]:
-    """Mean loss over the batch of each candidate U[λ, d] (u-space), non-finite -> +inf, and the
-    device seconds of the call."""
-    fn = case_losses_fn(fctx.spec)
-    Uj = {n: jnp.asarray(np.repeat(U[:, i:i + 1], len(batch), axis=1), jnp.float32)
-          for i, n in enumerate(cfg.params.names)}
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(Uj, batch, fctx))
-    dt = time.perf_counter() - t0
-    loss = np.asarray(out["loss"], np.float64)
-    fin = np.isfinite(loss)
-    mean = np.where(fin.any(axis=1), np.sum(np.where(fin, loss, 0), axis=1) / np.maximum(fin.sum(axis=1), 1), np.inf)
-    return mean, dt
-
-
 class _Run:
     """One method × seed: training calls on the clock, validations at budget fractions."""
 
@@ -108,15 +77,14 @@ class _Run:
         self.train_b, self.val, self.log = train_b, val, log
         self.memo = {} if memo is None else memo  # validation of the start, shared by the runs
         self.rng = np.random.default_rng([cfg.baseline.seed, seed, list(cfg.race.methods).index(method)])
-        self.clock = _Clock(cfg.race.budget_s)
+        self.clock = search.DeviceSeconds(cfg.race.budget_s)
         self.marks = [cfg.race.budget_s * (k + 1) / cfg.race.eval_points for k in range(cfg.race.eval_points)]
         self.validation: list[dict] = []
         self.trace: list[dict] = []
         self.x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
 
     def batch(self) -> Cases:
-        n, b = len(self.train_b), self.cfg.train.batch
-        return self.train_b if b >= n else self.train_b.take(np.sort(self.rng.choice(n, size=b, replace=False)))
+        return minibatch(self.train_b, self.cfg.train.batch, self.rng)
 
     def schedule(self, x):
         return jax.tree.map(float, apply(from_vector(x, self.cfg.params), self.cfg.run.params.schedule,
@@ -163,46 +131,34 @@ class _Run:
             self.checkpoint(x)  # the iterate the call scored
         return to_vector(u, cfg.params)
 
-    def cma(self, share: float = 1.0):
-        import cma
-
+    def _search(self, strategy, checkpoint_x):
+        """search.search on the clock, each generation scored on a fresh minibatch; after each
+        generation the best-so-far loss is traced and checkpoint_x(best) validated."""
         cfg = self.cfg
-        es = cma.CMAEvolutionStrategy(self.x0, cfg.baseline.sigma0,
-                                      {"popsize": cfg.baseline.popsize, "verbose": -9,
-                                       "seed": cfg.baseline.seed + 1 + 1000 * self.seed})
-        best = (np.inf, self.x0)
+
+        def score(U):
+            loss, dt = search.population_losses(cfg.params.names, U, self.batch(), self.fctx)
+            return loss, dt, U.shape[0] * cfg.train.batch
+
+        def record(U, losses, best):  # best on its minibatch (a noisy, same-for-all criterion)
+            self.trace.append({"spent_s": self.clock.spent, "loss": finite_or_none(best[0])})
+            self.checkpoint(checkpoint_x(best))
+
+        return search.search(strategy, score, self.clock, self.x0, record)
+
+    def cma(self, share: float = 1.0):
+        cfg = self.cfg
+        es = search.cma_strategy(self.x0, cfg.baseline.sigma0, cfg.baseline.popsize,
+                                 cfg.baseline.seed + 1 + 1000 * self.seed)
         budget = self.clock.budget
         self.clock.budget = budget * share
-        while self.clock.fits():
-            U = np.asarray(es.ask())
-            loss, dt = _losses(cfg, U, self.batch(), self.fctx)
-            self.clock.add(dt, U.shape[0] * cfg.train.batch)
-            es.tell(list(U), [float(v) if np.isfinite(v) else 1e30 for v in loss])
-            k = int(np.argmin(loss))
-            if loss[k] < best[0]:  # best on its minibatch (a noisy, same-for-all criterion)
-                best = (float(loss[k]), np.array(U[k]))
-            self.trace.append({"spent_s": self.clock.spent, "loss": finite_or_none(best[0])})
-            self.checkpoint(es.result.xfavorite if share < 1.0 else best[1])
+        _, x = self._search(es, lambda best: es.favorite if share < 1.0 else best[1])
         self.clock.budget = budget
-        return np.asarray(es.result.xfavorite) if share < 1.0 else best[1]
+        return es.favorite if share < 1.0 else x
 
     def random(self):
-        cfg = self.cfg
-        lam, d = cfg.baseline.popsize, len(self.x0)
-        best, first = (np.inf, self.x0), True
-        while self.clock.fits():
-            frac = self.rng.uniform(INIT_MARGIN, 1 - INIT_MARGIN, size=(lam, d))
-            U = np.log(frac / (1 - frac))
-            if first:
-                U[0], first = self.x0, False
-            loss, dt = _losses(cfg, U, self.batch(), self.fctx)
-            self.clock.add(dt, lam * cfg.train.batch)
-            k = int(np.argmin(loss))
-            if loss[k] < best[0]:
-                best = (float(loss[k]), np.array(U[k]))
-            self.trace.append({"spent_s": self.clock.spent, "loss": finite_or_none(best[0])})
-            self.checkpoint(best[1])
-        return best[1]
+        return self._search(search.random_strategy(self.x0, self.cfg.baseline.popsize, self.rng),
+                            lambda best: best[1])[1]
 
     def run(self) -> dict:
         m, cfg = self.method, self.cfg

@@ -29,7 +29,7 @@ from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.config.tune import TuneConfig, as_config
 from hoap2_mjx.jobs.tune.figures import plot_heldout_map, plot_learning_curves
 from hoap2_mjx.jobs.tune.estimators import estimate
-from hoap2_mjx.jobs.tune.objective import (Context, cache_size, engine, f32_tree, heldout_set, make_context, traces,
+from hoap2_mjx.jobs.tune.objective import (Context, cache_size, engine, f32_tree, heldout_set, make_context, minibatch, traces,
                                       training_set, validation_set, value_and_grad_fn)
 from hoap2_mjx.jobs.tune.files import write_tuned_schedule
 from hoap2_mjx.outputs.json_io import write_json
@@ -177,12 +177,6 @@ def load_checkpoint(path: str | Path, cfg: TuneConfig) -> TrainState:
                       validation=list(meta.get("validation", [])), stopped=bool(meta.get("stopped", False)))
 
 
-def _minibatch(cfg: TuneConfig, train: Cases, state: TrainState) -> Cases:
-    if cfg.train.batch >= len(train):
-        return train
-    return train.take(np.sort(state.rng.choice(len(train), size=cfg.train.batch, replace=False)))
-
-
 def select_params(cfg: TuneConfig, state: TrainState) -> tuple[dict, int]:
     """(u, step) of the result: the best validation survival ("validation": tau = 0, binary, on
     the validation split; ties -> the earliest iterate), the best training loss seen ("best") or
@@ -308,7 +302,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
             t0 = time.perf_counter()
             if cfg.tau_final != cfg.tau:  # annealed gate temperature: new data, same compile
                 ctx = make_context(cfg, ctx.spec, tau=cfg.tau_at(state.step))
-            rec = train_step(cfg, state, _minibatch(cfg, train_b, state), ctx)
+            rec = train_step(cfg, state, minibatch(train_b, cfg.train.batch, state.rng), ctx)
             if compile_s is None:
                 compile_s = time.perf_counter() - t0
                 traces1, cache1 = traces(vg), cache_size(vg)
