@@ -48,6 +48,7 @@ from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario, plant
+from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.config.schema import ConfigError, fail, field_specs
 
 DEFAULT_DT = 0.001  # s; the MJCF's <option timestep> (tests/test_config.py checks they agree)
@@ -147,7 +148,6 @@ class RunConfig:
 
     def spec(self, dt: float = DEFAULT_DT, *, remat: bool = False):
         """The static `rollout.RolloutSpec` of this run."""
-        from hoap2_mjx.sim.rollout import RolloutSpec  # lazy: no import cycle if rollout uses config
 
         return RolloutSpec(horizon=self.horizon(dt), record_every=self.record_every, remat=remat,
                            opts=self.options, iterations=self.iterations)
