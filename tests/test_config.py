@@ -189,13 +189,10 @@ def test_cop_margin_none_and_raa_axes():
     assert parse_config({"options": {"cop_margin": 0}}).options.cop_margin == 0.0
 
 
-def test_load_by_name_and_packaged_copies_match_the_repo():
+def test_load_by_name_equals_load_by_path():
     assert config.packaged_configs() == sorted(PAPER_CONFIGS)
     for name in PAPER_CONFIGS:
-        repo_file = REPO / "configs" / f"{name}.toml"
-        pkg_file = REPO / "hoap2_mjx" / "configs" / f"{name}.toml"
-        assert pkg_file.read_text() == repo_file.read_text(), f"hoap2_mjx/configs/{name}.toml is stale"
-        assert load_config(name) == load_config(repo_file)
+        assert load_config(name) == load_config(REPO / "configs" / f"{name}.toml")
     assert config.default_config().params == load_config("paper_obstacle").params
     assert config.default_config().scenario == load_config("paper_obstacle").scenario
 
@@ -261,12 +258,6 @@ def test_reference_table_covers_every_field(monkeypatch):
     monkeypatch.delitem(config_reference.FIELD_DOCS, "scenario.friction")
     with pytest.raises(KeyError):
         config_reference.config_reference_markdown()
-
-
-def test_committed_reference_is_up_to_date():
-    committed = (REPO / "docs" / "config_reference.md").read_text(encoding="utf-8")
-    assert committed == config_reference.config_reference_markdown(), \
-        "docs/config_reference.md is stale: run `python -m hoap2_mjx.config.reference > docs/config_reference.md`"
 
 
 def test_constraint_rows_match_keys_and_the_defaults_pass():

@@ -35,13 +35,15 @@ their modules):
                load_tune_config (through the one config mechanism, `hoap2_mjx.config.schema`)
     params     the bounded sigmoid reparameterisation: init_params, bounded, apply, to/from_vector
     objective  training_set / heldout_set (`hoap2_mjx.sim.cases` sampled from [scenarios]), Context,
-               objective, objective_value_and_grad, the compiled value_and_grad_fn / population_fn
-               and TRACE_COUNT
+               objective, objective_value_and_grad, the compiled value_and_grad_fn / population_fn,
+               minibatch (the one minibatch draw) and TRACE_COUNT
     train      optimizer, TrainState, train_step, checkpoints, select_params, validate,
                evaluate (held-out, through `hoap2_mjx.sim.batch`), train
-    files      the output files: tuned-schedule TOML (a run config), JSON without non-finite floats
+    files      the tuned-schedule TOML (a run config)
     figures    learning curves, held-out survival map, comparison plot
-    baselines  cma_search, random_search, compare_rollout_budget (the pre-issue-13 comparison)
+    search     CMA-ES and random search in one loop within a budget (rollouts or device seconds),
+               population_losses (the one population evaluator)
+    baselines  cma_search, random_search, compare_rollout_budget (the equal-rollout comparison)
     estimators directions, zeroth_order, blend, estimate (first / zeroth order / blend)
     race       race (= compare: equal device seconds), wilson
     rank       rank_agreement, spearman
@@ -99,7 +101,7 @@ loop is chaotic: the loss changes by ~0.5 % between two XLA compilations of the 
 FD at h = 1e-3…1e-1 disagree with each other in sign, per-case gradient norms reach 1e2–1e9.
 Hence the defaults: log1p of each case's cost, per-case masking of non-finite gradients, global
 norm clipping before Adam, a per-case clip (``case_clip_norm``, 0.1 in the shipped configs;
-0 = off), and the "best" iterate. Measured on the GPU study (README "Tuning the schedule"): the
+0 = off), and the "best" iterate. Measured on the GPU study (docs/tuning.md): the
 smoothed gates make training rollouts optimistic (survival 0.59 at tau = 5 ms vs 0.34 at tau = 0
 for the same schedule and scenarios), and the surrogate loss does not rank schedules by held-out
 survival (CMA-ES: higher loss, higher survival).
