@@ -18,6 +18,7 @@ from hoap2_mjx.config import constraints, study
 from hoap2_mjx.config import sweep as sweep_config
 from hoap2_mjx.config.run import DEFAULT_DT, DEFAULT_PRESET, PRESETS, SECTIONS, SIM_FIELDS, TOP_FIELDS, GainSchedule
 from hoap2_mjx.config import tune as tune_config
+from hoap2_mjx.plant.bodies import DEFAULT_BODY_MODEL
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario
 from hoap2_mjx.config.schema import field_specs
 
@@ -30,7 +31,8 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "scenario.friction": ("-", "sole-floor / sole-obstacle tangential friction coefficient"),
     "scenario.contact_timeconst": ("s", "contact solref time constant"),
     "scenario.contact_dampratio": ("-", "contact solref damping ratio"),
-    "scenario.torso_mass_scale": ("-", "plant torso mass and inertia multiplier (the controller keeps nominal)"),
+    "scenario.body_model": ("-", '"authors_as_run" (default: the authors\' HOAP-2 as their simulator ran it, 6.24 kg, lumped-trunk inertia about 3.6x physical, a known error in their file), "authors" (the same masses, physically consistent trunk) or "webots" (the MJCF\'s Webots masses, 7.16 kg): every body\'s mass, COM and inertia (plant/bodies.py)'),
+    "scenario.torso_mass_scale": ("-", "plant torso mass and inertia multiplier, after the body model (the controller follows it unless options.controller_model = \"nominal\")"),
     "scenario.torque_limit": ("N m", 'motor torque limit of every joint; "none" = no limit (the authors\' Choreonoid plant)'),
     "scenario.torque_limit_legs": ("N m", 'limit of the 12 leg motors (a joint gets min(torque_limit, its group\'s)); "none" = no limit'),
     "scenario.torque_limit_arms": ("N m", 'limit of the shoulder, elbow and wrist motors; "none" = no limit'),
@@ -80,6 +82,7 @@ FIELD_DOCS: dict[str, tuple[str, str]] = {
     "options.torque": ("-", '"exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32)'),
     "options.hold_extra_joints": ("-", "hold waist, wrists and neck with the top-priority joint PD"),
     "options.priority": ("-", '"hierarchical" (strict priority, eq. 21) or "stacked"'),
+    "options.controller_model": ("-", '"plant" (default: the controller knows the simulated body, as in the authors\' setup) or "nominal" (it keeps the default body model with an unscaled torso while the plant varies: a model-error study)'),
     "options.cop_margin": ("m", '"none" = plain DCM-GI; a number = clip each foot\'s CoP into its sole shrunk by this margin'),
     "options.raa_damping": ("-", "relative damped-least-squares damping of the RAA level"),
     "options.raa_axes": ("-", "weights of the RAA rows about world x, y, z (1 = on, 0 = off)"),
@@ -215,6 +218,8 @@ def config_reference_markdown() -> str:
                              for n, f in PLANTS.items()) + "); the keys below override it"))
         for name, _, default in field_specs(cls):
             unit, doc = FIELD_DOCS[f"{sec}.{name}"]
+            if cls is Scenario and name == "body_model":  # written by name in files
+                default = DEFAULT_BODY_MODEL
             rows.append((sec, name, _fmt(default), unit, doc))
     lines = [
         "# Configuration reference",
