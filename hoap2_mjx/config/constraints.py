@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import typing
 
+from hoap2_mjx.plant.bodies import BODY_MODELS
+
 CONSTRAINTS: tuple[tuple, ...] = (
     ("run", "sim.duration", ">", 0.0, "a run lasts a positive time"),
     ("run", "sim.record_every", ">", 0, "record every k >= 1 steps"),
@@ -25,6 +27,8 @@ CONSTRAINTS: tuple[tuple, ...] = (
     ("run", "scenario.contact_timeconst", ">=", "2*dt", "MuJoCo's solref is unstable below 2 dt"),
     ("run", "scenario.contact_dampratio", ">", 0.0, "a damping ratio is positive"),
     ("run", "scenario.torso_mass_scale", ">", 0.0, "a mass is positive"),
+    ("run", "scenario.body_model", ">=", 0.0, "a body model code (plant/bodies.BODY_MODELS)"),
+    ("run", "scenario.body_model", "<=", float(len(BODY_MODELS) - 1), "a body model code (plant/bodies.BODY_MODELS)"),
     ("run", "scenario.torque_limit*", ">", 0.0, "a motor limit is positive (\"none\" = no limit)"),
     ("run", "scenario.armature", ">=", 0.0, "a rotor inertia is non-negative"),
     ("run", "scenario.joint_damping", ">=", 0.0, "a damping coefficient is non-negative"),

@@ -30,6 +30,7 @@ from typing import Any, Literal, Optional
 import numpy as np
 from pydantic import StrictStr
 
+from hoap2_mjx.plant import bodies
 from hoap2_mjx.sim import cases
 from hoap2_mjx.config import constraints, schema
 from hoap2_mjx.config.run import DEFAULT_DT, DEFAULT_PRESET, PRESETS, RunConfig, check_constraints, load_config, parse_config
@@ -129,11 +130,25 @@ def _probe(base: RunConfig, dt: float):
     return probe
 
 
+def _body_model_codes(raw: Any, src: str, key: str) -> Any:
+    """An axis over body models written by name: ["authors_as_run", "webots"] -> their codes."""
+    vals = raw.get("values") if isinstance(raw, dict) else raw
+    if not isinstance(vals, list) or not all(isinstance(v, str) for v in vals):
+        fail(src, f"'axes.{key}': expected a list of body model names ({', '.join(bodies.BODY_MODELS)}), "
+                  f"got {schema.got(vals)}")
+    try:
+        return [float(bodies.code(v)) for v in vals]
+    except ValueError as e:
+        fail(src, f"'axes.{key}': {e}")
+
+
 def _axis(key: str, raw: Any, base: RunConfig, src: str, dt: float) -> tuple[Axis, int]:
     try:
         full = cases.resolve(key)
     except cases.CaseKeyError as e:
         fail(src, f"axis {e}")
+    if full == "scenario.body_model":  # body models by name (codes are the data)
+        raw = _body_model_codes(raw, src, key)
     unbounded = np.isinf(cases.base_value(base.params, base.scenario, full)) or \
         np.isinf(cases.base_value(ControllerParams(), Scenario(), full))
     table = (LIMIT_AXIS_SCHEMA if unbounded else AXIS_SCHEMA).validate(

@@ -217,6 +217,7 @@ def summarize(study: Study, results: dict[str, dict]) -> dict:
     for v in study.variants:
         r = results[v.name]
         surv = np.asarray(r["survived"], bool)
+        nofall = ~np.asarray(r["fallen"], bool)  # the paper's count: did not fall (settled or not)
         speed = np.asarray(r["impact_speed"], float)
         und, dam = surv[3:3 + k], surv[3 + k:]
         # an undamped fall after a detected landing (a fall before touchdown has no impact speed)
@@ -228,7 +229,11 @@ def summarize(study: Study, results: dict[str, dict]) -> dict:
             "claim2_undamped_falls": bool(not surv[1]),
             "claim3_damped_survives": bool(surv[2]),
             "paper_point_impact_speed": float(speed[1]),
+            "claim2_undamped_falls_nofall": bool(not nofall[1]),
+            "claim3_damped_survives_nofall": bool(nofall[2]),
             "row_survival_undamped": float(und.mean()), "row_survival_damped": float(dam.mean()),
+            "row_nofall_undamped": float(nofall[3:3 + k].mean()),
+            "row_nofall_damped": float(nofall[3 + k:].mean()),
             "rescued": int(np.sum(~und & dam)), "broken": int(np.sum(und & ~dam)),
             "undamped_edge_speed": float(speed[3:3 + k][falls].min()) if falls.any() else None,
             "undamped_falls_before_touchdown": int(np.sum(~und & ~landed)),
@@ -245,18 +250,29 @@ def markdown_table(table: dict) -> str:
     lines = [f"Fidelity study `{table['study']}` (base `{table['base']}`; row: {table['row_height'] * 1e3:g} mm, "
              f"{n} descent times {min(table['descents']):g}–{max(table['descents']):g} s; paper's point: "
              f"descent {table['paper_descent']:g} s)", "",
+             "Survival = no fall and settled at the end (the tool's count); no-fall = did not fall (the "
+             "paper's count). Claims use survival; a claim that the no-fall count reads differently is "
+             "marked with its no-fall reading in brackets.", "",
              "| variant | change from the default | claim 1: flat survives | claim 2: undamped falls | "
-             "claim 3: damped survives | row survival undamped / damped | rescued / broken | "
-             "slowest undamped fall (m/s) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "claim 3: damped survives | row survival undamped / damped | row no-fall undamped / damped | "
+             "rescued / broken | slowest undamped fall (m/s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in table["variants"]:
         ch = ", ".join(f"{k.split('.', 1)[-1]} = {v}" for k, v in r["changes"].items()) or "—"
         edge = f"{r['undamped_edge_speed']:.2f}" if r["undamped_edge_speed"] is not None else "none"
         if r.get("undamped_falls_before_touchdown"):
             edge += f" ({r['undamped_falls_before_touchdown']} fell before touchdown)"
+        c2, c3 = yn(r["claim2_undamped_falls"]), yn(r["claim3_damped_survives"])
+        if "claim2_undamped_falls_nofall" in r:
+            if r["claim2_undamped_falls_nofall"] != r["claim2_undamped_falls"]:
+                c2 += f" (no-fall: {yn(r['claim2_undamped_falls_nofall'])})"
+            if r["claim3_damped_survives_nofall"] != r["claim3_damped_survives"]:
+                c3 += f" (no-fall: {yn(r['claim3_damped_survives_nofall'])})"
+        nofall = (f"{r['row_nofall_undamped']:.2f} / {r['row_nofall_damped']:.2f}"
+                  if "row_nofall_undamped" in r else "—")
         lines.append(f"| {r['variant']} | {ch} | {yn(r['claim1_flat_survives'])} | "
-                     f"{yn(r['claim2_undamped_falls'])} | {yn(r['claim3_damped_survives'])} | "
-                     f"{r['row_survival_undamped']:.2f} / {r['row_survival_damped']:.2f} | "
+                     f"{c2} | {c3} | "
+                     f"{r['row_survival_undamped']:.2f} / {r['row_survival_damped']:.2f} | {nofall} | "
                      f"{r['rescued']} / {r['broken']} | {edge} |")
     if "provenance" in table:
         p = table["provenance"]

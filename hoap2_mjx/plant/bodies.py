@@ -178,8 +178,9 @@ def table(spec_factory, names: tuple[str, ...] = BODY_MODELS) -> BodyModelTable:
 
 
 def apply(mx: mjx.Model, tab: BodyModelTable, body_code) -> mjx.Model:
-    """`mx` with the body model of (traced, integer-valued) code written into it."""
-    k = jnp.asarray(body_code).astype(jnp.int32)
+    """`mx` with the body model of (traced) code written into it: the nearest code, clipped to
+    the table (a sampled range over codes picks whole models)."""
+    k = jnp.clip(jnp.round(jnp.asarray(body_code)), 0, len(tab.names) - 1).astype(jnp.int32)
     top, stat = {}, {}
     for name, arr in tab.fields.items():
         ref = mx.stat if name.startswith("stat.") else mx
