@@ -21,7 +21,9 @@ def _check_summary(path):
     s = json.loads(path.read_text())
     assert s["actuated_hinges"] == 25
     assert s["dof_total"] == 31
-    assert s["total_mass_kg"] == pytest.approx(7.16, abs=0.05)
+    assert s["total_mass_kg"] == pytest.approx(7.16, abs=0.05)  # the MJCF (Webots masses)
+    assert s["default_body_model"] == "authors_as_run"
+    assert s["body_model_total_mass_kg"]["authors_as_run"] == pytest.approx(6.2431648, abs=1e-5)
     assert 0.24 <= s["com_height_stand_m"] <= 0.26
     assert s["n_contact_pairs"] == 12 == len(s["contact_pairs"])
     assert s["timestep_s"] == pytest.approx(0.001)

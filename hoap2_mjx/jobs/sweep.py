@@ -19,6 +19,7 @@ import jax
 import numpy as np
 import xarray as xr
 
+from hoap2_mjx.plant.bodies import BODY_MODELS
 from hoap2_mjx.sim import batch, cases
 from hoap2_mjx.config import schema
 from hoap2_mjx.config import ConfigError
@@ -141,6 +142,8 @@ def assemble(sw: SweepSpec, out: Path) -> Path:
     ds = xr.Dataset(data, coords=coords)
     for a in sw.axes:  # the unit of each axis, from the one table of units (the config reference)
         ds[a.name].attrs["units"] = FIELD_DOCS[a.key][0] if a.key in FIELD_DOCS else "-"
+        if a.key == "scenario.body_model":  # codes on the axis; their names beside them
+            ds[a.name].attrs["labels"] = ", ".join(f"{int(v)} = {BODY_MODELS[int(v)]}" for v in a.values)
     ds.attrs.update({"sweep_name": sw.name, "sweep_file": sw.text,
                      "axis_keys": json.dumps({a.name: a.key for a in sw.axes}),
                      "schedules": json.dumps({n: schema.plain(s) for n, s in sw.schedules}),

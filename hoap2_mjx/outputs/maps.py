@@ -17,6 +17,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import xarray as xr  # noqa: E402
 
+from hoap2_mjx.plant.bodies import BODY_MODELS  # noqa: E402
+
 PAPER_POINT = {"obstacle_height": 0.02, "descent": 0.09}  # Table 2: 0.02 m, impact 1.045 m/s
 # Axis names for the plots; the unit comes from the results (each axis coordinate's "units"
 # attribute, written by the sweep from the config reference).
@@ -34,13 +36,15 @@ def axis_label(da: xr.DataArray, name: str) -> str:
 
 
 def parse_select(items) -> dict:
-    """['axis=value', ...] -> {axis: float}."""
+    """['axis=value', ...] -> {axis: float} (body_model=<name> -> its code)."""
     out = {}
     for it in items or ():
         if "=" not in it:
             raise ValueError(f"--select expects axis=value, got {it!r}")
         k, v = it.split("=", 1)
         v = "inf" if v.strip().lower() == "none" else v  # an absent limit (torque_limit=none)
+        if k.strip() == "body_model" and v.strip() in BODY_MODELS:  # by name: the axis holds codes
+            v = str(BODY_MODELS.index(v.strip()))
         out[k.strip()] = float(v) if k.strip() != "schedule" else v.strip()
     return out
 

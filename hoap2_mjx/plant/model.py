@@ -154,11 +154,14 @@ def summary(m: mujoco.MjModel) -> dict:
         for g1, g2 in zip(m.pair_geom1, m.pair_geom2)
     ]
     return {
-        "model": "Fujitsu HOAP-2 (Webots skeleton and masses, Choreonoid estimates)",
+        "model": "Fujitsu HOAP-2 (Webots skeleton; inertials: the body models, see plant/bodies.py)",
         "dof_total": int(m.nv),
         "actuated_hinges": int(m.nu),
         "free_base": "torso",
-        "total_mass_kg": float(m.body_mass[1:].sum()),
+        "total_mass_kg": float(m.body_mass[1:].sum()),  # the MJCF's own inertials ("webots")
+        "default_body_model": bodies.DEFAULT_BODY_MODEL,
+        "body_model_total_mass_kg": {n: float(idx.body_models.fields["body_mass"][k].sum())
+                                     for k, n in enumerate(idx.body_models.names)},
         "com_height_stand_m": float(d.subtree_com[idx.torso_body][2]),
         "sole_support_rectangle_m": [float(2 * h) for h in idx.sole_half_extent],
         "sole_spheres_per_foot": int(idx.sole_geoms.shape[1]),
