@@ -16,7 +16,7 @@ from hoap2_mjx.outputs import plots, render, signals_io
 from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.config import RunConfig
 from hoap2_mjx.sim.engine import Engine, provenance, to_numpy, write_json
-from hoap2_mjx.sim.rollout import DOMEGA_GROUPS, MOTOR_GROUPS
+from hoap2_mjx.sim.diagnostics import DOMEGA_GROUPS, MOTOR_GROUPS
 
 
 def run(cfg: RunConfig, engine: Engine | None = None) -> tuple[dict, dict]:

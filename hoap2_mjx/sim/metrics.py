@@ -1,8 +1,10 @@
 """Fall criterion, survival and per-rollout metrics (DESIGN §6.6, §6.13).
 
 Thresholds live in one frozen block (`FallCriteria`), are written next to every result and are
-never tuned to get an answer. Metrics accumulate in the scan carry (`MetricsAcc`);
-`rollout.summarize` turns the accumulator and the final state into a flat dict of per-rollout values.
+never tuned to get an answer. Metrics accumulate in the scan carry (`MetricsAcc` in every
+rollout, `FullAcc` in a full one: `OUTPUTS`); `rollout.summarize` turns the accumulators and the
+final state into `Metrics`, a flat dict of per-rollout values that names what a read of an
+absent metric misses (`MetricAbsent`).
 """
 
 from __future__ import annotations
@@ -47,12 +49,21 @@ class FallCriteria:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class MetricsAcc:
+    """What every rollout accumulates (both `OUTPUTS`): the fall and the |l_C| peaks."""
+
     fallen: Array  # bool
     t_fall: Array
     cause: Array  # int32 Cause
     flight_time: Array
     peak_lC: Array  # max |l_C| after touchdown
     peak_lC_pre: Array  # max |l_C| before touchdown
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FullAcc:
+    """What only a full rollout (outputs = "full") accumulates: margins, effort, slip, force."""
+
     min_cop_margin: Array  # min over loaded steps of the whole-body CoP margin [m]
     sat_sum: Array  # Σ fraction of saturated joints
     n_steps: Array
@@ -65,9 +76,13 @@ class MetricsAcc:
 def init_acc(dtype=jnp.float32) -> MetricsAcc:
     z = jnp.zeros((), dtype)
     return MetricsAcc(fallen=jnp.zeros((), bool), t_fall=jnp.full((), jnp.inf, dtype),
-                      cause=jnp.zeros((), jnp.int32), flight_time=z, peak_lC=z, peak_lC_pre=z,
-                      min_cop_margin=jnp.full((), jnp.inf, dtype), sat_sum=z, n_steps=z,
-                      max_joint_speed=z, range_violation_steps=z, max_swing_slip=z, peak_force=z)
+                      cause=jnp.zeros((), jnp.int32), flight_time=z, peak_lC=z, peak_lC_pre=z)
+
+
+def init_full_acc(dtype=jnp.float32) -> FullAcc:
+    z = jnp.zeros((), dtype)
+    return FullAcc(min_cop_margin=jnp.full((), jnp.inf, dtype), sat_sum=z, n_steps=z,
+                   max_joint_speed=z, range_violation_steps=z, max_swing_slip=z, peak_force=z)
 
 
 def fall_cause(fc: FallCriteria, torso_z: Array, torso_z0: Array, torso_Rzz: Array,
@@ -83,17 +98,14 @@ def fall_cause(fc: FallCriteria, torso_z: Array, torso_z0: Array, torso_Rzz: Arr
     return cause
 
 
-def update_acc(acc: MetricsAcc, fc: FallCriteria, *, t, dt, cause_now, touched, t_td,
-               foot_force, l_C_norm, cop_margin, sat_frac, joint_speed, range_violation,
-               swing_slip) -> MetricsAcc:
-    """Accumulate one step (after a fall the accumulator freezes except for step counts)."""
+def update_acc(acc: MetricsAcc, fc: FallCriteria, *, t, dt, cause_now, touched, foot_force,
+               l_C_norm) -> MetricsAcc:
+    """Accumulate one step (after a fall the accumulator freezes)."""
     alive = ~acc.fallen
     new_fall = alive & (cause_now != Cause.NONE)
     both_unloaded = jnp.all(foot_force < fc.unloaded_force)
     flight = jnp.where(touched & both_unloaded, acc.flight_time + dt, 0.0)
-    loaded = jnp.any(foot_force > fc.unloaded_force)
     upd = lambda new, old: jnp.where(alive, new, old)
-    early = touched & (t < t_td + 0.01)
     return MetricsAcc(
         fallen=acc.fallen | new_fall,
         t_fall=jnp.where(new_fall, t, acc.t_fall),
@@ -102,16 +114,71 @@ def update_acc(acc: MetricsAcc, fc: FallCriteria, *, t, dt, cause_now, touched, 
         peak_lC=upd(jnp.where(touched, jnp.maximum(acc.peak_lC, l_C_norm), acc.peak_lC), acc.peak_lC),
         peak_lC_pre=upd(jnp.where(touched, acc.peak_lC_pre, jnp.maximum(acc.peak_lC_pre, l_C_norm)),
                         acc.peak_lC_pre),
-        min_cop_margin=upd(jnp.where(loaded, jnp.minimum(acc.min_cop_margin, cop_margin),
-                                     acc.min_cop_margin), acc.min_cop_margin),
-        sat_sum=acc.sat_sum + jnp.where(alive, sat_frac, 0.0),
-        n_steps=acc.n_steps + jnp.where(alive, 1.0, 0.0),
-        max_joint_speed=upd(jnp.maximum(acc.max_joint_speed, joint_speed), acc.max_joint_speed),
-        range_violation_steps=acc.range_violation_steps + jnp.where(alive & range_violation, 1.0, 0.0),
-        max_swing_slip=upd(jnp.maximum(acc.max_swing_slip, swing_slip), acc.max_swing_slip),
-        peak_force=upd(jnp.where(early, jnp.maximum(acc.peak_force, foot_force[1]), acc.peak_force),
-                       acc.peak_force),
     )
+
+
+def update_full_acc(fa: FullAcc, fc: FallCriteria, *, alive, t, touched, t_td, foot_force, cop_margin,
+                    sat_frac, joint_speed, range_violation, swing_slip) -> FullAcc:
+    """Accumulate one step while `alive` (not fallen before this step); frozen after a fall,
+    the step count included."""
+    loaded = jnp.any(foot_force > fc.unloaded_force)
+    upd = lambda new, old: jnp.where(alive, new, old)
+    early = touched & (t < t_td + 0.01)
+    return FullAcc(
+        min_cop_margin=upd(jnp.where(loaded, jnp.minimum(fa.min_cop_margin, cop_margin),
+                                     fa.min_cop_margin), fa.min_cop_margin),
+        sat_sum=fa.sat_sum + jnp.where(alive, sat_frac, 0.0),
+        n_steps=fa.n_steps + jnp.where(alive, 1.0, 0.0),
+        max_joint_speed=upd(jnp.maximum(fa.max_joint_speed, joint_speed), fa.max_joint_speed),
+        range_violation_steps=fa.range_violation_steps + jnp.where(alive & range_violation, 1.0, 0.0),
+        max_swing_slip=upd(jnp.maximum(fa.max_swing_slip, swing_slip), fa.max_swing_slip),
+        peak_force=upd(jnp.where(early, jnp.maximum(fa.peak_force, foot_force[1]), fa.peak_force),
+                       fa.peak_force),
+    )
+
+
+# --------------------------------------------------------------------------- outputs
+
+# RolloutSpec.outputs: what a rollout computes and `rollout.summarize` returns
+OUTPUTS = ("full", "survival")
+# the metrics of outputs = "survival" (a full rollout returns these and more): survival and its
+# end-of-run settle check, the fall, the touchdown detector, the impact, the |l_C| peaks
+SURVIVAL_METRICS = ("survived", "fallen", "diverged", "cause", "t_fall", "t_td", "touched",
+                    "timed_switch", "impact_speed", "impact_vz", "impact_on_obstacle", "impact_side",
+                    "peak_lC", "peak_lC_pre", "final_dcm_margin", "final_com_speed")
+
+
+class MetricAbsent(KeyError):
+    """A metric read from a rollout whose RolloutSpec.outputs does not compute it."""
+
+    def __str__(self):
+        return str(self.args[0])
+
+
+class Metrics(dict):
+    """Per-rollout metrics (a dict, and a pytree: jit / vmap return it) that know the
+    RolloutSpec.outputs they came from: reading a metric those outputs do not compute raises
+    `MetricAbsent` naming the metric and the outputs (`in` and `.get` behave as for a dict)."""
+
+    def __init__(self, values, outputs: str):
+        super().__init__(values)
+        self.outputs = outputs
+
+    def __missing__(self, key):
+        if self.outputs == "full":
+            raise MetricAbsent(f"metric {key!r} is not a rollout metric; the metrics are "
+                               f"{', '.join(sorted(self))}")
+        raise MetricAbsent(f"metric {key!r} is not computed by a rollout with "
+                           f"RolloutSpec(outputs={self.outputs!r}), which computes "
+                           f"{', '.join(sorted(self))}; RolloutSpec(outputs='full') computes every metric")
+
+    def __reduce__(self):  # pickling keeps the outputs
+        return (Metrics, (dict(self), self.outputs))
+
+
+jax.tree_util.register_pytree_node(
+    Metrics, lambda m: (tuple(m[k] for k in sorted(m)), (tuple(sorted(m)), m.outputs)),
+    lambda aux, leaves: Metrics(dict(zip(aux[0], leaves)), aux[1]))
 
 
 # Smooth surrogate terms (time integrals, accumulated in the scan carry; never the binary

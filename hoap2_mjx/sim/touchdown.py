@@ -1,0 +1,78 @@
+"""The touchdown detector of the closed loop (DESIGN §6.5), one update per rollout step.
+
+It reads the swing sole's normal force from the previous step's solve (one-step sensor
+latency), arms after `arm_time` unloaded, latches t_td at the first crossing of `threshold`
+(never un-latches; t_td carries no gradient) and falls back to a timed switch at step end +
+`fallback`. It also records the impact: the swing sole's velocity at the last step before the
+first contact and whether that contact was on the obstacle (top or side face).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from hoap2_mjx.controller import schedule
+from hoap2_mjx.controller.params import ControllerParams
+from hoap2_mjx.plant import contacts
+from hoap2_mjx.plant.model import RIGHT, ModelIndex
+
+Array = jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Detector:
+    touched: Array  # () float 0/1, latched
+    t_td: Array  # () latched touchdown time (schedule.NO_TOUCHDOWN before)
+    unloaded_time: Array  # () consecutive time the swing sole was unloaded after lift-off
+    armed: Array  # () bool
+    timed_switch: Array  # () bool: switched by time, nothing detected
+    first_contact: Array  # () bool: any swing-sole force seen after arming
+    impact_vel: Array  # (3,) swing sole velocity at the last step before first contact
+    impact_on_obstacle: Array  # () bool
+    impact_side: Array  # () bool: first contact on a side face of the obstacle (toe trip)
+    force_prev: Array  # () swing sole normal force of the previous solve
+
+
+def init_detector(dtype) -> Detector:
+    z = jnp.zeros((), dtype)
+    f = jnp.zeros((), bool)
+    return Detector(touched=z, t_td=jnp.asarray(schedule.NO_TOUCHDOWN, dtype), unloaded_time=z,
+                    armed=f, timed_switch=f, first_contact=f, impact_vel=jnp.zeros(3, dtype),
+                    impact_on_obstacle=f, impact_side=f, force_prev=z)
+
+
+def update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Array,
+                    cf: contacts.ContactForces, idx: ModelIndex, v_sole: Array) -> Detector:
+    td, st = p.touchdown, p.step
+    f = cf.foot_force[RIGHT]
+    lifted = t_next > st.t_start
+    unloaded = jnp.where(lifted & (f < td.threshold), det.unloaded_time + dt, 0.0)
+    armed = det.armed | (unloaded >= td.arm_time)
+    obst = jnp.asarray(idx.pair_obstacle)
+    on_obst = jnp.any(obst & (cf.normal > 0))
+    side = jnp.any(obst & (cf.normal > 0) & (cf.normal_dir[:, 2] < 0.7))
+    first = armed & ~det.first_contact & (f > 0)
+    hit = armed & (det.touched < 0.5) & (f > td.threshold)
+    timeout = (det.touched < 0.5) & (t_next > st.t_start + st.duration + td.fallback)
+    latch = hit | timeout
+    return Detector(
+        touched=jnp.where(latch, 1.0, det.touched),
+        t_td=jax.lax.stop_gradient(jnp.where(latch, t_next, det.t_td)),
+        unloaded_time=unloaded, armed=armed,
+        timed_switch=det.timed_switch | (timeout & ~hit),
+        first_contact=det.first_contact | first,
+        impact_vel=jnp.where(first, v_sole, det.impact_vel),
+        impact_on_obstacle=jnp.where(first, on_obst, det.impact_on_obstacle),
+        impact_side=jnp.where(first, side, det.impact_side),
+        force_prev=f)
+
+
+def detector_metrics(det: Detector) -> dict:
+    """The touchdown and impact metrics of the final detector state."""
+    return dict(t_td=det.t_td, touched=det.touched > 0.5, timed_switch=det.timed_switch,
+                impact_speed=jnp.linalg.norm(det.impact_vel), impact_vz=det.impact_vel[2],
+                impact_on_obstacle=det.impact_on_obstacle, impact_side=det.impact_side)
