@@ -169,7 +169,11 @@ def simulate_cmd(config: str, out_dir: Path | None, compare: bool, video: bool, 
               help="Output folder (default out/sweep/<sweep name>).")
 @click.option("--resume", is_flag=True, help="Continue an interrupted sweep in OUT.")
 @click.option("--no-plot", is_flag=True, help="Do not draw the maps at the end.")
-def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool) -> None:
+@click.option("--outputs", type=click.Choice(["survival", "full"]), default="survival", show_default=True,
+              help="Metrics per cell: survival (what the maps draw: survival, fall, touchdown, impact, "
+                   "|l_C| peaks) or full (also torque saturation, CoP margin, costs, damper diagnostics; "
+                   "a slower step).")
+def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool, outputs: str) -> None:
     """Run the survival-map sweep SWEEP_FILE (a name in sweeps/ or a TOML path)."""
     from hoap2_mjx import config as config_lib
     from hoap2_mjx.outputs import maps
@@ -179,7 +183,8 @@ def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool
     click.echo(f"sweep {sw.name}: {sw.n_cells} rollouts ({' x '.join(map(str, sw.shape))}) in "
                f"{sw.n_chunks} chunks of {sw.chunk_size} -> {out_dir}")
     try:
-        path = sweep.run_sweep(sw, out_dir, resume=resume, log=lambda m: click.echo(m, err=True))
+        path = sweep.run_sweep(sw, out_dir, resume=resume, log=lambda m: click.echo(m, err=True),
+                               outputs=outputs)
     except config_lib.ConfigError as exc:
         _config_error(exc)
     except KeyboardInterrupt:

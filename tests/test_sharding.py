@@ -19,7 +19,7 @@ SCRIPT = textwrap.dedent("""
         "axes": {"scenario.obstacle_height": {"values": [0.0, 0.01, 0.02, 0.03]}},
         "schedules": {"no_damping": {"preset": "paper_obstacle_nodamping"}, "paper": {"preset": "paper_obstacle"}},
     }, "shard.toml")
-    ds = sweep.open_results(sweep.run_sweep(sw, sys.argv[1], progress=False).parent)
+    ds = sweep.open_results(sweep.run_sweep(sw, sys.argv[1], progress=False, outputs="full").parent)
     print(json.dumps({"devices": jax.local_device_count(),
                       "peak_lC_pre": ds["peak_lC_pre"].values.tolist(),
                       "dcm_err": ds["cost_dcm_err"].values.tolist()}))

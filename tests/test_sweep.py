@@ -63,10 +63,11 @@ def test_interrupt_resume_gives_every_cell_once(tiny, tmp_path):
     for v in ("survived", "t_td", "impact_speed", "peak_lC"):
         np.testing.assert_array_equal(ds[v].values, ref[v].values, err_msg=v)
     assert "fall_criteria" in ds.attrs and "git_revision" in ds.attrs
-    # one compiled function served every chunk of both runs
+    # one compiled function served every chunk of both runs: the survival rollout (the maps' metrics)
     eng = sweep.Engine.get()
-    spec = dataclasses.replace(tiny.base.spec(eng.dt), record_every=0)
-    assert eng.batched(spec)._cache_size() == 1
+    assert ds.attrs["outputs"] == sweep.MAP_OUTPUTS == "survival"
+    assert "torque_saturation" not in ds and "cost_tilt" not in ds
+    assert eng.batched(sweep.chunk_spec(tiny, eng))._cache_size() == 1
 
 
 def test_sweep_cell_equals_single_simulate(tiny, tmp_path):
@@ -200,24 +201,25 @@ def test_replay_cell_is_the_sweep_cell(tmp_path):
 
 
 def test_torque_limit_axis_compiles_once_and_limits_each_cell(tiny, tmp_path):
-    """A plant motor limit is data: one compiled function for every cell (the tiny sweep's own),
-    each cell gets its own limit ("none" = no limit), and the clip acts at that limit."""
+    """A plant motor limit is data: one compiled function for every cell (the tiny sweep's own,
+    with every metric: outputs="full"), each cell gets its own limit ("none" = no limit), and the
+    clip acts at that limit."""
     sw = sweep.parse_sweep({**TINY, "axes": {"scenario.torque_limit": {"values": [1.0, "none"]}},
                             "schedules": {"paper": {"preset": "paper_obstacle"}}}, "lim.toml")
     _, scen = sweep.cell_inputs(sw, np.arange(sw.n_cells))
     np.testing.assert_array_equal(scen.torque_limit, [1.0, np.inf])
-    ds = sweep.open_results(sweep.run_sweep(sw, tmp_path / "lim", progress=False).parent)
+    ds = sweep.open_results(sweep.run_sweep(sw, tmp_path / "lim", progress=False, outputs="full").parent)
     sat = ds["torque_saturation"].sel(schedule="paper").values
     assert sat[0] > 0 and sat[1] == 0  # standing needs > 1 N m somewhere; nothing caps "none"
     assert float(ds["tau_peak_legs"].sel(schedule="paper", torque_limit=np.inf)) > 1.0
     eng = sweep.Engine.get()
-    spec = dataclasses.replace(tiny.base.spec(eng.dt), record_every=0)
-    assert eng.batched(spec)._cache_size() == 1
+    assert eng.batched(sweep.chunk_spec(tiny, eng, "full"))._cache_size() == 1
 
 
 def test_fidelity_study_runs_variants_in_one_compilation_and_matches_simulate(tiny, tmp_path):
-    """Data variants share the sweep's compiled function (same spec and chunk size); a study cell
-    equals `simulate.run` of the variant's config; an interrupted study resumes."""
+    """Data variants share the sweep's compiled function (same spec, the survival rollout, and
+    chunk size); a study cell equals `simulate.run` of the variant's config; an interrupted study
+    resumes."""
     from hoap2_mjx.jobs import fidelity, simulate
 
     study = fidelity.parse_study({
@@ -235,11 +237,13 @@ def test_fidelity_study_runs_variants_in_one_compilation_and_matches_simulate(ti
         v.cfg.params, schedule=C.PRESETS["paper_obstacle"](),
         step=dataclasses.replace(v.cfg.params.step, descent=0.09)))
     met, _ = simulate.run(cfg)  # cell 2: the paper's point with the damper
-    for k in ("peak_lC_pre", "tau_peak_legs", "cost_dcm_err"):
+    for k in ("peak_lC_pre", "final_com_speed", "final_dcm_margin"):
         np.testing.assert_allclose(saved["default"][k][2], float(met[k]), rtol=BATCH_VS_SINGLE_RTOL,
                                    atol=1e-6, err_msg=k)
-    assert saved["default"]["torque_saturation"][2] == 0 < saved["limit_1Nm"]["torque_saturation"][2]
+    assert "tau_peak_legs" not in saved["default"]  # the survival rollout's metrics only
+    # the 1 N m limit reached the plant: every cell moves differently (same schedules, same cells)
+    assert np.all(np.asarray(saved["default"]["peak_lC_pre"]) != np.asarray(saved["limit_1Nm"]["peak_lC_pre"]))
     eng = sweep.Engine.get()
-    assert eng.batched(dataclasses.replace(tiny.base.spec(eng.dt), record_every=0))._cache_size() == 1
+    assert eng.batched(sweep.chunk_spec(tiny, eng))._cache_size() == 1
     with pytest.raises(C.ConfigError, match="unknown key 'scenario.nope'"):
         fidelity.parse_study({"variants": {"x": {"scenario.nope": 1.0}}}, "bad.toml")

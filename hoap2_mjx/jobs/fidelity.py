@@ -24,7 +24,9 @@ For every variant it runs (with the variant's plant and options, the base's fall
 
 Variants that differ only in data (scenario fields, controller parameters) share one compiled
 function; a variant with other static options (options.*, sim.iterations) compiles its own.
-Each static group's results are saved as it finishes; `resume=True` skips the saved ones.
+Each static group's results are saved as it finishes; `resume=True` skips the saved ones. The
+rollouts are the sweep's (`MAP_OUTPUTS`: survival metrics only), so a group with the sweep's
+spec and chunk size shares its compiled function.
 Host-side job (impure: files, progress bar).
 """
 
@@ -44,6 +46,7 @@ from hoap2_mjx.config import constraints, schema
 from hoap2_mjx.config import sweep as sweep_config
 from hoap2_mjx.config.study import FILE_SCHEMA, StudyFile
 from hoap2_mjx.sim.engine import Engine, provenance, stack, write_json
+from hoap2_mjx.jobs.sweep import MAP_OUTPUTS
 
 SCHEDULES = ("paper_flat", "paper_obstacle_nodamping", "paper_obstacle")
 
@@ -190,7 +193,9 @@ def run_study(study: Study, out_dir, *, resume: bool = False, progress: bool = T
             p, s = _inputs(study, v)
             ps += p
             ss += s
-        spec = dataclasses.replace(vs[0].cfg.spec(eng.dt), record_every=0)
+        # the sweep's spec (its compiled function and cache entry): the claims read survival,
+        # impact speed and the touchdown flags only
+        spec = dataclasses.replace(vs[0].cfg.spec(eng.dt), record_every=0, outputs=MAP_OUTPUTS)
         run = batch.evaluator(spec, vs[0].cfg.fall, eng)  # fixed-size chunks, the last padded
         met = batch.evaluate(run, lambda ids: (stack([ps[j] for j in ids]), stack([ss[j] for j in ids])),
                              len(ps), study.chunk_size)

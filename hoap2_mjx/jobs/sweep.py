@@ -3,6 +3,12 @@ compiled function (`batch.map_chunks`), sharded over devices, written as chunks 
 resumable, and assembled into a labelled xarray Dataset. The sweep file and its validation:
 `hoap2_mjx.config.sweep`.
 
+Outputs: a sweep's rollouts compute `MAP_OUTPUTS` (RolloutSpec.outputs = "survival") unless
+the caller asks for "full": the maps draw survival, time of fall, peak |l_C| after touchdown and
+impact-speed contours, all among metrics.SURVIVAL_METRICS; results.nc then holds those metrics
+only (attrs["outputs"]). `hoap2-mjx sweep --outputs full` keeps every metric (torque
+saturation, CoP margin, costs, damper diagnostics) at the cost of the full step.
+
 Devices: each chunk's batch axis is sharded over all local devices (jax.sharding); under
 jax.distributed each process takes the chunks k with k % process_count == process_index and
 writes its own chunk files (no cross-host traffic); assembly reads all chunk files.
@@ -25,8 +31,11 @@ from hoap2_mjx.config import ConfigError
 from hoap2_mjx.sim.engine import Engine, provenance, write_json
 from hoap2_mjx.config.sweep import Axis, SweepSpec, load_sweep, parse_sweep
 
-__all__ = ["Axis", "Engine", "SweepSpec", "assemble", "cell_inputs", "chunk_function", "load_sweep",
-           "open_results", "parse_sweep", "run_sweep"]
+__all__ = ["MAP_OUTPUTS", "Axis", "Engine", "SweepSpec", "assemble", "cell_inputs", "chunk_function",
+           "chunk_spec", "load_sweep", "open_results", "parse_sweep", "run_sweep"]
+
+# what a map needs (outputs.maps: survived, t_fall, peak_lC, impact_speed): the survival rollout
+MAP_OUTPUTS = "survival"
 
 
 # --------------------------------------------------------------------------- cells
@@ -46,10 +55,14 @@ def cell_inputs(sw: SweepSpec, flat_ids: np.ndarray):
     return cases.Cases(values).inputs(sw.base.params, sw.base.scenario)
 
 
-def chunk_function(sw: SweepSpec, eng: Engine):
+def chunk_spec(sw: SweepSpec, eng: Engine, outputs: str = MAP_OUTPUTS):
+    """The static spec of the sweep's rollouts: the base config's, metrics only, `outputs`."""
+    return dataclasses.replace(sw.base.spec(eng.dt), record_every=0, outputs=outputs)
+
+
+def chunk_function(sw: SweepSpec, eng: Engine, outputs: str = MAP_OUTPUTS):
     """The one compiled function: (params[C], scenario[C]) -> metrics[C], batch-sharded."""
-    spec = dataclasses.replace(sw.base.spec(eng.dt), record_every=0)
-    return batch.evaluator(spec, sw.base.fall, eng)
+    return batch.evaluator(chunk_spec(sw, eng, outputs), sw.base.fall, eng)
 
 
 def _chunk_path(out: Path, k: int) -> Path:
@@ -57,8 +70,11 @@ def _chunk_path(out: Path, k: int) -> Path:
 
 
 def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = True,
-              max_chunks: int | None = None, log=print) -> Path | None:
+              max_chunks: int | None = None, log=print, outputs: str = MAP_OUTPUTS) -> Path | None:
     """Run (or resume) a sweep; returns the assembled results path when complete.
+
+    `outputs`: the RolloutSpec.outputs of its rollouts (MAP_OUTPUTS: what the maps draw; "full":
+    every metric). A resumed sweep keeps the outputs it was started with.
 
     Chunks are written atomically as they finish (tmp file + rename), so an interrupt loses at
     most the chunk in flight; `resume=True` skips the chunks already on disk. `max_chunks`
@@ -74,11 +90,14 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
     if sw.chunk_size % ndev:
         raise ConfigError(f"chunk_size={sw.chunk_size} must be a multiple of the {ndev} local devices")
     meta = {"name": sw.name, "digest": sw.digest(), "shape": sw.shape, "chunk_size": sw.chunk_size,
-            "n_cells": sw.n_cells}
+            "n_cells": sw.n_cells, "outputs": outputs}
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
         if old.get("digest") != sw.digest():
             raise ConfigError(f"{out}: holds results of a different sweep ({old.get('name')}); use another --out")
+        if old.get("outputs", "full") != outputs and any((out / "chunks").iterdir()):
+            raise ConfigError(f"{out}: started with outputs={old.get('outputs', 'full')!r}, not {outputs!r}; "
+                              "use that or another --out")
         if not resume and any((out / "chunks").iterdir()):
             raise ConfigError(f"{out}: has partial results; pass --resume to continue or use another --out")
     (out / "sweep.toml").write_text(sw.text)
@@ -87,7 +106,7 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
     todo = [k for k in mine if not _chunk_path(out, k).exists()]
     if resume and len(todo) < len(mine):
         log(f"resuming: {len(mine) - len(todo)} of {len(mine)} chunks already done")
-    run = chunk_function(sw, eng)
+    run = chunk_function(sw, eng, outputs)
     bar = tqdm(total=len(todo) * sw.chunk_size, unit="rollout", disable=not progress, smoothing=0.1,
                desc=f"sweep {sw.name}")
     done = 0
@@ -107,12 +126,13 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
         raise
     bar.close()
     if all(_chunk_path(out, k).exists() for k in range(sw.n_chunks)):
-        return assemble(sw, out)
+        return assemble(sw, out, outputs)
     return None
 
 
-def assemble(sw: SweepSpec, out: Path) -> Path:
-    """Collect every chunk into results.nc: dims (schedule, *axes), one variable per metric."""
+def assemble(sw: SweepSpec, out: Path, outputs: str = MAP_OUTPUTS) -> Path:
+    """Collect every chunk into results.nc: dims (schedule, *axes), one variable per metric
+    that the rollouts' `outputs` compute."""
     values, seen = {}, np.zeros(sw.n_cells, int)
     for k in range(sw.n_chunks):
         with np.load(_chunk_path(out, k)) as z:
@@ -137,7 +157,7 @@ def assemble(sw: SweepSpec, out: Path) -> Path:
             v = v.astype(np.int32)
         data[m] = (dims, v)
     ds = xr.Dataset(data, coords=coords)
-    ds.attrs.update({"sweep_name": sw.name, "sweep_file": sw.text,
+    ds.attrs.update({"sweep_name": sw.name, "sweep_file": sw.text, "outputs": outputs,
                      "axis_keys": json.dumps({a.name: a.key for a in sw.axes}),
                      "schedules": json.dumps({n: schema.plain(s) for n, s in sw.schedules}),
                      "base_config": json.dumps(sw.base.to_dict()),

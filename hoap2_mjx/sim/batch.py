@@ -52,10 +52,10 @@ def map_chunks(run: Callable, inputs: Callable, n: int, chunk: int,
     for k in (range(-(-n // chunk)) if chunks is None else chunks):
         ids, valid = chunk_ids(k, chunk, n)
         met = run(*inputs(ids))
-        yield k, ids[valid], {m: v[valid] for m, v in met.items()}
+        yield k, ids[valid], jax.tree.map(lambda v: v[valid], met)  # a Metrics stays one
 
 
 def evaluate(run: Callable, inputs: Callable, n: int, chunk: int) -> dict[str, np.ndarray]:
     """Metrics of all n cases, chunk by chunk, concatenated."""
     parts = [m for _, _, m in map_chunks(run, inputs, n, chunk)]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return jax.tree.map(lambda *p: np.concatenate(p), *parts)

@@ -216,7 +216,7 @@ def evaluate(cfg: TuneConfig, schedules: Mapping[str, GainSchedule], batch: Case
     {survival, survived[N], t_fall[N], ...}.
     """
     eng = engine()
-    run = chunked.evaluator(spec or cfg.heldout_spec(eng.dt), f32_tree(cfg.run.fall), eng)
+    run = chunked.evaluator(dataclasses.replace(spec or cfg.heldout_spec(eng.dt), outputs="survival"), f32_tree(cfg.run.fall), eng)
     n = len(batch)
     out = {}
     for name, sched in schedules.items():

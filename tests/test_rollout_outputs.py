@@ -1,0 +1,85 @@
+"""RolloutSpec.outputs: the survival rollout gives the full rollout's survival, fall, touchdown
+and impact metrics bitwise, and nothing else (absent metrics are absent and say so).
+
+Two compiled batched rollouts (4 scenarios x 1.5 s: flat, obstacle without and with the damper,
+a torque-limited robot that falls after the impact) shared by the tests of this module.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hoap2_mjx.controller import params as P
+from hoap2_mjx.controller import schedule as Sch
+from hoap2_mjx.plant import scenario as S
+from hoap2_mjx.sim import metrics as Mt
+from hoap2_mjx.sim import rollout as R
+
+HORIZON = 1500  # steps of 1 ms: touchdown at ~0.76-0.79 s, the survivors settled by 1.5 s
+SCENARIOS = ((Sch.paper_flat, S.Scenario(obstacle_height=0.0)),
+             (Sch.paper_obstacle_nodamping, S.Scenario(obstacle_height=0.02)),
+             (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02)),
+             (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02, torque_limit=2.0)))  # falls
+
+
+def _stack(items):
+    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *items)
+
+
+@pytest.fixture(scope="module")
+def both(mx, idx, tables):
+    params = _stack([P.ControllerParams(schedule=s()) for s, _ in SCENARIOS])
+    scen = _stack([sc for _, sc in SCENARIOS])
+    out = {}
+    for outputs in Mt.OUTPUTS:
+        spec = R.RolloutSpec(horizon=HORIZON, outputs=outputs)
+        f = jax.jit(jax.vmap(lambda p, sc: R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0]))
+        out[outputs] = jax.tree.map(np.asarray, f(params, scen))
+    return out
+
+
+def test_survival_metrics_equal_the_full_rollouts_bitwise(both):
+    """Every metric of the survival rollout equals the full rollout's bitwise, on a set of
+    scenarios with survivals and a fall after the touchdown. (peak_impact_force is a full-only
+    metric: with it in the survival carry its value moved by one float32 ulp, 6596.1587 vs
+    6596.158 N, between the two, XLA summing the contact forces differently when the CoP and
+    the diagnostics read them too; survival reads those forces only through thresholds.)"""
+    surv, full = both["survival"], both["full"]
+    assert surv["survived"].any() and surv["fallen"].any() and surv["touched"].all()
+    assert np.isfinite(surv["t_fall"]).sum() == surv["fallen"].sum()
+    for k in Mt.SURVIVAL_METRICS:
+        np.testing.assert_array_equal(surv[k], full[k], err_msg=k)
+
+
+def test_survival_rollout_returns_only_what_it_computes(both):
+    surv, full = both["survival"], both["full"]
+    assert sorted(surv) == sorted(Mt.SURVIVAL_METRICS)
+    assert set(Mt.SURVIVAL_METRICS) < set(full)
+    for k in ("min_cop_margin", "torque_saturation", "peak_impact_force", "cost_tilt", "cost_fall",
+              "window_time", "tau_peak_legs", "domega_td_total_y"):
+        assert k in full and k not in surv and surv.get(k) is None, k
+
+
+def test_reading_an_absent_metric_names_it_and_the_outputs(both):
+    """Downstream code (the tuning loss here) reading a metric the survival rollout does not
+    compute fails at the read, naming the metric and the spec's outputs."""
+    from hoap2_mjx.jobs.tune.objective import weighted_cost
+
+    surv = both["survival"]
+    assert isinstance(surv, Mt.Metrics) and surv.outputs == "survival"  # kept through jit / vmap / tree.map
+    with pytest.raises(Mt.MetricAbsent) as e:
+        weighted_cost(surv, {k: 1.0 for k in Mt.COST_TERMS})
+    msg = str(e.value)
+    assert "'cost_" in msg and "outputs='survival'" in msg and "outputs='full'" in msg
+    with pytest.raises(Mt.MetricAbsent, match="'nope' is not a rollout metric"):
+        both["full"]["nope"]
+
+
+def test_spec_refuses_unknown_outputs_and_signals_without_full():
+    with pytest.raises(ValueError, match="outputs='nope'"):
+        R.RolloutSpec(outputs="nope")
+    with pytest.raises(ValueError, match="need outputs='full'"):
+        R.RolloutSpec(horizon=100, record_every=10, outputs="survival")
