@@ -4,7 +4,7 @@
     hoap2-mjx simulate [CONFIG] [--out DIR]      one rollout: signals, metrics, paper figures
     hoap2-mjx sweep [SWEEP] [--out DIR]          survival-map sweep (resumable), then the maps
     hoap2-mjx plot DIR [--select axis=value]     maps of a finished sweep
-    hoap2-mjx bench [--batch N ...]              closed loop vs bare mjx.step throughput
+    hoap2-mjx bench [--batch N] [--outputs O]    closed loop vs bare mjx.step throughput
     hoap2-mjx render DIR --select axis=value     re-run sweep cells and render a video
     hoap2-mjx tune [train] [CONFIG] [--out DIR]  gradient tuning of the schedule (resumable)
     hoap2-mjx tune compare CONFIG --out DIR      the race: every method at equal device seconds
@@ -388,16 +388,20 @@ def tune_bench_grad_cmd(config: str, batch: int | None, repeats: int, full_tape:
               help="Cholesky of the controller's small solves (options.solver).")
 @click.option("--priority", type=click.Choice(["hierarchical", "stacked"]), default="hierarchical",
               show_default=True, help="Task priority (options.priority).")
+@click.option("--outputs", "outputs", type=click.Choice(["full", "survival"]), multiple=True,
+              default=("full",), show_default=True,
+              help="Rollout outputs to time (repeatable), each beside the same bare step: "
+                   "--outputs full --outputs survival.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
-def bench_cmd(batches, steps, solver, priority, out_dir) -> None:
+def bench_cmd(batches, steps, solver, priority, outputs, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
     from hoap2_mjx.sim.engine import write_json
 
     res = bench.run_bench(batches, steps, log=click.echo,
-                          opts=ControllerOptions(solver=solver, priority=priority))
+                          opts=ControllerOptions(solver=solver, priority=priority), outputs=outputs)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "bench.json", res)
     click.echo(f"device {res['provenance']['device']}; wrote {out_dir / 'bench.json'}")

@@ -5,6 +5,8 @@ inside a `lax.scan`; the bare step applies a joint PD (a few flops) so that it i
 robot, not a free fall. Reports steps/s (= batch × steps / wall time, after compilation),
 compile times, the ratio closed-loop / bare, and peak device memory when the backend has it.
 The controller options (solver, priority, ...) are an argument and are recorded in the result.
+`outputs` (RolloutSpec.outputs, repeatable) times each closed loop beside the same bare step: one
+row per (batch, outputs), each with its ratio to that bare step.
 """
 
 from __future__ import annotations
@@ -63,14 +65,15 @@ def bare_step_fn(eng: Engine, steps: int):
     return jax.jit(jax.vmap(one))
 
 
-def closed_loop_fn(eng: Engine, steps: int, opts: ControllerOptions = ControllerOptions()):
-    spec = RolloutSpec(horizon=steps, opts=opts)
+def closed_loop_fn(eng: Engine, steps: int, opts: ControllerOptions = ControllerOptions(),
+                   outputs: str = "full"):
+    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs)
     f = eng.batched(spec)
     return lambda p, sc: f(p, sc, FallCriteria())["survived"]
 
 
 def run_bench(batch_sizes=(64,), steps=200, repeats=2, log=print,
-              opts: ControllerOptions = ControllerOptions()) -> dict:
+              opts: ControllerOptions = ControllerOptions(), outputs=("full",)) -> dict:
     eng = Engine.get()
     rows = []
     for B in batch_sizes:
@@ -79,15 +82,16 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=2, log=print,
         c_bare, t_bare = time_after_compile(bare, qpos, repeats=repeats)
         params = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), ControllerParams())
         scen = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), Scenario())
-        closed = closed_loop_fn(eng, steps, opts)
-        c_cl, t_cl = time_after_compile(closed, params, scen, repeats=repeats)
-        row = {"batch": B, "steps": steps,
-               "bare_steps_per_s": B * steps / t_bare, "closed_loop_steps_per_s": B * steps / t_cl,
-               "ratio_closed_over_bare": t_bare / t_cl,
-               "compile_bare_s": c_bare, "compile_closed_loop_s": c_cl,
-               "peak_device_bytes": _peak_memory()}
-        rows.append(row)
-        log(f"batch {B:6d}: closed loop {row['closed_loop_steps_per_s']:12,.0f} steps/s   "
-            f"bare {row['bare_steps_per_s']:12,.0f} steps/s   ratio {row['ratio_closed_over_bare']:.2f}   "
-            f"compile {row['compile_closed_loop_s']:.1f}/{row['compile_bare_s']:.1f} s")
-    return {"rows": rows, "options": plain(opts), "provenance": provenance()}
+        for out in outputs:
+            closed = closed_loop_fn(eng, steps, opts, out)
+            c_cl, t_cl = time_after_compile(closed, params, scen, repeats=repeats)
+            row = {"batch": B, "steps": steps, "outputs": out,
+                   "bare_steps_per_s": B * steps / t_bare, "closed_loop_steps_per_s": B * steps / t_cl,
+                   "ratio_closed_over_bare": t_bare / t_cl,
+                   "compile_bare_s": c_bare, "compile_closed_loop_s": c_cl,
+                   "peak_device_bytes": _peak_memory()}
+            rows.append(row)
+            log(f"batch {B:6d} {out:>8}: closed loop {row['closed_loop_steps_per_s']:12,.0f} steps/s   "
+                f"bare {row['bare_steps_per_s']:12,.0f} steps/s   ratio {row['ratio_closed_over_bare']:.2f}   "
+                f"compile {row['compile_closed_loop_s']:.1f}/{row['compile_bare_s']:.1f} s")
+    return {"rows": rows, "options": plain(opts), "outputs": list(outputs), "provenance": provenance()}
