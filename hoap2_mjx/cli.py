@@ -192,8 +192,11 @@ def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool
         sys.exit(130)
     click.echo(f"wrote {path}")
     if not no_plot and len(sw.axes) >= 2:
-        files = maps.survival_maps(sweep.open_results(out_dir), out_dir / "maps")
+        ds = sweep.open_results(out_dir)
+        files = maps.survival_maps(ds, out_dir / "maps")
         click.echo(f"wrote {len(files)} map files in {out_dir / 'maps'}")
+        for line in maps.summary_lines(maps.rate_summary(ds)):
+            click.echo(line)
 
 
 @main.command("fidelity")
@@ -233,12 +236,14 @@ def plot_cmd(sweep_dir: Path, x_axis, y_axis, select, out_dir) -> None:
     if not (sweep_dir / "results.nc").exists():
         _config_error(f"{sweep_dir}: no results.nc (sweep not finished? run `hoap2-mjx sweep ... --resume`)")
     try:
-        files = maps.survival_maps(sweep.open_results(sweep_dir), out_dir or sweep_dir / "maps",
-                                   x_axis, y_axis, maps.parse_select(select))
+        ds, sel = sweep.open_results(sweep_dir), maps.parse_select(select)
+        files = maps.survival_maps(ds, out_dir or sweep_dir / "maps", x_axis, y_axis, sel)
     except (ValueError, KeyError) as exc:
         _config_error(exc)
     for f in files:
         click.echo(f"wrote {f}")
+    for line in maps.summary_lines(maps.rate_summary(ds, sel)):
+        click.echo(line)
 
 
 @main.command("render")

@@ -211,3 +211,28 @@ def test_map_axis_labels_take_the_unit_from_the_results():
     da["friction"].attrs["units"] = "-"
     assert axis_label(da, "descent") == "swing descent time (s)"
     assert axis_label(da, "friction") == "friction"
+
+
+def test_map_rate_summary_counts_survival_and_no_fall_apart(tmp_path):
+    """Survival (no fall and settled) and no-fall (the paper's count) rates per schedule, over
+    the selected cells; a run that did not fall but did not settle counts for no-fall only."""
+    from hoap2_mjx.outputs import maps
+
+    # schedule x body_model x descent (x obstacle_height, so that a 2-D map can be drawn)
+    surv = np.array([[[[1, 0], [0, 0]], [[1, 1], [1, 1]]], [[[1, 1], [1, 0]], [[0, 0], [0, 0]]]], np.int8)
+    fell = np.array([[[[0, 0], [1, 1]], [[0, 0], [0, 0]]], [[[0, 0], [0, 1]], [[1, 1], [1, 1]]]], np.int8)
+    ds = xr.Dataset({"survived": (("schedule", "body_model", "descent", "obstacle_height"), surv),
+                     "fallen": (("schedule", "body_model", "descent", "obstacle_height"), fell),
+                     "t_fall": (("schedule", "body_model", "descent", "obstacle_height"), np.where(fell, 1.0, np.inf)),
+                     "peak_lC": (("schedule", "body_model", "descent", "obstacle_height"), np.ones(surv.shape)),
+                     "impact_speed": (("schedule", "body_model", "descent", "obstacle_height"), np.ones(surv.shape))},
+                    coords={"schedule": ["no_damping", "paper"], "body_model": [0.0, 1.0],
+                            "descent": [0.08, 0.09], "obstacle_height": [0.01, 0.02]})
+    sel = maps.parse_select(["body_model=authors_as_run"])
+    s = maps.rate_summary(ds, sel)
+    assert s["no_damping"] == {"cells": 4, "survival_rate": 0.25, "no_fall_rate": 0.5}
+    assert s["paper"] == {"cells": 4, "survival_rate": 0.75, "no_fall_rate": 0.75}
+    assert maps.rate_summary(ds)["paper"]["no_fall_rate"] == 3 / 8
+    files = maps.survival_maps(ds, tmp_path, "obstacle_height", "descent", sel, fmt=("png",))
+    assert json.loads((tmp_path / "summary.json").read_text())["schedules"] == s
+    assert any(f.name == "summary.json" for f in files)

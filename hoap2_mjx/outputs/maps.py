@@ -8,6 +8,7 @@ When a map's axes are (obstacle height, descent) the measured impact speed is dr
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import matplotlib
@@ -81,6 +82,28 @@ def _panel(ax, da, x, y, vmin, vmax, cmap, title, speed=None):
     return im
 
 
+def rate_summary(ds: xr.Dataset, select: dict | None = None) -> dict:
+    """Per schedule, over the cells left after `select`: the survival rate (no fall and settled
+    at the end: what the maps draw) and the no-fall rate (did not fall: the paper's count)."""
+    d = ds
+    for k, v in (select or {}).items():
+        exact = k == "schedule" or np.isinf(v)
+        d = d.sel({k: v}, method=None if exact else "nearest")
+    scheds = [str(s) for s in d["schedule"].values] if "schedule" in d.dims else [str(select.get("schedule"))]
+    out = {}
+    for s in scheds:
+        di = d.sel(schedule=s) if "schedule" in d.dims else d
+        out[s] = {"cells": int(di["survived"].size),
+                  "survival_rate": float(di["survived"].astype(float).mean()),
+                  "no_fall_rate": float(1.0 - di["fallen"].astype(float).mean())}
+    return out
+
+
+def summary_lines(summary: dict) -> list[str]:
+    return [f"{s}: survival {r['survival_rate']:.1%} (no fall and settled), no-fall {r['no_fall_rate']:.1%} "
+            f"(the paper's count), {r['cells']} cells" for s, r in summary.items()]
+
+
 def survival_maps(ds: xr.Dataset, out_dir, x: str | None = None, y: str | None = None,
                   select: dict | None = None, fmt=("png", "pdf")) -> list[Path]:
     """Write survival, difference, time-to-fall and peak-|l_C| maps; returns the files."""
@@ -119,7 +142,14 @@ def survival_maps(ds: xr.Dataset, out_dir, x: str | None = None, y: str | None =
         plt.close(fig)
 
     d2 = d2.assign(survival=d2["survived"].astype(float))
-    figure("survival", "Survival rate (binary per rollout; fall criteria in the results' attrs)", "RdYlGn", 0, 1, "survival")
+    summary = rate_summary(ds, select)
+    (out / "summary.json").write_text(json.dumps({"select": {k: (v if isinstance(v, str) or np.isfinite(v) else None)
+                                                             for k, v in select.items()},
+                                                  "schedules": summary}, indent=2))
+    files.append(out / "summary.json")
+    rates = "; ".join(f"{s} {r['survival_rate']:.1%} (no-fall {r['no_fall_rate']:.1%})" for s, r in summary.items())
+    figure("survival", "Survival = no fall and settled at the end; fall criteria in the results' attrs\n"
+           + rates, "RdYlGn", 0, 1, "survival")
     figure("survival", "Survival difference against the first schedule", "RdBu", -1, 1, "Δ survival", diff=True)
     tf = d2["t_fall"].where(np.isfinite(d2["t_fall"]))
     d2 = d2.assign(time_to_fall=tf)
