@@ -4,7 +4,7 @@ Layout of a run config (every table and key optional; defaults = the obstacle wi
 
     name = "paper_obstacle"            # free text
     description = "..."                # free text
-    [sim]                    duration [s], record_every [steps]
+    [sim]                    duration [s], record_every [steps], iterations, joints (static)
     [scenario]               plant = one of scenario.PLANTS, plus any `scenario.Scenario` field
                              (an override; motor limits: a number or "none" = no limit)
     [controller.step]        any `controller.params.StepParams` field
@@ -48,6 +48,7 @@ from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.plant import bodies
+from hoap2_mjx.plant.model import DEFAULT_JOINTS, JOINT_STRUCTURES
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario, plant
 from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.config.schema import ConfigError, fail, field_specs
@@ -72,6 +73,10 @@ SIM_FIELDS = (
     ("record_every", int, 10, "steps", "keep the recorded signals every k steps"),
     ("iterations", int, 1, "-", "Newton iterations of MuJoCo's constraint solver per step (the MJCF's 1; "
      "static: another value recompiles)"),
+    ("joints", Literal[JOINT_STRUCTURES], DEFAULT_JOINTS, "-",
+     '"held" (the MJCF\'s 25 hinges; waist, wrists and neck PD-held by the controller, '
+     'options.hold_extra_joints) or "welded" (the authors\' 20 joints: those five welded at the stand '
+     "pose, nv 31 -> 26; static: its own engine and compilation)"),
 )
 TOP_FIELDS = (
     ("name", str, "", "-", "free-text name of the run (default: the file's stem)"),
@@ -138,6 +143,7 @@ class RunConfig:
     duration: float = 2.5  # s
     record_every: int = 10  # steps
     iterations: int = 1  # Newton iterations per step (static)
+    joints: str = DEFAULT_JOINTS  # joint structure, model.JOINT_STRUCTURES (static)
     scenario: Scenario = dataclasses.field(default_factory=Scenario)
     params: ControllerParams = dataclasses.field(default_factory=ControllerParams)
     options: ControllerOptions = dataclasses.field(default_factory=ControllerOptions)
@@ -153,7 +159,7 @@ class RunConfig:
         """The static `rollout.RolloutSpec` of this run."""
 
         return RolloutSpec(horizon=self.horizon(dt), record_every=self.record_every, remat=remat,
-                           opts=self.options, iterations=self.iterations)
+                           opts=self.options, iterations=self.iterations, joints=self.joints)
 
     def to_dict(self) -> dict:
         """Plain JSON- (and TOML-) able dict in the file layout; `from_dict` inverts it."""
@@ -170,7 +176,7 @@ class RunConfig:
         scen["body_model"] = bodies.BODY_MODELS[int(round(self.scenario.body_model))]
         return {"name": self.name, "description": self.description,
                 "sim": {"duration": float(self.duration), "record_every": int(self.record_every),
-                        "iterations": int(self.iterations)},
+                        "iterations": int(self.iterations), "joints": self.joints},
                 "scenario": scen, "controller": ctrl,
                 "options": schema.plain(self.options), "fall": schema.plain(self.fall)}
 
@@ -182,7 +188,7 @@ class RunConfig:
 def _flat(cfg: RunConfig) -> dict[str, Any]:
     """"section.key" -> value of every constrained field."""
     flat = {"sim.duration": cfg.duration, "sim.record_every": cfg.record_every,
-            "sim.iterations": cfg.iterations}
+            "sim.iterations": cfg.iterations, "sim.joints": cfg.joints}
     for sec in SECTIONS:
         parts = sec.split(".")
         obj = getattr(cfg.params, parts[1]) if parts[0] == "controller" else getattr(cfg, sec)
@@ -229,6 +235,7 @@ def parse_config(data: Mapping, source: str = "<dict>", *, dt: float = DEFAULT_D
         name=m.name if m.name is not None else default_name,
         description=m.description or "",
         duration=float(m.sim.duration), record_every=m.sim.record_every, iterations=m.sim.iterations,
+        joints=m.sim.joints,
         scenario=_scenario_of(m.scenario.model_dump()), params=ControllerParams(**ctrl),
         options=options, fall=FallCriteria(**m.fall.model_dump()))
     msgs = check_constraints(cfg, dt)

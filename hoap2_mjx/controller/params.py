@@ -87,7 +87,8 @@ class ControllerOptions:
     dcm_gi_index: "dcm" (measured DCM, the name DCM-GI) or "vrp" (reference VRP, the lab's
       walking code) as the index point of the support share.
     torque: "exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32, drops J_B2Cᵀ ṗ_ref).
-    hold_extra_joints: hold waist, wrists and neck with the top-priority PD (DESIGN §6.8).
+    hold_extra_joints: hold waist, wrists and neck with the top-priority PD (DESIGN §6.8); with the
+      "welded" joint structure (sim.joints) there are none to hold: no level.
     priority: "hierarchical" (strict priority, eq. 21) or "stacked" (REFERENCE §5.2).
     momentum_reference: the angular momentum rate DCM-GI receives in the RAA damper window.
       "crb" (default, the authors' code: RAA_RNS + vrp_CRB, REFERENCE §5.3): the CRB term of

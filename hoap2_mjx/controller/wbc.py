@@ -5,7 +5,8 @@ Per tick, from the measured state (mjx.Data after the position and velocity stag
   2. gains from the schedule at (t, t_td) (schedule.gains_at);
   3. commands: DCM feedback → v̇_C,ref (eq. 25-26); base PD → ω̇_B,ref (eq. 23); swing PD
      → V̇_S,ref (eq. 22); RAA damper Δω̇_ref = −D_ω Δω (eq. 28);
-  4. joint accelerations by priority (eq. 21): [hold joints] → contact (stance feet do not
+  4. joint accelerations by priority (eq. 21): [hold joints: options.hold_extra_joints, and only
+     where the model has them: the "welded" structure has none, so the level is absent] → contact (stance feet do not
      accelerate) → swing foot → RAA (gated, active only in post-impact I) → joint damper
      ξ = −D_θ θ̇ (eq. 30) in the remaining null space;
   5. momentum reference L̇_C,ref and DCM-GI (eq. 12). Outside the damper window (and always
@@ -67,7 +68,7 @@ class Plan:
     swing_goal: Array  # (3,) right sole target on the nominal floor
     quat_base: Array  # (4,) desired torso attitude = initial
     quat_swing: Array  # (4,) desired swing-foot attitude = initial
-    theta0: Array  # (25,) initial joint angles (held joints' targets)
+    theta0: Array  # (n,) initial joint angles (held joints' targets)
     landing_heel_x: Array  # () nominal landing heel x (obstacle placement)
 
 
@@ -106,9 +107,9 @@ def make_plan(m: mjx.Model, d: mjx.Data, idx: ModelIndex, params: ControllerPara
 class Command:
     """What one tick computed (all world frame)."""
 
-    tau: Array  # (25,) clipped torque
-    tau_raw: Array  # (25,) before clipping
-    qacc_M: Array  # (31,) q̈_M,ref = (v̇_C, ω̇_B, θ̈)
+    tau: Array  # (n,) clipped torque (n hinges: ModelIndex)
+    tau_raw: Array  # (n,) before clipping
+    qacc_M: Array  # (6 + n,) q̈_M,ref = (v̇_C, ω̇_B, θ̈)
     F: Array  # (12,) DCM-GI foot wrenches (f, n about the sole point) L, R
     Ldot: Array  # (6,) L̇_C,ref
     share: Array  # () left-foot share s
@@ -164,8 +165,11 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         J_c = jnp.concatenate([mm.J_cM[LEFT], rc * mm.J_cM[RIGHT]])
         raa_axes = jnp.asarray(opts.raa_axes, dtype=theta.dtype)
         J_raa = c.J_omega * raa_axes[:, None]
-        S_h = jnp.eye(n)[idx.held_joints]
-        b_h = hp.K_p * (plan.theta0 - theta)[idx.held_joints] - hp.K_d * dtheta[idx.held_joints]
+        # the hold level (static): asked for and the model has joints to hold (none when welded)
+        hold = bool(opts.hold_extra_joints) and len(idx.held_joints) > 0
+        hj = idx.held_joints
+        S_h = jnp.eye(n)[hj] if hold else None
+        b_h = hp.K_p * (plan.theta0 - theta)[hj] - hp.K_d * dtheta[hj] if hold else None
         xi = -gn.D_theta * dtheta  # eq. 30
         # materialise the task matrices before the solves: without the barrier XLA (CPU) fuses
         # their producers into the Cholesky loops and recomputes them there (measured 33 ms vs
@@ -181,7 +185,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
             from V̇_M and q̇ (C_T V̇_M + h), acc_S (6[, r]) the swing command, b_h the hold PD: one
             column per right-hand side (b is affine in V̇_M)."""
             b_c = jnp.concatenate([-base_acc[LEFT], -rc * base_acc[RIGHT]])
-            levels = [(S_h, b_h, 1.0)] if opts.hold_extra_joints else []
+            levels = [(S_h, b_h, 1.0)] if hold else []
             return levels + [(J_c, b_c, 1.0), (J_R, acc_S - base_acc[RIGHT], 1.0 - rc)]
 
         bias_w = dynamics.omega_dot_bias(c)  # J̇_ω θ̇
@@ -204,7 +208,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
             with_cols = lambda v, dv: jnp.concatenate([v[..., None], dv], axis=-1)
             levels = motion_levels(with_cols(base_acc, mm.C_T[:, :, 3:]),
                                    with_cols(acc_S, jnp.zeros((6, 3), acc_S.dtype)),
-                                   with_cols(b_h, jnp.zeros((b_h.shape[0], 3), b_h.dtype)))
+                                   with_cols(b_h, jnp.zeros((b_h.shape[0], 3), b_h.dtype)) if hold else None)
             if opts.priority == "hierarchical":
                 X, N_m = tasks.prioritized_levels(levels, **kw)
                 th0, dth_dw = X[:, 0] + precision.mm(N_m, xi), X[:, 1:]

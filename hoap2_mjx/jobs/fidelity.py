@@ -23,7 +23,8 @@ For every variant it runs (with the variant's plant and options, the base's fall
            2's edge; falls before touchdown are counted apart).
 
 Variants that differ only in data (scenario fields, controller parameters) share one compiled
-function; a variant with other static options (options.*, sim.iterations) compiles its own.
+function; a variant with other static options (options.*, sim.iterations, sim.joints) compiles its
+own (sim.joints = "welded" runs on the welded engine: `Engine.get(joints)`).
 Each static group's results are saved as it finishes; `resume=True` skips the saved ones.
 Host-side job (impure: files, progress bar).
 """
@@ -55,9 +56,10 @@ class Variant:
     cfg: config.RunConfig  # the base with the changes (validated)
 
     def static_key(self) -> str:
-        """What forces a compilation: options, the rollout spec, the fall criteria."""
+        """What forces a compilation: options, the rollout spec (the joint structure included:
+        each structure has its own engine), the fall criteria."""
         c = self.cfg
-        return json.dumps([schema.plain(c.options), c.horizon(), c.iterations, schema.plain(c.fall)],
+        return json.dumps([schema.plain(c.options), c.horizon(), c.iterations, c.joints, schema.plain(c.fall)],
                           sort_keys=True)
 
 
@@ -164,7 +166,6 @@ def run_study(study: Study, out_dir, *, resume: bool = False, progress: bool = T
     """Run every static group of variants (one compiled call each) and write the table."""
     from tqdm import tqdm
 
-    eng = Engine.get()
     out = Path(out_dir)
     (out / "groups").mkdir(parents=True, exist_ok=True)
     meta = out / "study.json"
@@ -190,6 +191,7 @@ def run_study(study: Study, out_dir, *, resume: bool = False, progress: bool = T
             p, s = _inputs(study, v)
             ps += p
             ss += s
+        eng = Engine.get(vs[0].cfg.joints)  # one engine per joint structure (static_key has it)
         spec = dataclasses.replace(vs[0].cfg.spec(eng.dt), record_every=0)
         run = batch.evaluator(spec, vs[0].cfg.fall, eng)  # fixed-size chunks, the last padded
         met = batch.evaluate(run, lambda ids: (stack([ps[j] for j in ids]), stack([ss[j] for j in ids])),

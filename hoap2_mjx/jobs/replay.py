@@ -49,7 +49,7 @@ def cell_configs(sweep_dir, select: dict) -> list[tuple[str, RunConfig]]:
 def render_cells(sweep_dir, select: dict, out_path, camera: str = "side", width: int = 480,
                  height: int = 360, log=print) -> Path:
     cfgs = cell_configs(sweep_dir, select)
-    eng = simulate.Engine.get()
+    eng = simulate.Engine.get(cfgs[0][1].joints)  # the sweep's base: one structure for every cell
     frames, labels = [], []
     for label, cfg in cfgs:
         met, sig = simulate.run(cfg, eng)

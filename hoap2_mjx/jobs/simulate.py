@@ -22,7 +22,7 @@ from hoap2_mjx.sim.rollout import DOMEGA_GROUPS, MOTOR_GROUPS
 
 def run(cfg: RunConfig, engine: Engine | None = None) -> tuple[dict, dict]:
     """(metrics, signals) of one rollout (NumPy)."""
-    eng = engine or Engine.get()
+    eng = engine or Engine.get(cfg.joints)
     met, sig = eng.single(cfg.spec(eng.dt))(cfg.params, cfg.scenario, cfg.fall)
     return to_numpy(met), to_numpy(sig)
 
@@ -59,7 +59,7 @@ def diagnostics(met: dict, group_limits: dict) -> dict:
 
 def simulate(cfg: RunConfig, out_dir, *, compare_undamped: bool = False, video: bool = False,
              snapshots: bool = True, log=print) -> dict:
-    eng = Engine.get()
+    eng = Engine.get(cfg.joints)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     met, sig = run(cfg, eng)

@@ -34,7 +34,7 @@ def run_profile(batch: int = 8192, repeats: int = 5, variants=None, log=print) -
     mx, idx, tables = eng.mx, eng.idx, eng.tables
     rng = np.random.default_rng(0)
     qpos = np.tile(idx.stand_qpos, (batch, 1)).astype(np.float32)
-    qpos[:, 7:] += rng.normal(0, 0.02, (batch, 25)).astype(np.float32)
+    qpos[:, 7:] += rng.normal(0, 0.02, (batch, len(idx.joint_qadr))).astype(np.float32)
     qvel = rng.normal(0, 0.2, (batch, mx.nv)).astype(np.float32)
     qpos, qvel = jnp.asarray(qpos), jnp.asarray(qvel)
     prm = ControllerParams()

@@ -68,7 +68,7 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
     """
     from tqdm import tqdm
 
-    eng = Engine.get()
+    eng = Engine.get(sw.base.joints)  # the joint structure is static: the base config's
     out = Path(out_dir)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     meta_path = out / "sweep.json"

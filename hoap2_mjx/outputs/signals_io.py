@@ -4,7 +4,7 @@ Layout of the file (open it with ``xr.open_dataset(path, engine="scipy")`` to br
 
 - coordinate ``time`` (s) = ``signals["time"]``; every signal with that leading length is a
   data variable over ``time`` plus named component dims: ``xyz`` (labels x, y, z), ``xy``,
-  ``foot`` (left, right), ``joint`` (25; labelled with ``joint_names`` when given), ``nq``
+  ``foot`` (left, right), ``joint`` (25 hinges, 20 welded; labelled with ``joint_names`` when given), ``nq``
   (qpos), ``foot_wrench`` (F_ref: f, n of the left then right foot). A signal whose shape does
   not match its known layout (or an unknown key) gets generic dims ``time, <key>_dim1, ...``;
   one without the leading time axis gets ``<key>_dim0, ...``.

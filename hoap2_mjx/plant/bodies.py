@@ -16,10 +16,13 @@ body's mass, centre of mass and inertia. Three are named (BODY_MODELS, code = po
 
 The authors' model has no hands and no sole touch plates: the welded plates get mass 0, the
 hands (on their wrist dof, which keeps its rotor inertia) the smallest mass MuJoCo's compiler
-accepts (MOVING_MIN_MASS), so the total is the authors' 6.2432 kg. `authors_as_run` keeps the four trunk parts' masses and COMs and
-adds the file's excess ΔI = I_file − I_composite (a pure rotational inertia, the same about any
-point) to the torso: with the waist and neck at zero the trunk composite is then exactly the
-file's ROOT (mass, COM and inertia about the lumped COM).
+accepts (MOVING_MIN_MASS), so the total is the authors' 6.2432 kg. With the "welded" joint
+structure (model.spec(joints="welded"), the authors' 20 joints) the hands have no dof: mass 0.
+The table is compiled from the spec factory of the model's own structure (model.index).
+`authors_as_run` keeps the four trunk parts' masses and COMs and adds the file's excess
+ΔI = I_file − I_composite (a pure rotational inertia, the same about any point) to the torso:
+with the waist and neck at zero (or welded) the trunk composite is then exactly the file's ROOT
+(mass, COM and inertia about the lumped COM).
 
 Each set is compiled by MuJoCo (`mujoco.MjSpec`, explicit full inertia: its eigen-decomposition
 and `mj_setConst`), so every quantity the compiler derives from the inertials — body_subtreemass,

@@ -1,7 +1,7 @@
 """Centroidal dynamics of the floating-base robot (seed eq. 1, 4-8, 17-20), pure JAX.
 
 Everything is in the world frame. Notation (seed): M total mass, r_C CoM, ω_B base (torso)
-angular velocity, θ ∈ R^25 joint angles, quasi-velocity V_M = (ṙ_C, ω_B) (the CRB twist).
+angular velocity, θ ∈ R^n joint angles (n = 25 hinges, 20 welded), quasi-velocity V_M = (ṙ_C, ω_B) (the CRB twist).
 
 MuJoCo's free joint uses qvel = (v_B (world, torso origin), ω_B^local (torso frame), θ̇), so
 the world base angular velocity is ω_B = R_B ω_B^local. All per-body quantities come from
@@ -132,7 +132,7 @@ class Centroidal:
     I_C:        CRB ("locked") inertia about the CoM, Σ_i (R_i Ī_i R_iᵀ − m_i [r_Ci×]²).
     I_C_inv:    I_C⁻¹ (closed form, `inv3`): every I_C solve of the tick is a product.
     I_C_dot:    İ_C (3, 3).
-    H_C:        coupling inertia (3, 25): l_C = I_C ω_B + H_C θ̇.
+    H_C:        coupling inertia (3, n): l_C = I_C ω_B + H_C θ̇.
     J_omega:    J_ω = I_C⁻¹ H_C; relative angular velocity Δω = J_ω θ̇ = ω_C − ω_B.
     l_C:        system angular momentum about the CoM (3,).
     c_m:        İ_C ω_B + Ḣ_C θ̇ (3,): l̇_C = I_C ω̇_B + H_C θ̈ + c_m (seed eq. 1, upper rows).

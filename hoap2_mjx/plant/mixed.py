@@ -60,7 +60,7 @@ def feet(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: BodyTables) -> Feet
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Mixed:
-    """Mixed-coordinate quantities (REFERENCE §1). n = 25 joints, nv = 31.
+    """Mixed-coordinate quantities (REFERENCE §1). n joints, nv = 6 + n (25 and 31; welded 20 and 26).
 
     T (nv, nv):         qvel = T q̇_M.
     qvel_M (nv,):       q̇_M = (ṙ_C, ω_B, θ̇).

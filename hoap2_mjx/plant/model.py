@@ -3,12 +3,15 @@
 Jitted code never looks up a string: it receives a `ModelIndex` of NumPy integer arrays
 (static metadata, resolved here in Python). Joint order in qpos/qvel follows the MJCF tree:
 waist, left leg (hip yaw, pitch, roll, knee, ankle pitch, roll), right leg, left arm
-(shoulder pitch, roll, twist, elbow, wrist), right arm, neck yaw, neck pitch.
+(shoulder pitch, roll, twist, elbow, wrist), right arm, neck yaw, neck pitch. The "welded"
+joint structure (`load(joints="welded")`, the authors' 20 joints) drops the waist, the wrists and
+the neck from that order; everything downstream reads the joint count from the `ModelIndex`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from importlib import resources
 
 import mujoco
@@ -18,7 +21,6 @@ from mujoco import mjx
 from hoap2_mjx.plant import bodies
 
 ASSET = "hoap2.xml"
-N_JOINTS = 25
 LEFT, RIGHT = 0, 1  # foot order everywhere: (left = stance, right = swing)
 
 LEG_JOINTS = (
@@ -27,8 +29,14 @@ LEG_JOINTS = (
 )
 # The RAA acts through shoulders and elbows, as in the lab's 20-DoF model (REFERENCE §11).
 ARM_JOINTS = tuple(f"{s}arm_joint_{i}" for s in "lr" for i in (1, 2, 3, 4))
-# Joints the lab's 20-DoF model does not have: held by a top-priority joint PD (DESIGN §6.8).
+# Joints the lab's 20-DoF model does not have: held by a top-priority joint PD (DESIGN §6.8),
+# or welded (the structure `joints = "welded"`: the authors' 20 joints).
 HELD_JOINTS = ("body_joint_1", "larm_joint_5", "rarm_joint_5", "head_joint_1", "head_joint_2")
+# The joint structures (static: nv changes). "held": the MJCF's 25 hinges, the five above
+# PD-held by the controller; "welded": those five and their motors deleted, their bodies rigidly
+# attached to the parent at the `stand` keyframe's angle (0 for all five, checked in `spec`).
+JOINT_STRUCTURES = ("held", "welded")
+DEFAULT_JOINTS = "held"
 FALL_SITES = (
     "fall_torso_fl_lo", "fall_torso_fr_lo", "fall_torso_fl_hi", "fall_torso_fr_hi",
     "fall_torso_bl_lo", "fall_torso_br_lo", "fall_torso_bl_hi", "fall_torso_br_hi",
@@ -43,14 +51,64 @@ def asset_path() -> str:
     return str(resources.files("hoap2_mjx") / "assets" / ASSET)
 
 
-def spec() -> mujoco.MjSpec:
-    """A fresh `mujoco.MjSpec` of the default scene (to edit and compile)."""
-    return mujoco.MjSpec.from_file(asset_path())
+def check_joints(joints: str) -> str:
+    if joints not in JOINT_STRUCTURES:
+        raise ValueError(f"unknown joint structure {joints!r}; choose one of {', '.join(JOINT_STRUCTURES)}")
+    return joints
 
 
-def load() -> mujoco.MjModel:
-    """The `mujoco.MjModel` of the default scene (HOAP-2 + floor + obstacle)."""
-    return mujoco.MjModel.from_xml_path(asset_path())
+def spec(joints: str = DEFAULT_JOINTS) -> mujoco.MjSpec:
+    """A fresh `mujoco.MjSpec` of the scene (to edit and compile) with the joint structure
+    `joints` (JOINT_STRUCTURES). "welded" deletes the HELD_JOINTS and their motors: each of their
+    bodies stays, attached rigidly to its parent where the joint's zero angle put it (the joint's
+    ref is 0, so MuJoCo's zero pose), which is the `stand` keyframe's angle: checked here, so
+    welding moves nothing at the stand pose. The keyframe's qpos loses those entries."""
+    s = mujoco.MjSpec.from_file(asset_path())
+    if check_joints(joints) == "held":
+        return s
+    m0 = s.compile()
+    key = m0.key("stand").id
+    drop = []
+    for n in HELD_JOINTS:
+        j = m0.joint(n)
+        if j.type[0] != mujoco.mjtJoint.mjJNT_HINGE or j.qpos0[0] != 0.0:
+            raise ValueError(f"cannot weld {n}: not a hinge with ref 0")
+        adr = int(j.qposadr[0])
+        for k in range(m0.nkey):
+            if m0.key_qpos[k, adr] != m0.qpos0[adr]:
+                raise ValueError(f"cannot weld {n}: keyframe {m0.key(k).name!r} sets it to "
+                                 f"{m0.key_qpos[k, adr]}, not its zero angle")
+        drop.append(adr)
+    keep_q = np.setdiff1d(np.arange(m0.nq), drop)
+    keep_v = np.setdiff1d(np.arange(m0.nv), [m0.joint(n).dofadr[0] for n in HELD_JOINTS])
+    keep_u = [i for i in range(m0.nu) if m0.actuator(i).name not in HELD_JOINTS]
+    for n in HELD_JOINTS:
+        s.delete(s.actuator(n))
+        s.delete(s.joint(n))
+    for k in s.keys:  # an unset keyframe vector is empty (MuJoCo's defaults then)
+        k.qpos = np.asarray(k.qpos)[keep_q] if len(k.qpos) else k.qpos
+        k.qvel = np.asarray(k.qvel)[keep_v] if len(k.qvel) else k.qvel
+        k.ctrl = np.asarray(k.ctrl)[keep_u] if len(k.ctrl) else k.ctrl
+    return s
+
+
+def load(joints: str = DEFAULT_JOINTS) -> mujoco.MjModel:
+    """The `mujoco.MjModel` of the scene (HOAP-2 + floor + obstacle) with the joint structure
+    `joints` ("held": the MJCF as written; "welded": see `spec`)."""
+    if check_joints(joints) == "held":
+        return mujoco.MjModel.from_xml_path(asset_path())
+    return spec(joints).compile()
+
+
+def joints_of(m: mujoco.MjModel) -> str:
+    """The joint structure of a compiled scene: "held" when it has the HELD_JOINTS, "welded"
+    when it has none of them."""
+    have = [n for n in HELD_JOINTS if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) >= 0]
+    if len(have) == len(HELD_JOINTS):
+        return "held"
+    if not have:
+        return "welded"
+    raise ValueError(f"the model has {have} of the joints {HELD_JOINTS}: neither structure")
 
 
 def put(mj_model: mujoco.MjModel | None = None) -> mjx.Model:
@@ -60,8 +118,10 @@ def put(mj_model: mujoco.MjModel | None = None) -> mjx.Model:
 
 @dataclasses.dataclass(frozen=True)
 class ModelIndex:
-    """Static index arrays into the HOAP-2 model (NumPy, resolved once)."""
+    """Static index arrays into the HOAP-2 model (NumPy, resolved once). n = the number of
+    hinges: 25 for the "held" structure, 20 for "welded" (JOINT_STRUCTURES)."""
 
+    joints: str  # the joint structure (JOINT_STRUCTURES)
     nq: int
     nv: int
     nu: int
@@ -75,14 +135,14 @@ class ModelIndex:
     pair_obstacle: np.ndarray  # (npair,) bool: the pair is with the obstacle
     fall_site: np.ndarray  # (k,)
     fall_radius: np.ndarray  # (k,)
-    joint_qadr: np.ndarray  # (25,) qpos address of each hinge
-    joint_dadr: np.ndarray  # (25,) dof address of each hinge
-    leg_joints: np.ndarray  # (2, 6) joint numbers (0..24) of the legs
+    joint_qadr: np.ndarray  # (n,) qpos address of each hinge
+    joint_dadr: np.ndarray  # (n,) dof address of each hinge
+    leg_joints: np.ndarray  # (2, 6) joint numbers (0..n-1) of the legs
     arm_joints: np.ndarray  # (8,)
-    held_joints: np.ndarray  # (5,)
-    joint_range: np.ndarray  # (25, 2)
-    torque_limit: np.ndarray  # (25,) the MJCF's ctrlrange (Webots placeholder; plant: scenario)
-    joint_group: np.ndarray  # (25,) 0 = legs, 1 = arms (shoulders, elbows, wrists), 2 = torso (waist, neck)
+    held_joints: np.ndarray  # (5,) held, (0,) welded: the joints the controller PD-holds
+    joint_range: np.ndarray  # (n, 2)
+    torque_limit: np.ndarray  # (n,) the MJCF's ctrlrange (Webots placeholder; plant: scenario)
+    joint_group: np.ndarray  # (n,) 0 = legs, 1 = arms (shoulders, elbows, wrists), 2 = torso (waist, neck)
     sole_half_extent: np.ndarray  # (2,) x, y half-size of the sphere-grid rectangle, centred on the sole site
     stand_qpos: np.ndarray  # (nq,)
     # the inertial sets a scenario's `body_model` picks (bodies.BODY_MODELS), stacked per field
@@ -91,14 +151,19 @@ class ModelIndex:
 
 def index(m: mujoco.MjModel, spec_factory=None) -> ModelIndex:
     """Resolve every name the controller and the metrics need; compile the body models from
-    `spec_factory` (default: `spec`, the packaged MJCF), which must describe the same tree as `m`."""
+    `spec_factory` (default: `spec` of the packaged MJCF with `m`'s joint structure), which must
+    describe the same tree as `m`."""
+    joints = joints_of(m)
     jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
     hinge_names = [m.joint(j).name for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
-    assert len(hinge_names) == N_JOINTS, hinge_names
     jnum = {n: k for k, n in enumerate(hinge_names)}
     # actuator k drives hinge k (ctrl = the controller's τ in joint order; scenario limits rely on it)
     act_joint = [m.joint(int(m.actuator_trnid[k, 0])).name for k in range(m.nu)]
-    assert act_joint == hinge_names, act_joint
+    if act_joint != hinge_names:
+        raise ValueError(f"actuator k must drive hinge k: actuators {act_joint}, hinges {hinge_names}")
+    missing = [n for n in (*LEG_JOINTS[0], *LEG_JOINTS[1], *ARM_JOINTS) if n not in jnum]
+    if missing:
+        raise ValueError(f"the model lacks the controller's joints {missing}")
     geom = lambda n: m.geom(n).id
     sole_geoms = np.array([[geom(f"{s}_sole_{c}") for c in ("hl", "hr", "tl", "tr")] for s in "lr"])
     pair_foot = np.array([0 if g in sole_geoms[0] else 1 for g in m.pair_geom2])
@@ -107,6 +172,7 @@ def index(m: mujoco.MjModel, spec_factory=None) -> ModelIndex:
     half = np.abs(foot_geom_pos[:, :2]).max(0)
     key = m.key("stand").id
     return ModelIndex(
+        joints=joints,
         nq=m.nq,
         nv=m.nv,
         nu=m.nu,
@@ -124,22 +190,25 @@ def index(m: mujoco.MjModel, spec_factory=None) -> ModelIndex:
         joint_dadr=np.array([m.jnt_dofadr[jid(n)] for n in hinge_names]),
         leg_joints=np.array([[jnum[n] for n in side] for side in LEG_JOINTS]),
         arm_joints=np.array([jnum[n] for n in ARM_JOINTS]),
-        held_joints=np.array([jnum[n] for n in HELD_JOINTS]),
+        held_joints=np.array([jnum[n] for n in HELD_JOINTS if n in jnum], dtype=int),
         joint_range=np.array([m.jnt_range[jid(n)] for n in hinge_names]),
         torque_limit=np.abs(m.actuator_ctrlrange[:, 1]).copy(),
         joint_group=np.array([0 if n.startswith(("lleg", "rleg")) else 1 if "arm" in n else 2
                               for n in hinge_names]),
         sole_half_extent=half,
         stand_qpos=m.key_qpos[key].copy(),
-        body_models=_body_models(m, spec_factory or spec),
+        body_models=_body_models(m, spec_factory or functools.partial(spec, joints=joints)),
     )
 
 
 def _body_models(m: mujoco.MjModel, spec_factory) -> bodies.BodyModelTable:
     tab = bodies.table(spec_factory)
-    if tab.fields["body_mass"].shape[1] != m.nbody:
-        raise ValueError(f"the body models have {tab.fields['body_mass'].shape[1]} bodies, "
-                         f"the model {m.nbody}: pass the spec of this model (spec_factory)")
+    # every tabled field must have the model's shape (bodies, dofs, actuators: the same tree)
+    bad = [f"{k} {arr.shape[1:]} vs {np.shape(getattr(m, k))}" for k, arr in tab.fields.items()
+           if not k.startswith("stat.") and hasattr(m, k) and arr.shape[1:] != np.shape(getattr(m, k))]
+    if bad:
+        raise ValueError(f"the body models were compiled for another tree than the model's "
+                         f"({'; '.join(bad)}): pass the spec of this model (spec_factory)")
     return tab
 
 

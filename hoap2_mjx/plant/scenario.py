@@ -112,7 +112,7 @@ def group_torque_limits(scenario: Scenario) -> jax.Array:
 
 
 def joint_torque_limits(scenario: Scenario, idx: ModelIndex) -> jax.Array:
-    """(25,) motor limit of each joint: its group's limit (group_torque_limits) [N·m]."""
+    """(n,) motor limit of each joint: its group's limit (group_torque_limits) [N·m]."""
     return group_torque_limits(scenario)[jnp.asarray(idx.joint_group)]
 
 

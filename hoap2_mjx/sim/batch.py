@@ -24,7 +24,7 @@ from hoap2_mjx.sim.rollout import RolloutSpec
 def evaluator(spec: RolloutSpec, fall, eng: Engine | None = None) -> Callable:
     """run(params[C], scenario[C]) -> metrics[C] (NumPy): the compiled forward rollout, the
     batch axis sharded over the local devices when C is a multiple of their number."""
-    eng = eng or Engine.get()
+    eng = eng or Engine.get(spec.joints)
     f = eng.batched(spec)
     devices = jax.local_devices()
     sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))

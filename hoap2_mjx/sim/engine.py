@@ -1,7 +1,9 @@
 """The loaded model and the compiled rollout functions, shared by every command.
 
-One `Engine` per process: the MJCF is parsed once, names resolved once, and each distinct
-static `RolloutSpec` is compiled once (cached by spec); a batch is vmapped over
+One `Engine` per joint structure per process (`Engine.get(joints)`: "held", the MJCF's 25
+hinges, or "welded", the authors' 20; model.JOINT_STRUCTURES): the MJCF is parsed once, names
+resolved once, and each distinct static `RolloutSpec` is compiled once (cached by spec; its
+`joints` must be the engine's); a batch is vmapped over
 (ControllerParams, Scenario) pytrees whose leaves carry a leading batch axis.
 """
 
@@ -30,10 +32,24 @@ class Engine:
     tables: dynamics.BodyTables
 
     @classmethod
+    def get(cls, joints: str = model.DEFAULT_JOINTS) -> "Engine":
+        """The process's engine of the joint structure `joints` (a run config's `sim.joints`)."""
+        return cls._get(model.check_joints(joints))
+
+    @classmethod
     @functools.cache
-    def get(cls) -> "Engine":
-        m = model.load()
+    def _get(cls, joints: str) -> "Engine":
+        m = model.load(joints)
         return cls(mj_model=m, idx=model.index(m), mx=model.put(m), tables=dynamics.body_tables(m))
+
+    @property
+    def joints(self) -> str:
+        return self.idx.joints
+
+    def _check(self, spec: rollout.RolloutSpec) -> None:
+        if spec.joints != self.joints:
+            raise ValueError(f"a {spec.joints!r} rollout spec on the {self.joints!r} engine: "
+                             f"use Engine.get({spec.joints!r})")
 
     @property
     def dt(self) -> float:
@@ -42,11 +58,14 @@ class Engine:
     @functools.cache
     def single(self, spec: rollout.RolloutSpec):
         """jit(rollout) for one scenario: (params, scenario, fall) -> (metrics, signals)."""
+        self._check(spec)
         return jax.jit(lambda p, sc, fall: rollout.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec))
 
     @functools.cache
     def batched(self, spec: rollout.RolloutSpec):
         """jit(vmap(rollout)) metrics only: (params[B], scenario[B], fall) -> metrics[B]."""
+        self._check(spec)
+
         def one(p, sc, fall):
             return rollout.rollout(self.mx, self.idx, self.tables, p, sc, fall, spec)[0]
         return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))

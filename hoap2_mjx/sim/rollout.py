@@ -27,7 +27,7 @@ from hoap2_mjx.sim import metrics, support
 from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.controller import schedule, wbc
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
-from hoap2_mjx.plant.model import LEFT, RIGHT, ModelIndex
+from hoap2_mjx.plant.model import DEFAULT_JOINTS, LEFT, RIGHT, ModelIndex, check_joints
 
 Array = jax.Array
 
@@ -39,7 +39,9 @@ class RolloutSpec:
     horizon: steps; record_every: keep signals every k steps (0 = none, metrics only);
     remat: jax.checkpoint around each step (reverse mode through long horizons);
     iterations: Newton iterations of the constraint solver (mjx.Model.opt is static; the MJCF
-    has 1, the setting reverse mode through mjx.step needs in MJX 3.17).
+    has 1, the setting reverse mode through mjx.step needs in MJX 3.17); joints: the joint
+    structure of the model it runs on (model.JOINT_STRUCTURES: "held" 25 hinges, "welded" 20;
+    static: nv changes), checked against the ModelIndex.
 
     Reverse mode (tuning, issue 13): grad_from: the first grad_from steps run with the
     parameters behind stop_gradient (no tape, no residuals: forward cost only), the state at that
@@ -56,11 +58,13 @@ class RolloutSpec:
     remat: bool = False
     opts: ControllerOptions = ControllerOptions()
     iterations: int = 1
+    joints: str = DEFAULT_JOINTS
     grad_from: int = 0
     window: int = 0
     after_fall: bool = False
 
     def __post_init__(self):
+        check_joints(self.joints)
         if self.horizon <= 0:
             raise ValueError(f"horizon must be a positive number of steps, got {self.horizon}")
         if self.record_every < 0 or (self.record_every and self.horizon % self.record_every):
@@ -163,7 +167,8 @@ def _init_diag(dtype) -> DamperDiag:
 
 
 def _group_masks(idx: ModelIndex) -> tuple[jax.Array, jax.Array]:
-    """(4, 25) Δω groups (swing leg, stance leg, torso, arms) and (3, 25) motor groups."""
+    """(4, n) Δω groups (swing leg, stance leg, torso, arms) and (3, n) motor groups (n hinges;
+    the "welded" structure has no torso joints: that group is empty, its entries 0)."""
     grp = np.asarray(idx.joint_group)
     legs = np.zeros((2, grp.size), bool)
     for side in (0, 1):
@@ -233,6 +238,9 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
     With spec.grad_from > 0 the first grad_from steps run on stop_gradient(params, scenario)
     (forward only) and the rest continues from their final state (see RolloutSpec).
     """
+    if spec.joints != idx.joints:
+        raise ValueError(f"the rollout spec is for the {spec.joints!r} joint structure, the model "
+                         f"index for {idx.joints!r}: use Engine.get({spec.joints!r})")
     if spec.grad_from:
         sg = jax.lax.stop_gradient
         mid, _, _ = _simulate(mx, idx, tables, sg(params), sg(scenario), sg(fall), spec, None,

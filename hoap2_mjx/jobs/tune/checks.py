@@ -85,7 +85,7 @@ def bench_grad_step(cfg_path: TuneConfig | str | Path, batch: int | None = None,
     `full_tape` also times the step with grad_from = 0, window = 0 (one more compile).
     """
     cfg = as_config(cfg_path)
-    eng = engine()
+    eng = engine(cfg.run.joints)
     B = batch or cfg.train.batch
     b = cases.sample(cfg.scenarios, B, cfg.train.seed)
     u = init_params(cfg.run.params.schedule, cfg.params)

@@ -89,18 +89,19 @@ def make_context(cfg: TuneConfig, spec: rollout.RolloutSpec | None = None, tau: 
                    mask_nonfinite=ob.mask_nonfinite, case_clip_norm=ob.case_clip_norm)
 
 
-def engine():
-    """The process-wide `Engine` (model, index, mjx.Model, tables). Safe to call first inside a
-    trace: the model is built eagerly (no tracer is cached)."""
+def engine(joints: str = "held"):
+    """The process-wide `Engine` of a joint structure (model, index, mjx.Model, tables; the run
+    config's sim.joints). Safe to call first inside a trace: the model is built eagerly (no
+    tracer is cached)."""
     from hoap2_mjx.sim.engine import Engine
 
     with jax.ensure_compile_time_eval():
-        return Engine.get()
+        return Engine.get(joints)
 
 
 def scenario_metrics(schedule: GainSchedule, case: Cases, ctx: Context) -> dict:
     """One rollout's metrics with the schedule and this case's values (pure)."""
-    eng = engine()
+    eng = engine(ctx.spec.joints)
     p, sc = cases.apply(dataclasses.replace(ctx.base, schedule=schedule), ctx.scenario, case.values)
     return rollout.rollout(eng.mx, eng.idx, eng.tables, p, sc, ctx.fall, ctx.spec)[0]
 

@@ -95,7 +95,7 @@ class _Run:
         while self.marks and (self.clock.spent >= self.marks[0] - 1e-9 or final):
             mark = self.marks.pop(0)
             surv = evaluate(self.cfg, {"c": self.schedule(x)}, self.val,
-                            spec=self.cfg.validation_spec(engine().dt))["c"]["survival"]
+                            spec=self.cfg.validation_spec(engine(self.cfg.run.joints).dt))["c"]["survival"]
             self.validation.append({"mark_s": mark, "spent_s": self.clock.spent, "calls": self.clock.calls,
                                     "survival": surv, "x": [float(v) for v in x]})
             if not final:
@@ -107,7 +107,7 @@ class _Run:
         start on ties (as `train` validates step 0). Validated once for all runs (memo)."""
         if "start" not in self.memo:
             self.memo["start"] = evaluate(self.cfg, {"c": self.schedule(self.x0)}, self.val,
-                                          spec=self.cfg.validation_spec(engine().dt))["c"]["survival"]
+                                          spec=self.cfg.validation_spec(engine(self.cfg.run.joints).dt))["c"]["survival"]
         return {"mark_s": 0.0, "spent_s": 0.0, "calls": 0, "survival": self.memo["start"],
                 "x": [float(v) for v in self.x0]}
 
@@ -203,7 +203,7 @@ def _warm(cfg, ctx, fctx, train_b: Cases, val: Cases, test: Cases, methods, log)
     sched = cfg.run.params.schedule
     for name, cs in (("validation", val), ("test", test)):
         t0 = time.perf_counter()
-        out[f"{name}_base_survival"] = evaluate(cfg, {"b": sched}, cs, spec=cfg.validation_spec(engine().dt)
+        out[f"{name}_base_survival"] = evaluate(cfg, {"b": sched}, cs, spec=cfg.validation_spec(engine(cfg.run.joints).dt)
                                                 if name == "validation" else None)["b"]["survival"]
         out[f"{name}_first_s"] = time.perf_counter() - t0
     log(f"race: warm-up (compile + first calls) {json.dumps({k: round(v, 3) for k, v in out.items()})}")
@@ -225,7 +225,7 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
             "the zeroth-order and population calls compile separately")
     out = Path(out_dir)
     (out / RACE_DIR).mkdir(parents=True, exist_ok=True)
-    eng = engine()
+    eng = engine(cfg.run.joints)
     # one compiled value-and-grad for every method: per-case clipping, where a method uses it, on the host
     ctx = dataclasses.replace(make_context(cfg, cfg.train_spec(eng.dt)), case_clip_norm=0.0)
     fctx = forward_context(cfg, ctx)

@@ -81,7 +81,7 @@ def rank_agreement(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, sc
     cfg = as_config(cfg_path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    eng = engine()
+    eng = engine(cfg.run.joints)
     batch = training_set(cfg)
     batch = batch.take(np.arange(min(scenarios, len(batch))))
     n = len(batch)

@@ -94,7 +94,7 @@ def _global_norm(tree) -> float:
 
 def forward_context(cfg: TuneConfig, ctx: Context) -> Context:
     """The zeroth-order context: ctx's data (tau included) on the forward spec (no tape)."""
-    return dataclasses.replace(ctx, spec=cfg.forward_spec(engine().dt))
+    return dataclasses.replace(ctx, spec=cfg.forward_spec(engine(cfg.run.joints).dt))
 
 
 def train_step(cfg: TuneConfig, state: TrainState, batch: Cases, ctx: Context | None = None,
@@ -210,7 +210,7 @@ def evaluate(cfg: TuneConfig, schedules: Mapping[str, GainSchedule], batch: Case
     compiled forward rollout), spec = cfg.heldout_spec() by default. Returns name ->
     {survival, survived[N], t_fall[N], ...}.
     """
-    eng = engine()
+    eng = engine(cfg.run.joints)
     run = chunked.evaluator(spec or cfg.heldout_spec(eng.dt), f32_tree(cfg.run.fall), eng)
     n = len(batch)
     out = {}
@@ -236,7 +236,7 @@ def validate(cfg: TuneConfig, state: TrainState, val: Cases) -> dict:
         return state.validation[-1]
     sched = apply(state.u, cfg.run.params.schedule, cfg.params)
     t0 = time.perf_counter()
-    ev = evaluate(cfg, {"it": sched}, val, spec=cfg.validation_spec(engine().dt))["it"]
+    ev = evaluate(cfg, {"it": sched}, val, spec=cfg.validation_spec(engine(cfg.run.joints).dt))["it"]
     rec = {"step": state.step, "survival": ev["survival"], "u": {n: float(v) for n, v in state.u.items()},
            "wall_s": time.perf_counter() - t0}
     state.validation.append(rec)
@@ -272,7 +272,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ck = out / CHECKPOINT
-    eng = engine()
+    eng = engine(cfg.run.joints)
     ctx = make_context(cfg, cfg.train_spec(eng.dt))
     train_b = training_set(cfg)
     resumed_from = None
