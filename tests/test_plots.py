@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import matplotlib.image as mpimg
 import numpy as np
@@ -87,6 +88,17 @@ def test_tracking_torques_schedule(runs, tmp_path):
     check_png(plots.torques(sig, JOINTS, 9.0, tmp_path / "tau.png"))
     check_png(plots.torques(sig, JOINTS, np.full(25, 9.0), tmp_path / "tau2.png"))
     check_png(plots.schedule(sig, tmp_path / "sched.png"))
+
+
+def test_torques_of_the_welded_joints(runs, tmp_path):
+    """The welded structure's 20 joints (no waist, wrists or neck): the "others" panel is empty
+    and says so, with no legend warning."""
+    welded = [n for n in JOINTS if n not in ("body_joint_1", "larm_joint_5", "rarm_joint_5",
+                                             "head_joint_1", "head_joint_2")]
+    sig = dict(runs[0][1], tau=runs[0][1]["tau"][:, :20])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_png(plots.torques(sig, welded, np.full(20, 9.0), tmp_path / "tau_welded.png"))
 
 
 def test_paper_figures(runs, tmp_path):

@@ -308,6 +308,10 @@ def torques(signals: Mapping, joint_names: Sequence[str], torque_limit, path) ->
             ax.plot([], [], color="r", lw=1.0, ls="-.", label="± torque limit")
         ax.set_ylabel(f"{g}: torque (N m)")
         ax.grid(alpha=0.3)
+        if not members:  # e.g. no waist or neck joints in the welded structure
+            ax.text(0.5, 0.5, "no joints of this group in the model", transform=ax.transAxes,
+                    ha="center", va="center", color="0.4")
+            continue
         ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7,
                   ncol=2 if len(members) > 8 else 1)
     axes[-1].set_xlabel("time (s)")
