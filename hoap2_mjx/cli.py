@@ -40,6 +40,7 @@ _LABELS = {
     "model": "model",
     "dof_total": "degrees of freedom (nv)",
     "actuated_hinges": "actuated hinges (nu)",
+    "joints": "joint structure",
     "free_base": "free-floating base",
     "total_mass_kg": "total mass (kg)",
     "com_height_stand_m": "CoM height, stand (m)",
@@ -99,9 +100,11 @@ def main() -> None:
               help="Snapshot height (px).")
 @click.option("--camera", type=click.Choice(["side", "front"]), default="side",
               show_default=True, help="MJCF camera of the snapshot.")
-def model_cmd(out_dir: Path, width: int, height: int, camera: str) -> None:
+@click.option("--joints", type=click.Choice(list(model_lib.JOINT_STRUCTURES)), default=model_lib.DEFAULT_JOINTS,
+              show_default=True, help="Joint structure (a run config's sim.joints): held 25 hinges or welded 20.")
+def model_cmd(out_dir: Path, width: int, height: int, camera: str, joints: str) -> None:
     """Print the model summary; write OUT/summary.json and OUT/stand.png."""
-    m = model_lib.load()
+    m = model_lib.load(joints)
     s = model_lib.summary(m)
     click.echo(format_summary(s))
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -209,3 +210,23 @@ def test_fidelity_joints_welded_variant_groups_apart():
     assert v["joints_welded"].cfg.joints == "welded" and v["default"].cfg.joints == "held"
     assert v["joints_welded"].static_key() != v["default"].static_key()
     assert v["joints_welded"].cfg.spec().joints == "welded"
+
+
+def test_model_command_summarises_the_welded_structure(tmp_path):
+    """`hoap2-mjx model --joints welded`: 26 dofs, 20 motors, the held model's mass and stand CoM
+    height (summary.json is written before the snapshot, which may be unavailable here)."""
+    from click.testing import CliRunner
+
+    from hoap2_mjx import cli
+
+    r = CliRunner().invoke(cli.main, ["model", "--joints", "welded", "--out", str(tmp_path),
+                                      "--width", "16", "--height", "16"])
+    assert r.exit_code in (0, cli.EXIT_RENDER_UNAVAILABLE), r.output
+    s = json.loads((tmp_path / "summary.json").read_text())
+    held = model.summary(model.load())
+    assert (s["joints"], s["dof_total"], s["actuated_hinges"]) == ("welded", 26, 20)
+    assert held["joints"] == "held"
+    assert abs(s["total_mass_kg"] - held["total_mass_kg"]) < EXACT_TOL
+    assert abs(s["com_height_stand_m"] - held["com_height_stand_m"]) < EXACT_TOL
+    r = CliRunner().invoke(cli.main, ["model", "--joints", "bogus", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "'bogus' is not one of 'held', 'welded'" in r.output

@@ -226,6 +226,7 @@ def summary(m: mujoco.MjModel) -> dict:
         "model": "Fujitsu HOAP-2 (Webots skeleton and masses, Choreonoid estimates)",
         "dof_total": int(m.nv),
         "actuated_hinges": int(m.nu),
+        "joints": idx.joints,
         "free_base": "torso",
         "total_mass_kg": float(m.body_mass[1:].sum()),
         "com_height_stand_m": float(d.subtree_com[idx.torso_body][2]),
