@@ -61,7 +61,8 @@ def init_diag(dtype) -> DamperDiag:
 
 
 def group_masks(idx: ModelIndex) -> tuple[jax.Array, jax.Array]:
-    """(4, 25) Δω groups (swing leg, stance leg, torso, arms) and (3, 25) motor groups."""
+    """(4, n) Δω groups (swing leg, stance leg, torso, arms) and (3, n) motor groups (n hinges;
+    the "welded" structure has no torso joints: that group is empty, its entries 0)."""
     grp = np.asarray(idx.joint_group)
     legs = np.zeros((2, grp.size), bool)
     for side in (0, 1):

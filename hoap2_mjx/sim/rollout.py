@@ -26,7 +26,7 @@ from hoap2_mjx.sim import diagnostics, metrics, support, touchdown
 from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.controller import wbc
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
-from hoap2_mjx.plant.model import RIGHT, ModelIndex
+from hoap2_mjx.plant.model import DEFAULT_JOINTS, RIGHT, ModelIndex, check_joints
 from hoap2_mjx.sim.diagnostics import DOMEGA_GROUPS, MOTOR_GROUPS, DamperDiag  # noqa: F401  (importers)
 from hoap2_mjx.sim.touchdown import Detector
 
@@ -40,7 +40,9 @@ class RolloutSpec:
     horizon: steps; record_every: keep signals every k steps (0 = none, metrics only);
     remat: jax.checkpoint around each step (reverse mode through long horizons);
     iterations: Newton iterations of the constraint solver (mjx.Model.opt is static; the MJCF
-    has 1, the setting reverse mode through mjx.step needs in MJX 3.17).
+    has 1, the setting reverse mode through mjx.step needs in MJX 3.17); joints: the joint
+    structure of the model it runs on (model.JOINT_STRUCTURES: "held" 25 hinges, "welded" 20;
+    static: nv changes), checked against the ModelIndex.
 
     Reverse mode (tuning, issue 13): grad_from: the first grad_from steps run with the
     parameters behind stop_gradient (no tape, no residuals: forward cost only), the state at that
@@ -64,12 +66,14 @@ class RolloutSpec:
     remat: bool = False
     opts: ControllerOptions = ControllerOptions()
     iterations: int = 1
+    joints: str = DEFAULT_JOINTS
     grad_from: int = 0
     window: int = 0
     after_fall: bool = False
     outputs: str = "full"
 
     def __post_init__(self):
+        check_joints(self.joints)
         if self.outputs not in metrics.OUTPUTS:
             raise ValueError(f"outputs={self.outputs!r} must be one of {metrics.OUTPUTS}")
         if self.record_every and self.outputs != "full":
@@ -126,6 +130,9 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
     With spec.grad_from > 0 the first grad_from steps run on stop_gradient(params, scenario)
     (forward only) and the rest continues from their final state (see RolloutSpec).
     """
+    if spec.joints != idx.joints:
+        raise ValueError(f"the rollout spec is for the {spec.joints!r} joint structure, the model "
+                         f"index for {idx.joints!r}: use Engine.get({spec.joints!r})")
     if spec.grad_from:
         sg = jax.lax.stop_gradient
         mid, _, _ = _simulate(mx, idx, tables, sg(params), sg(scenario), sg(fall), spec, None,
