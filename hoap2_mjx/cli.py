@@ -400,15 +400,18 @@ def tune_bench_grad_cmd(config: str, batch: int | None, repeats: int, full_tape:
               default=("full",), show_default=True,
               help="Rollout outputs to time (repeatable), each beside the same bare step: "
                    "--outputs full --outputs survival.")
+@click.option("--joints", type=click.Choice(["welded", "held"]), default="welded", show_default=True,
+              help="Joint structure (sim.joints): the authors' 20 joints or the MJCF's 25.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
-def bench_cmd(batches, steps, solver, priority, outputs, out_dir) -> None:
+def bench_cmd(batches, steps, solver, priority, outputs, joints, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
 
     res = bench.run_bench(batches, steps, log=click.echo,
-                          opts=ControllerOptions(solver=solver, priority=priority), outputs=outputs)
+                          opts=ControllerOptions(solver=solver, priority=priority), outputs=outputs,
+                          joints=joints)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "bench.json", res)
     click.echo(f"device {res['provenance']['device']}; wrote {out_dir / 'bench.json'}")

@@ -48,7 +48,7 @@ from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.plant import bodies
-from hoap2_mjx.plant.model import DEFAULT_JOINTS, JOINT_STRUCTURES
+from hoap2_mjx.plant.model import JOINT_STRUCTURES
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario, plant
 from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.config.schema import ConfigError, fail, field_specs
@@ -67,16 +67,20 @@ PRESETS: dict[str, typing.Callable[[], GainSchedule]] = {
 }
 DEFAULT_PRESET = "paper_obstacle"
 
+# The run default replicates the paper's robot: the authors' 20 joints (the MJCF's waist, wrists
+# and neck welded). The MJCF itself, `model.load()` and the test fixtures keep all 25 hinges.
+DEFAULT_RUN_JOINTS = "welded"
+
 # Sections other than the dataclasses': (key, type, default, unit, meaning).
 SIM_FIELDS = (
     ("duration", float, 2.5, "s", "simulated time (the horizon is rounded up to a multiple of record_every)"),
     ("record_every", int, 10, "steps", "keep the recorded signals every k steps"),
     ("iterations", int, 1, "-", "Newton iterations of MuJoCo's constraint solver per step (the MJCF's 1; "
      "static: another value recompiles)"),
-    ("joints", Literal[JOINT_STRUCTURES], DEFAULT_JOINTS, "-",
-     '"held" (the MJCF\'s 25 hinges; waist, wrists and neck PD-held by the controller, '
-     'options.hold_extra_joints) or "welded" (the authors\' 20 joints: those five welded at the stand '
-     "pose, nv 31 -> 26; static: its own engine and compilation)"),
+    ("joints", Literal[JOINT_STRUCTURES], DEFAULT_RUN_JOINTS, "-",
+     '"welded" (default: the authors\' 20 joints, the MJCF\'s waist, wrists and neck welded at the '
+     'stand pose, nv 26) or "held" (the MJCF\'s 25 hinges, those five PD-held by the controller, '
+     "options.hold_extra_joints, nv 31); static: its own engine and compilation"),
 )
 TOP_FIELDS = (
     ("name", str, "", "-", "free-text name of the run (default: the file's stem)"),
@@ -143,7 +147,7 @@ class RunConfig:
     duration: float = 2.5  # s
     record_every: int = 10  # steps
     iterations: int = 1  # Newton iterations per step (static)
-    joints: str = DEFAULT_JOINTS  # joint structure, model.JOINT_STRUCTURES (static)
+    joints: str = DEFAULT_RUN_JOINTS  # joint structure, model.JOINT_STRUCTURES (static)
     scenario: Scenario = dataclasses.field(default_factory=Scenario)
     params: ControllerParams = dataclasses.field(default_factory=ControllerParams)
     options: ControllerOptions = dataclasses.field(default_factory=ControllerOptions)

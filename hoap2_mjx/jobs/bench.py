@@ -19,6 +19,7 @@ import numpy as np
 from mujoco import mjx
 
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
+from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.sim.rollout import RolloutSpec
@@ -67,14 +68,15 @@ def bare_step_fn(eng: Engine, steps: int):
 
 def closed_loop_fn(eng: Engine, steps: int, opts: ControllerOptions = ControllerOptions(),
                    outputs: str = "full"):
-    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs)
+    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=eng.idx.joints)
     f = eng.batched(spec)
     return lambda p, sc: f(p, sc, FallCriteria())["survived"]
 
 
 def run_bench(batch_sizes=(64,), steps=200, repeats=2, log=print,
-              opts: ControllerOptions = ControllerOptions(), outputs=("full",)) -> dict:
-    eng = Engine.get()
+              opts: ControllerOptions = ControllerOptions(), outputs=("full",),
+              joints: str = DEFAULT_RUN_JOINTS) -> dict:
+    eng = Engine.get(joints)  # the run default's joint structure unless asked otherwise
     rows = []
     for B in batch_sizes:
         qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (B, 1))
@@ -94,4 +96,5 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=2, log=print,
             log(f"batch {B:6d} {out:>8}: closed loop {row['closed_loop_steps_per_s']:12,.0f} steps/s   "
                 f"bare {row['bare_steps_per_s']:12,.0f} steps/s   ratio {row['ratio_closed_over_bare']:.2f}   "
                 f"compile {row['compile_closed_loop_s']:.1f}/{row['compile_bare_s']:.1f} s")
-    return {"rows": rows, "options": plain(opts), "outputs": list(outputs), "provenance": provenance()}
+    return {"rows": rows, "options": plain(opts), "outputs": list(outputs), "joints": joints,
+            "nv": int(eng.mj_model.nv), "provenance": provenance()}
