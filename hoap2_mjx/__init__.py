@@ -1,13 +1,19 @@
 """hoap2-mjx: HOAP-2 balance control after an unknown-obstacle impact, in MuJoCo MJX.
 
-Module map (one concept each):
-  model      the MJCF scene and every name resolved into index arrays
-  scenario   plant variation (obstacle, contact, mass): the one function that edits mjx.Model
-  dynamics   centroidal quantities (I_C, H_C, J_ω, l_C, İ_C, c_m), seed eq. 1-8, 17-20
-  mixed      sole frames and the mixed-coordinate equation of motion (eq. 1-2, 31)
-  controller/  the whole-body torque controller (DCM, swing, DCM-GI, priorities, RAA, torque)
+Packages, bottom layer first (each imports only those listed before it; tests/test_hygiene.py):
+  plant/       the robot and its world: the MJCF scene and its index (model), the body models
+               (bodies), the scenario that edits the mjx.Model (scenario), centroidal and
+               mixed-coordinate dynamics (dynamics, mixed), contact forces (contacts)
+  controller/  the whole-body torque controller: DCM stepping, swing, DCM-GI, priorities,
+               the RAA damper and its gain schedule, the torque (wbc)
+  sim/         closed-loop rollouts in one lax.scan (rollout), touchdown detector, fall and
+               survival metrics, damper diagnostics, the compiled-function engine, batches
+  config/      the TOML files (run, sweep, tune, study) parsed and validated into those types
+  outputs/     figures, maps, signal files, JSON
+  jobs/        what the commands do: simulate, sweep, fidelity, tune, bench, trace, profile
+  cli          the `hoap2-mjx` command line
+docs/design.md has the module-by-module map and each paper equation's code.
 """
-
 import contextlib as _contextlib
 import io as _io
 import sys as _sys
