@@ -14,6 +14,7 @@ import pytest
 
 from hoap2_mjx.controller import params as P
 from hoap2_mjx.controller import schedule as Sch
+from hoap2_mjx.plant import bodies as B
 from hoap2_mjx.plant import scenario as S
 from hoap2_mjx.sim import metrics as Mt
 from hoap2_mjx.sim import rollout as R
@@ -22,7 +23,8 @@ HORIZON = 1500  # steps of 1 ms: touchdown at ~0.76-0.79 s, the survivors settle
 SCENARIOS = ((Sch.paper_flat, S.Scenario(obstacle_height=0.0)),
              (Sch.paper_obstacle_nodamping, S.Scenario(obstacle_height=0.02)),
              (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02)),
-             (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02, torque_limit=2.0)))  # falls
+             (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02, torque_limit=2.0,
+                                              body_model=float(B.code("webots")))))  # falls after touchdown
 
 
 def _stack(items):

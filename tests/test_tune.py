@@ -44,7 +44,9 @@ from hoap2_mjx.config import ConfigError, load_config
 # Measured at these points (seed-0 random directions): rel_err 0.26 / 0.08 / 0.006 (the first
 # directional derivative is small: err / |grad| = 0.02 / 0.05 / 0.005), the same at XLA -O0
 # (conftest) and -O2; at the paper's D_omega = 100 rel_err is 1.1 (wrong sign): chaotic, not tested.
-# These points are checked with the whole-body momentum reading. With the default "crb" reading
+# These points are checked with the whole-body momentum reading, on the `webots` body with the
+# 25 joints held (the test config pins both): on the default body (authors_as_run, 20 joints)
+# point 1 measured rel_err 0.62, so the smooth points there are still to be found. With the default "crb" reading
 # (the base absorbs the damper's reaction) the same points have no usable FD reference: central
 # differences at h = 0.03 / 0.1 / 0.3 give -0.022 / -0.0008 / -0.0037 (point 0), 0.081 / 0.015 /
 # -0.003 (point 1), -0.015 / -0.002 / 0.0005 (point 2), i.e. they disagree among themselves by
@@ -71,6 +73,13 @@ t_compliant = 0.45
 
 [base_override.options]
 momentum_reference = "whole_body"
+
+# the FD points below were measured on this robot (the MJCF's Webots body, 25 joints held)
+[base_override.scenario]
+body_model = "webots"
+
+[base_override.sim]
+joints = "held"
 
 [objective]
 grad_from = 0.25    # s: untaped prefix (the earliest touchdown is 0.32 s)

@@ -203,7 +203,6 @@ def value_and_grad_fn(spec: rollout.RolloutSpec) -> Callable:
     return counted_jit("value_and_grad", spec, objective_value_and_grad)
 
 
-@functools.cache
 def minibatch(train: Cases, size: int, rng: np.random.Generator) -> Cases:
     """`size` training cases drawn without replacement (in index order), or all of them when
     size >= len(train): the one minibatch draw of training and the race (host side, RNG)."""
@@ -211,6 +210,7 @@ def minibatch(train: Cases, size: int, rng: np.random.Generator) -> Cases:
     return train if size >= n else train.take(np.sort(rng.choice(n, size=size, replace=False)))
 
 
+@functools.cache
 def population_fn(spec: rollout.RolloutSpec) -> Callable:
     """jit(vmap over candidates of objective): (U[λ], batch, ctx) -> (loss[λ], aux[λ])."""
     return jax.jit(jax.vmap(objective, in_axes=(0, None, None)))
