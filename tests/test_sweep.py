@@ -64,7 +64,7 @@ def test_interrupt_resume_gives_every_cell_once(tiny, tmp_path):
         np.testing.assert_array_equal(ds[v].values, ref[v].values, err_msg=v)
     assert "fall_criteria" in ds.attrs and "git_revision" in ds.attrs
     # one compiled function served every chunk of both runs: the survival rollout (the maps' metrics)
-    eng = sweep.Engine.get()
+    eng = sweep.Engine.get(tiny.base.joints)
     assert ds.attrs["outputs"] == sweep.MAP_OUTPUTS == "survival"
     assert "torque_saturation" not in ds and "cost_tilt" not in ds
     assert eng.batched(sweep.chunk_spec(tiny, eng))._cache_size() == 1
@@ -212,7 +212,7 @@ def test_torque_limit_axis_compiles_once_and_limits_each_cell(tiny, tmp_path):
     sat = ds["torque_saturation"].sel(schedule="paper").values
     assert sat[0] > 0 and sat[1] == 0  # standing needs > 1 N m somewhere; nothing caps "none"
     assert float(ds["tau_peak_legs"].sel(schedule="paper", torque_limit=np.inf)) > 1.0
-    eng = sweep.Engine.get()
+    eng = sweep.Engine.get(tiny.base.joints)
     assert eng.batched(sweep.chunk_spec(tiny, eng, "full"))._cache_size() == 1
 
 
@@ -243,7 +243,7 @@ def test_fidelity_study_runs_variants_in_one_compilation_and_matches_simulate(ti
     assert "tau_peak_legs" not in saved["default"]  # the survival rollout's metrics only
     # the 1 N m limit reached the plant: every cell moves differently (same schedules, same cells)
     assert np.all(np.asarray(saved["default"]["peak_lC_pre"]) != np.asarray(saved["limit_1Nm"]["peak_lC_pre"]))
-    eng = sweep.Engine.get()
+    eng = sweep.Engine.get(tiny.base.joints)
     assert eng.batched(sweep.chunk_spec(tiny, eng))._cache_size() == 1
     with pytest.raises(C.ConfigError, match="unknown key 'scenario.nope'"):
         fidelity.parse_study({"variants": {"x": {"scenario.nope": 1.0}}}, "bad.toml")

@@ -193,7 +193,7 @@ def test_closed_loop_rollout_on_the_welded_engine():
 
 
 def test_sim_joints_is_a_validated_static_option():
-    assert config.default_config().joints == "held"
+    assert config.default_config().joints == "welded"  # the run default: the authors' 20 joints
     cfg = config.parse_config({"sim": {"joints": "welded"}})
     assert cfg.joints == "welded" and cfg.spec().joints == "welded"
     assert cfg.to_dict()["sim"]["joints"] == "welded"
@@ -204,12 +204,12 @@ def test_sim_joints_is_a_validated_static_option():
         model.load(joints="bogus")
 
 
-def test_fidelity_joints_welded_variant_groups_apart():
+def test_fidelity_joints_held_variant_groups_apart():
     study = fidelity.load_study("fidelity")
     v = {x.name: x for x in study.variants}
-    assert v["joints_welded"].cfg.joints == "welded" and v["default"].cfg.joints == "held"
-    assert v["joints_welded"].static_key() != v["default"].static_key()
-    assert v["joints_welded"].cfg.spec().joints == "welded"
+    assert v["joints_held"].cfg.joints == "held" and v["default"].cfg.joints == "welded"
+    assert v["joints_held"].static_key() != v["default"].static_key()
+    assert v["joints_held"].cfg.spec().joints == "held"
 
 
 def test_model_command_summarises_the_welded_structure(tmp_path):

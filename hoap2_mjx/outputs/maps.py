@@ -146,7 +146,6 @@ def survival_maps(ds: xr.Dataset, out_dir, x: str | None = None, y: str | None =
     (out / "summary.json").write_text(json.dumps({"select": {k: (v if isinstance(v, str) or np.isfinite(v) else None)
                                                              for k, v in select.items()},
                                                   "schedules": summary}, indent=2))
-    files.append(out / "summary.json")
     rates = "; ".join(f"{s} {r['survival_rate']:.1%} (no-fall {r['no_fall_rate']:.1%})" for s, r in summary.items())
     figure("survival", "Survival = no fall and settled at the end; fall criteria in the results' attrs\n"
            + rates, "RdYlGn", 0, 1, "survival")
@@ -155,4 +154,4 @@ def survival_maps(ds: xr.Dataset, out_dir, x: str | None = None, y: str | None =
     d2 = d2.assign(time_to_fall=tf)
     figure("time_to_fall", "Time of fall (blank: survived)", "viridis", float(np.nanmin(tf)) if np.isfinite(tf).any() else 0, 2.5, "t_fall (s)")
     figure("peak_lC", "Peak |l_C| after touchdown", "magma", 0, float(np.nanpercentile(d2["peak_lC"], 95)) or 1, "kg m²/s")
-    return files
+    return files + [out / "summary.json"]  # the figures first (notebooks show files[0])
