@@ -50,12 +50,18 @@ def parse_select(items) -> dict:
     return out
 
 
-def reduce_to_2d(ds: xr.Dataset, x: str, y: str, select: dict) -> xr.Dataset:
+def select_cells(ds: xr.Dataset, select: dict) -> xr.Dataset:
+    """`ds` with the axes of `select` fixed (the nearest value; exact for schedule and inf)."""
     for k, v in select.items():
         if k not in ds.dims:
             raise ValueError(f"--select {k}: not an axis of this sweep (axes: {', '.join(ds.dims)})")
         exact = k == "schedule" or np.isinf(v)  # nearest is undefined at inf
         ds = ds.sel({k: v}, method=None if exact else "nearest")
+    return ds
+
+
+def reduce_to_2d(ds: xr.Dataset, x: str, y: str, select: dict) -> xr.Dataset:
+    ds = select_cells(ds, select)
     others = [d for d in ds.dims if d not in (x, y, "schedule")]
     return ds.mean(others) if others else ds
 
@@ -85,10 +91,8 @@ def _panel(ax, da, x, y, vmin, vmax, cmap, title, speed=None):
 def rate_summary(ds: xr.Dataset, select: dict | None = None) -> dict:
     """Per schedule, over the cells left after `select`: the survival rate (no fall and settled
     at the end: what the maps draw) and the no-fall rate (did not fall: the paper's count)."""
-    d = ds
-    for k, v in (select or {}).items():
-        exact = k == "schedule" or np.isinf(v)
-        d = d.sel({k: v}, method=None if exact else "nearest")
+    select = select or {}
+    d = select_cells(ds, select)
     scheds = [str(s) for s in d["schedule"].values] if "schedule" in d.dims else [str(select.get("schedule"))]
     out = {}
     for s in scheds:
