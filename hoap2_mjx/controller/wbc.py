@@ -39,11 +39,11 @@ from mujoco import mjx
 
 from hoap2_mjx.plant import dynamics, mixed, precision
 from hoap2_mjx.controller import dcm, schedule, swing, tasks, wrench
+from hoap2_mjx.controller.dcm import G
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.plant.model import LEFT, RIGHT, ModelIndex
 
 Array = jax.Array
-G = 9.81
 
 
 def quat_error(q_des: Array, q: Array) -> Array:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from hoap2_mjx.plant.dynamics import skew
 from hoap2_mjx.plant.precision import solve_precision
 from hoap2_mjx.controller.dcm import G
 from hoap2_mjx.controller.tasks import chol_solve
@@ -32,13 +33,6 @@ Array = jax.Array
 REL_REG: float = 1e-6
 # Absolute floor so that a = (0, 0) (no foot loaded) still factorises (F = 0 then).
 ABS_REG: float = 1e-12
-
-
-def skew(v: ArrayLike) -> Array:
-    """[v×] (3×3) with [v×] u = v × u."""
-    v = jnp.asarray(v)
-    z = jnp.zeros_like(v[0])
-    return jnp.array([[z, -v[2], v[1]], [v[2], z, -v[0]], [-v[1], v[0], z]])
 
 
 def contact_map(r_feet: ArrayLike, r_C: ArrayLike) -> Array:

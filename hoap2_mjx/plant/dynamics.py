@@ -27,8 +27,9 @@ from hoap2_mjx.plant.model import ModelIndex
 Array = jax.Array
 
 
-def _skew(v: Array) -> Array:
-    """[v×] for v (..., 3)."""
+def skew(v: jax.typing.ArrayLike) -> Array:
+    """[v×] (..., 3, 3) for v (..., 3), with [v×] u = v × u."""
+    v = jnp.asarray(v)
     z = jnp.zeros_like(v[..., 0])
     return jnp.stack([
         jnp.stack([z, -v[..., 2], v[..., 1]], -1),
@@ -180,7 +181,7 @@ def centroidal(m: mjx.Model, d: mjx.Data, idx: ModelIndex | None = None,
     # world inertia of each body about its CoM: R_i diag(Ī_i) R_iᵀ (ximat = inertial frame)
     Rm = d.ximat[1:]
     I_w = jnp.einsum("bij,bj,bkj->bik", Rm, m.body_inertia[1:], Rm)
-    S = _skew(r)
+    S = skew(r)
     # per-body rotational inertia about the CoM, P_i = I_i − m_i [r_Ci×]², and first moment m_i r_Ci
     P = I_w - mass_i[:, None, None] * S @ S
     I_C = P.sum(0)
@@ -211,7 +212,7 @@ def centroidal(m: mjx.Model, d: mjx.Data, idx: ModelIndex | None = None,
     H_C = A_ang[:, jd]
     l_C = A_ang @ d.qvel
     # İ_C = Σ ([ω_i×]I_i − I_i[ω_i×]) + m_i d/dt([r×]ᵀ[r×]), ṙ_Ci = v_i − ṙ_C
-    Wx = _skew(bm.w)
+    Wx = skew(bm.w)
     rdot = bm.v - com_vel
     eye = jnp.eye(3, dtype=r.dtype)
     rr = jnp.einsum("bi,bi->b", r, rdot)
