@@ -45,6 +45,15 @@ class FallCriteria:
     unloaded_force: float = 2.0
     final_speed: float = 0.05
 
+    @property
+    def cos_max_tilt(self):
+        """cos max_tilt: the tilt criterion on the torso's R_zz (fallen below it)."""
+        return jnp.cos(jnp.deg2rad(self.max_tilt_deg))
+
+    def fall_height(self, torso_z0):
+        """Torso height of the height criterion, height_ratio × z₀ (fallen below it)."""
+        return self.height_ratio * torso_z0
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -87,11 +96,13 @@ def init_full_acc(dtype=jnp.float32) -> FullAcc:
 
 def fall_cause(fc: FallCriteria, torso_z: Array, torso_z0: Array, torso_Rzz: Array,
                site_clear: Array, flight_time: Array, finite: Array) -> Array:
-    """Cause code of a fall at this step (Cause.NONE if none), first criterion wins."""
-    cos_max = jnp.cos(jnp.deg2rad(fc.max_tilt_deg))
-    conds = [~finite, torso_z < fc.height_ratio * torso_z0, torso_Rzz < cos_max,
-             jnp.any(site_clear < fc.clearance), flight_time > fc.max_flight]
-    codes = [Cause.DIVERGED, Cause.TORSO_LOW, Cause.TILT, Cause.BODY_CONTACT, Cause.FLIGHT]
+    """Cause code of a fall at this step (Cause.NONE if none), first criterion wins; the margin
+    criteria are `fall_margins` < 0."""
+    margin = fall_margins(fc, torso_z=torso_z, torso_z0=torso_z0, torso_Rzz=torso_Rzz,
+                          site_clear=site_clear)
+    conds = [~finite, *(margin[i] < 0 for i in range(len(MARGIN_CAUSES))),
+             flight_time > fc.max_flight]
+    codes = [Cause.DIVERGED, *MARGIN_CAUSES, Cause.FLIGHT]
     cause = jnp.int32(Cause.NONE)
     for cond, code in zip(reversed(conds), reversed(codes)):
         cause = jnp.where(cond, jnp.int32(code), cause)
@@ -194,8 +205,7 @@ MARGIN_CAUSES = (Cause.TORSO_LOW, Cause.TILT, Cause.BODY_CONTACT)
 def fall_margins(fc: FallCriteria, *, torso_z, torso_z0, torso_Rzz, site_clear) -> Array:
     """(3,) signed distances to the fall criteria of MARGIN_CAUSES (> 0: not fallen by it):
     (z − h z₀)/z₀, R_zz − cos max_tilt, min clearance − clearance [m]."""
-    cos_max = jnp.cos(jnp.deg2rad(fc.max_tilt_deg))
-    return jnp.stack([(torso_z - fc.height_ratio * torso_z0) / torso_z0, torso_Rzz - cos_max,
+    return jnp.stack([(torso_z - fc.fall_height(torso_z0)) / torso_z0, torso_Rzz - fc.cos_max_tilt,
                       jnp.min(site_clear) - fc.clearance])
 
 
@@ -232,11 +242,10 @@ def smooth_terms(fc: FallCriteria, *, torso_z, torso_z0, torso_Rzz, touched, l_C
     torque:  Σ relu(|τ| − τ_max)²                     [N² m²]
     arm:     |θ_arm − θ_arm,0|²                       [rad²]
     """
-    cos_max = jnp.cos(jnp.deg2rad(fc.max_tilt_deg))
-    z_fall = fc.height_ratio * torso_z0
+    z_fall = fc.fall_height(torso_z0)
     s = SOFT_COP_SCALE
     return dict(
-        tilt=((1.0 - torso_Rzz) / (1.0 - cos_max)) ** 2,
+        tilt=((1.0 - torso_Rzz) / (1.0 - fc.cos_max_tilt)) ** 2,
         height=jax.nn.softplus((1.0 - (torso_z - z_fall) / (torso_z0 - z_fall)) * 5.0) / 5.0,
         lC_post=touched * jnp.sum(l_C**2),
         dcm_err=jnp.sum(dcm_err**2),
