@@ -46,8 +46,9 @@ from hoap2_mjx import config
 from hoap2_mjx.config import constraints, schema
 from hoap2_mjx.config import sweep as sweep_config
 from hoap2_mjx.config.study import FILE_SCHEMA, StudyFile
-from hoap2_mjx.sim.engine import Engine, provenance, stack, write_json
+from hoap2_mjx.sim.engine import Engine, provenance, stack
 from hoap2_mjx.jobs.sweep import MAP_OUTPUTS
+from hoap2_mjx.outputs.json_io import write_json
 
 SCHEDULES = ("paper_flat", "paper_obstacle_nodamping", "paper_obstacle")
 

@@ -8,7 +8,6 @@ When a map's axes are (obstacle height, descent) the measured impact speed is dr
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -19,6 +18,7 @@ import numpy as np  # noqa: E402
 import xarray as xr  # noqa: E402
 
 from hoap2_mjx.plant.bodies import BODY_MODELS  # noqa: E402
+from hoap2_mjx.outputs.json_io import write_json  # noqa: E402
 
 PAPER_POINT = {"obstacle_height": 0.02, "descent": 0.09}  # Table 2: 0.02 m, impact 1.045 m/s
 # Axis names for the plots; the unit comes from the results (each axis coordinate's "units"
@@ -147,9 +147,7 @@ def survival_maps(ds: xr.Dataset, out_dir, x: str | None = None, y: str | None =
 
     d2 = d2.assign(survival=d2["survived"].astype(float))
     summary = rate_summary(ds, select)
-    (out / "summary.json").write_text(json.dumps({"select": {k: (v if isinstance(v, str) or np.isfinite(v) else None)
-                                                             for k, v in select.items()},
-                                                  "schedules": summary}, indent=2))
+    write_json(out / "summary.json", {"select": select, "schedules": summary})  # non-finite: null
     rates = "; ".join(f"{s} {r['survival_rate']:.1%} (no-fall {r['no_fall_rate']:.1%})" for s, r in summary.items())
     figure("survival", "Survival = no fall and settled at the end; fall criteria in the results' attrs\n"
            + rates, "RdYlGn", 0, 1, "survival")

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import platform
 import subprocess
 from pathlib import Path
@@ -121,19 +120,3 @@ def provenance() -> dict:
             "mujoco": mujoco.__version__, "optax": optax.__version__, "numpy": np.__version__,
             "python": platform.python_version(), "device": f"{dev.platform}:{dev.device_kind}",
             "device_count": jax.device_count(), "process_count": jax.process_count()}
-
-
-def json_default(o):
-    if isinstance(o, (np.generic,)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, jax.Array):
-        return np.asarray(o).tolist()
-    return str(o)
-
-
-def write_json(path, obj) -> Path:
-    path = Path(path)
-    path.write_text(json.dumps(obj, indent=2, default=json_default, allow_nan=True))
-    return path
