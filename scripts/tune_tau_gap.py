@@ -6,12 +6,13 @@ tau and at tau = 0:  python scripts/tune_tau_gap.py 32
 """
 import json, sys, numpy as np, jax, jax.numpy as jnp
 from hoap2_mjx.jobs import tune as T
+from hoap2_mjx.jobs.tune import specs
 cfg = T.load_tune_config('configs/tune_gpu.toml')
 N = int(sys.argv[1])
 h = json.load(open('docs/figures/tune_gpu/history.json'))
 u_sel = h['selected']['u']; u0 = h['history'][0]['u']
 U = {n: jnp.asarray([u0[n], u_sel[n]], jnp.float32) for n in cfg.params.names}
-spec = cfg.forward_spec(T.engine().dt)
+spec = specs.forward_spec(cfg, T.engine().dt)
 f = T.population_fn(spec)
 sets = {'train': T.training_set(cfg).take(np.arange(N)), 'heldout': T.heldout_set(cfg).take(np.arange(N))}
 res = {}

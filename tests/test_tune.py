@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 from hoap2_mjx.jobs import tune as T
+from hoap2_mjx.jobs.tune import specs
 from hoap2_mjx.config import ConfigError, load_config
 
 # --- gradient check -------------------------------------------------------------------------
@@ -446,7 +447,7 @@ def test_new_tune_keys_are_validated():
         msg = str(e.value)
         assert key in msg and "\n" not in msg, (key, msg)
     ok = T.parse_tune_config({**base, "objective": {"grad_from": 0.5, "window": 0.1, "estimator": "blend"}}, "t.toml")
-    assert ok.train_spec().grad_from == 500 and ok.train_spec().window == 100
+    assert specs.train_spec(ok).grad_from == 500 and specs.train_spec(ok).window == 100
 
 
 # --- the search loop, the budgets and the minibatch draw (host side, no compile) ---------------

@@ -23,7 +23,6 @@ from hoap2_mjx.config import run as run_config
 from hoap2_mjx.sim import metrics
 from hoap2_mjx.config.run import DEFAULT_DT, ConfigError, RunConfig
 from hoap2_mjx.controller.schedule import GainSchedule
-from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.config.schema import fail
 
 # Default bounds of the tunable schedule fields, in each field's unit (docs/config_reference.md;
@@ -227,27 +226,6 @@ class TuneConfig:
 
     def window_steps(self, dt: float = DEFAULT_DT) -> int:
         return round(self.objective.window / dt)
-
-    def train_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
-        """Reverse mode over the training horizon: remat on, no recorded signals, the untaped
-        prefix (objective.grad_from) and truncation windows (objective.window)."""
-        return RolloutSpec(horizon=self.horizon(dt), record_every=0, remat=True, opts=self.run.options,
-                           joints=self.run.joints, grad_from=self.grad_from_steps(dt),
-                           window=self.window_steps(dt))
-
-    def forward_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
-        """The same horizon, forward only (baselines, the rollout-cost factor)."""
-        return RolloutSpec(horizon=self.horizon(dt), record_every=0, remat=False, opts=self.run.options,
-                           joints=self.run.joints)
-
-    def heldout_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
-        return RolloutSpec(horizon=self.heldout_horizon(dt), record_every=0, remat=False,
-                           opts=self.run.options, joints=self.run.joints)
-
-    def validation_spec(self, dt: float = DEFAULT_DT) -> RolloutSpec:
-        """Validation rollouts (forward, tau = 0); the test spec when the durations agree (one compile)."""
-        return RolloutSpec(horizon=max(round(self.validation.duration / dt), 1), record_every=0, remat=False,
-                           opts=self.run.options, joints=self.run.joints)
 
     def tau_at(self, step: int) -> float:
         """Gate temperature of training step k: τ_k = τ (τ_final / τ)^(k / (steps − 1)), geometric

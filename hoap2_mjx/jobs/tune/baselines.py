@@ -23,6 +23,7 @@ from hoap2_mjx.jobs.tune.objective import Context, engine, heldout_set, make_con
 from hoap2_mjx.jobs.tune.params import apply, from_vector, init_params, to_vector
 from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, train
+from hoap2_mjx.jobs.tune import specs
 
 
 def _search(method: str, cfg: TuneConfig, budget_rollouts: float, batch: Cases | None, ctx: Context | None) -> dict:
@@ -30,7 +31,7 @@ def _search(method: str, cfg: TuneConfig, budget_rollouts: float, batch: Cases |
     budget; trace: the best loss by rollouts spent (host side)."""
     cfg = as_config(cfg)
     batch = batch if batch is not None else training_set(cfg)
-    ctx = ctx or make_context(cfg, cfg.forward_spec(engine(cfg.run.joints).dt), tau=cfg.tau_final)
+    ctx = ctx or make_context(cfg, specs.forward_spec(cfg, engine(cfg.run.joints).dt), tau=cfg.tau_final)
     x0 = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
     lam, n = cfg.baseline.popsize, len(batch)
     strategy = (search.cma_strategy(x0, cfg.baseline.sigma0, lam, cfg.baseline.seed + 1) if method == "cma"
@@ -98,7 +99,7 @@ def compare_rollout_budget(cfg_path: TuneConfig | str | Path, out_dir: str | Pat
         raise ConfigError(f"{cfg.source}: 'heldout.n' must be >= 1 for compare")
     budget = len(hist) * cfg.train.batch * cfg.baseline.grad_rollout_factor
     eng = engine(cfg.run.joints)
-    fctx = make_context(cfg, cfg.forward_spec(eng.dt), tau=cfg.tau_final)  # the final objective
+    fctx = make_context(cfg, specs.forward_spec(cfg, eng.dt), tau=cfg.tau_final)  # the final objective
     train_b = training_set(cfg)
     log(f"compare: budget {budget:g} rollouts ({len(hist)} steps x {cfg.train.batch} x factor "
         f"{cfg.baseline.grad_rollout_factor:g})")

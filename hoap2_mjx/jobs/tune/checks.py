@@ -21,6 +21,7 @@ from hoap2_mjx.sim import cases
 from hoap2_mjx.sim.cases import Cases
 from hoap2_mjx.jobs.tune.objective import Context, engine, make_context, population_fn, training_set, value_and_grad_fn
 from hoap2_mjx.jobs.tune.params import init_params
+from hoap2_mjx.jobs.tune import specs
 
 
 def gradient_check(cfg: TuneConfig | str | Path, points: Sequence[Mapping], batch: Cases | None = None,
@@ -89,8 +90,8 @@ def bench_grad_step(cfg_path: TuneConfig | str | Path, batch: int | None = None,
     B = batch or cfg.train.batch
     b = cases.sample(cfg.scenarios, B, cfg.train.seed)
     u = init_params(cfg.run.params.schedule, cfg.params)
-    ctx = make_context(cfg, cfg.train_spec(eng.dt))
-    fctx = make_context(cfg, cfg.forward_spec(eng.dt))
+    ctx = make_context(cfg, specs.train_spec(cfg, eng.dt))
+    fctx = make_context(cfg, specs.forward_spec(cfg, eng.dt))
 
     def timed(fn, *args):
         t0 = time.perf_counter()

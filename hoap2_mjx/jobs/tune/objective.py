@@ -24,6 +24,7 @@ from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.plant.scenario import Scenario
 from hoap2_mjx.config.tune import TuneConfig
 from hoap2_mjx.jobs.tune.params import apply
+from hoap2_mjx.jobs.tune import specs
 
 Array = jax.Array
 
@@ -85,7 +86,7 @@ def make_context(cfg: TuneConfig, spec: rollout.RolloutSpec | None = None, tau: 
                    fall=f32_tree(cfg.run.fall),
                    weights={k: jnp.float32(cfg.weights[k]) for k in metrics.COST_TERMS},
                    bounds={n: (jnp.float32(lo), jnp.float32(hi)) for n, lo, hi in cfg.params.entries},
-                   spec=spec if spec is not None else cfg.train_spec(), transform=ob.transform,
+                   spec=spec if spec is not None else specs.train_spec(cfg), transform=ob.transform,
                    mask_nonfinite=ob.mask_nonfinite, case_clip_norm=ob.case_clip_norm)
 
 

@@ -48,6 +48,7 @@ from hoap2_mjx.jobs.tune.params import apply, from_vector, init_params, to_vecto
 from hoap2_mjx.jobs.tune.files import write_tuned_schedule
 from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, forward_context, make_optimizer
+from hoap2_mjx.jobs.tune import specs
 
 RACE_DIR = "race"
 
@@ -95,7 +96,7 @@ class _Run:
         while self.marks and (self.clock.spent >= self.marks[0] - 1e-9 or final):
             mark = self.marks.pop(0)
             surv = evaluate(self.cfg, {"c": self.schedule(x)}, self.val,
-                            spec=self.cfg.validation_spec(engine(self.cfg.run.joints).dt))["c"]["survival"]
+                            spec=specs.validation_spec(self.cfg, engine(self.cfg.run.joints).dt))["c"]["survival"]
             self.validation.append({"mark_s": mark, "spent_s": self.clock.spent, "calls": self.clock.calls,
                                     "survival": surv, "x": [float(v) for v in x]})
             if not final:
@@ -107,7 +108,7 @@ class _Run:
         start on ties (as `train` validates step 0). Validated once for all runs (memo)."""
         if "start" not in self.memo:
             self.memo["start"] = evaluate(self.cfg, {"c": self.schedule(self.x0)}, self.val,
-                                          spec=self.cfg.validation_spec(engine(self.cfg.run.joints).dt))["c"]["survival"]
+                                          spec=specs.validation_spec(self.cfg, engine(self.cfg.run.joints).dt))["c"]["survival"]
         return {"mark_s": 0.0, "spent_s": 0.0, "calls": 0, "survival": self.memo["start"],
                 "x": [float(v) for v in self.x0]}
 
@@ -203,7 +204,7 @@ def _warm(cfg, ctx, fctx, train_b: Cases, val: Cases, test: Cases, methods, log)
     sched = cfg.run.params.schedule
     for name, cs in (("validation", val), ("test", test)):
         t0 = time.perf_counter()
-        out[f"{name}_base_survival"] = evaluate(cfg, {"b": sched}, cs, spec=cfg.validation_spec(engine(cfg.run.joints).dt)
+        out[f"{name}_base_survival"] = evaluate(cfg, {"b": sched}, cs, spec=specs.validation_spec(cfg, engine(cfg.run.joints).dt)
                                                 if name == "validation" else None)["b"]["survival"]
         out[f"{name}_first_s"] = time.perf_counter() - t0
     log(f"race: warm-up (compile + first calls) {json.dumps({k: round(v, 3) for k, v in out.items()})}")
@@ -227,7 +228,7 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
     (out / RACE_DIR).mkdir(parents=True, exist_ok=True)
     eng = engine(cfg.run.joints)
     # one compiled value-and-grad for every method: per-case clipping, where a method uses it, on the host
-    ctx = dataclasses.replace(make_context(cfg, cfg.train_spec(eng.dt)), case_clip_norm=0.0)
+    ctx = dataclasses.replace(make_context(cfg, specs.train_spec(cfg, eng.dt)), case_clip_norm=0.0)
     fctx = forward_context(cfg, ctx)
     train_b, val, test = training_set(cfg), validation_set(cfg), heldout_set(cfg)
     dev = jax.devices()[0]

@@ -32,6 +32,7 @@ from hoap2_mjx.config.tune import TuneConfig, as_config
 from hoap2_mjx.sim import metrics
 from hoap2_mjx.jobs.tune.objective import case_losses_fn, engine, make_context, training_set
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN, init_params, to_vector
+from hoap2_mjx.jobs.tune import specs
 from hoap2_mjx.outputs.json_io import write_json
 
 FALL_WEIGHTS = (0.0, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
@@ -90,9 +91,9 @@ def rank_agreement(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, sc
     frac = rng.uniform(INIT_MARGIN, 1 - INIT_MARGIN, size=(schedules, d))
     X = np.log(frac / (1 - frac))
     X[0] = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
-    fwd = cfg.forward_spec(eng.dt)
+    fwd = specs.forward_spec(cfg, eng.dt)
     specs = {"after": (fwd, cfg.tau), "before": (dataclasses.replace(fwd, after_fall=True), cfg.tau),
-             "survival": (cfg.validation_spec(eng.dt), 0.0)}
+             "survival": (specs.validation_spec(cfg, eng.dt), 0.0)}
     chunk = min(chunk, schedules)
     got = {k: {"costs": {t: [] for t in metrics.COST_TERMS}, "survived": [], "fallen": []} for k in specs}
     timing = {}

@@ -34,6 +34,7 @@ from hoap2_mjx.jobs.tune.objective import (Context, cache_size, engine, f32_tree
 from hoap2_mjx.jobs.tune.files import write_tuned_schedule
 from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.jobs.tune.params import apply, bounded, init_params
+from hoap2_mjx.jobs.tune import specs
 
 CHECKPOINT = "checkpoint.npz"
 TUNED = "tuned_schedule.toml"
@@ -94,7 +95,7 @@ def _global_norm(tree) -> float:
 
 def forward_context(cfg: TuneConfig, ctx: Context) -> Context:
     """The zeroth-order context: ctx's data (tau included) on the forward spec (no tape)."""
-    return dataclasses.replace(ctx, spec=cfg.forward_spec(engine(cfg.run.joints).dt))
+    return dataclasses.replace(ctx, spec=specs.forward_spec(cfg, engine(cfg.run.joints).dt))
 
 
 def train_step(cfg: TuneConfig, state: TrainState, batch: Cases, ctx: Context | None = None,
@@ -207,11 +208,11 @@ def evaluate(cfg: TuneConfig, schedules: Mapping[str, GainSchedule], batch: Case
     """Binary survival of each schedule on the cases at tau = 0 (host side).
 
     The cases run through the shared padded chunk evaluator (`batch.map_chunks`, the sweep's
-    compiled forward rollout), spec = cfg.heldout_spec() by default. Returns name ->
+    compiled forward rollout), spec = specs.heldout_spec(cfg) by default. Returns name ->
     {survival, survived[N], t_fall[N], ...}.
     """
     eng = engine(cfg.run.joints)
-    run = chunked.evaluator(dataclasses.replace(spec or cfg.heldout_spec(eng.dt), outputs="survival"), f32_tree(cfg.run.fall), eng)
+    run = chunked.evaluator(dataclasses.replace(spec or specs.heldout_spec(cfg, eng.dt), outputs="survival"), f32_tree(cfg.run.fall), eng)
     n = len(batch)
     out = {}
     for name, sched in schedules.items():
@@ -236,7 +237,7 @@ def validate(cfg: TuneConfig, state: TrainState, val: Cases) -> dict:
         return state.validation[-1]
     sched = apply(state.u, cfg.run.params.schedule, cfg.params)
     t0 = time.perf_counter()
-    ev = evaluate(cfg, {"it": sched}, val, spec=cfg.validation_spec(engine(cfg.run.joints).dt))["it"]
+    ev = evaluate(cfg, {"it": sched}, val, spec=specs.validation_spec(cfg, engine(cfg.run.joints).dt))["it"]
     rec = {"step": state.step, "survival": ev["survival"], "u": {n: float(v) for n, v in state.u.items()},
            "wall_s": time.perf_counter() - t0}
     state.validation.append(rec)
@@ -273,7 +274,7 @@ def train(cfg_path: TuneConfig | str | Path, out_dir: str | Path, resume: bool =
     out.mkdir(parents=True, exist_ok=True)
     ck = out / CHECKPOINT
     eng = engine(cfg.run.joints)
-    ctx = make_context(cfg, cfg.train_spec(eng.dt))
+    ctx = make_context(cfg, specs.train_spec(cfg, eng.dt))
     train_b = training_set(cfg)
     resumed_from = None
     if resume and ck.is_file():

@@ -1,0 +1,35 @@
+"""Which rollouts tuning runs: the `RolloutSpec`s of the training, forward, validation and test
+(held-out) rollouts, built from a parsed `TuneConfig` (the config layer only parses and
+validates; what the tune job simulates with it is decided here)."""
+
+from __future__ import annotations
+
+from hoap2_mjx.config.run import DEFAULT_DT
+from hoap2_mjx.config.tune import TuneConfig
+from hoap2_mjx.sim.rollout import RolloutSpec
+
+
+def train_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
+    """Reverse mode over the training horizon: remat on, no recorded signals, the untaped prefix
+    (objective.grad_from) and truncation windows (objective.window)."""
+    return RolloutSpec(horizon=cfg.horizon(dt), record_every=0, remat=True, opts=cfg.run.options,
+                       joints=cfg.run.joints, grad_from=cfg.grad_from_steps(dt), window=cfg.window_steps(dt))
+
+
+def forward_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
+    """The training horizon, forward only (baselines, the rollout-cost factor)."""
+    return _forward(cfg, cfg.horizon(dt))
+
+
+def heldout_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
+    """The test split's rollouts (forward, heldout.duration)."""
+    return _forward(cfg, cfg.heldout_horizon(dt))
+
+
+def validation_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
+    """Validation rollouts (forward, tau = 0); the test spec when the durations agree (one compile)."""
+    return _forward(cfg, max(round(cfg.validation.duration / dt), 1))
+
+
+def _forward(cfg: TuneConfig, horizon: int) -> RolloutSpec:
+    return RolloutSpec(horizon=horizon, record_every=0, remat=False, opts=cfg.run.options, joints=cfg.run.joints)
