@@ -159,9 +159,9 @@ def test_signals_reject_reserved(tmp_path):
 
 
 def test_heldout_map_from_a_synthetic_heldout_file(tmp_path):
-    """tune.plot_heldout_map on a heldout.json-shaped dict: binned rates, a case without
+    """jobs.tune.figures.plot_heldout_map on a heldout.json-shaped dict: binned rates, a case without
     touchdown (NaN impact speed) left out and counted, the picture drawn."""
-    from hoap2_mjx.jobs import tune
+    from hoap2_mjx.jobs.tune.figures import plot_heldout_map
 
     rng = np.random.default_rng(0)
     n = 200
@@ -176,7 +176,7 @@ def test_heldout_map_from_a_synthetic_heldout_file(tmp_path):
                        "impact_speed": v.tolist()},
             "after": {"label": "tuned", "survival": float(np.mean(after)), "survived": after,
                       "impact_speed": v.tolist()}}
-    p = tune.plot_heldout_map(held, tmp_path / "heldout_map.png")
+    p = plot_heldout_map(held, tmp_path / "heldout_map.png")
     check_png(p, min_px=(800, 300))
 
 

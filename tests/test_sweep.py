@@ -98,21 +98,23 @@ def test_select_parsing():
 
 
 def test_tuned_schedule_file_round_trips_through_simulate_and_sweep(tiny, tmp_path):
-    """tune.write_tuned_schedule -> a run config for `simulate` and a `file =` schedule of a sweep:
+    """jobs.tune.files.write_tuned_schedule -> a run config for `simulate` and a `file =` schedule of a sweep:
     the tuned values arrive in both (config, compiled inputs, results attrs) and the sweep cell
     equals the single simulation of the tuned config."""
     import json
 
     from hoap2_mjx.jobs import simulate
     from hoap2_mjx.jobs import tune as T
+    from hoap2_mjx.jobs.tune.files import write_tuned_schedule
+    from hoap2_mjx.jobs.tune.params import init_params
 
     tcfg = T.parse_tune_config({"base": "paper_obstacle", "train": {"n": 1}, "heldout": {"n": 0},
                                 "params": {"D_omega": [0.0, 300.0], "damper_duration": [0.005, 0.2],
                                            "K_oB_impact": [1.0, 300.0]}}, "t.toml")
     want = {"D_omega": 57.25, "damper_duration": 0.0523, "K_oB_impact": 19.1}
     sched0 = tcfg.run.params.schedule
-    u = T.init_params(dataclasses.replace(sched0, **want), tcfg.params)
-    path = T.write_tuned_schedule(tmp_path / "tuned_schedule.toml", tcfg, u)
+    u = init_params(dataclasses.replace(sched0, **want), tcfg.params)
+    path = write_tuned_schedule(tmp_path / "tuned_schedule.toml", tcfg, u)
 
     run = C.load_config(path)  # what `hoap2-mjx simulate tuned_schedule.toml` loads
     for k, v in want.items():
@@ -145,9 +147,9 @@ def test_schedule_file_is_found_next_to_the_sweep_file(tmp_path):
     (tmp_path / "sub").mkdir()
     run = C.load_config("paper_obstacle").to_dict()
     run["controller"]["schedule"] = {**run["controller"]["schedule"], "D_omega": 42.0}
-    from hoap2_mjx.jobs import tune as T
+    from hoap2_mjx.jobs.tune.files import toml_dumps
 
-    (tmp_path / "sub" / "mine.toml").write_text(T.toml_dumps(run))
+    (tmp_path / "sub" / "mine.toml").write_text(toml_dumps(run))
     (tmp_path / "sub" / "s.toml").write_text('base = "paper_obstacle"\n[schedules]\nmine = { file = "mine.toml" }\n')
     sw = sweep.load_sweep(tmp_path / "sub" / "s.toml")
     assert dict(sw.schedules)["mine"].D_omega == 42.0

@@ -26,7 +26,12 @@ import numpy as np
 import pytest
 
 from hoap2_mjx.jobs import tune as T
-from hoap2_mjx.jobs.tune import specs
+from hoap2_mjx.jobs.tune import estimators, specs
+from hoap2_mjx.jobs.tune.objective import TRACE_COUNT, case_losses_fn, heldout_set, make_context, training_set, validation_set, value_and_grad_fn
+from hoap2_mjx.jobs.tune.params import init_params
+from hoap2_mjx.jobs.tune.race import wilson
+from hoap2_mjx.jobs.tune.rank import spearman
+from hoap2_mjx.jobs.tune.train import init_state, load_checkpoint, select_params, train_step
 from hoap2_mjx.config import ConfigError, load_config
 
 # --- gradient check -------------------------------------------------------------------------
@@ -131,12 +136,12 @@ def cfg(cfg_path):
 
 @pytest.fixture(scope="module")
 def ctx(cfg):
-    return T.make_context(cfg)
+    return make_context(cfg)
 
 
 def test_gradient_matches_central_differences(cfg, ctx):
     sched = cfg.run.params.schedule
-    points = [T.init_params(dataclasses.replace(sched, **p), cfg.params) for p in FD_POINTS]
+    points = [init_params(dataclasses.replace(sched, **p), cfg.params) for p in FD_POINTS]
     recs = T.gradient_check(cfg, points, h=FD_STEP, directions="random", seed=0, ctx=ctx)
     assert len(recs) == len(FD_POINTS)
     for r in recs:  # shown with -s or on failure: the measured agreement
@@ -149,13 +154,13 @@ def test_gradient_matches_central_differences(cfg, ctx):
 
 
 def test_nan_gradient_is_skipped_and_counted(cfg, ctx):
-    state = T.init_state(cfg)
+    state = init_state(cfg)
     u0 = {k: float(v) for k, v in state.u.items()}
     opt0 = [np.asarray(x) for x in jax.tree.leaves(state.opt_state)]
-    good = T.training_set(cfg)
+    good = training_set(cfg)
     bad = dataclasses.replace(good, values={**good.values, "scenario.friction": jnp.full_like(
         good.values["scenario.friction"], jnp.nan)})  # poisons the solver
-    rec = T.train_step(cfg, state, bad, ctx)
+    rec = train_step(cfg, state, bad, ctx)
     assert rec["skipped"] and state.nan_skips == 1
     assert rec["grad_norm"] is None or not math.isfinite(rec["grad_norm"])
     assert {k: float(v) for k, v in state.u.items()} == u0  # nothing non-finite applied
@@ -165,17 +170,17 @@ def test_nan_gradient_is_skipped_and_counted(cfg, ctx):
 
 
 def test_checkpoint_resume_continues_with_identical_params(cfg, tmp_path):
-    vg = T.value_and_grad_fn(T.make_context(cfg).spec)
-    traces0 = T.TRACE_COUNT.get(vg.trace_key, 0)
+    vg = value_and_grad_fn(make_context(cfg).spec)
+    traces0 = TRACE_COUNT.get(vg.trace_key, 0)
     full = T.train(cfg, tmp_path / "full", progress=False)
     part = T.train(cfg, tmp_path / "part", progress=False, max_new_steps=1)
     assert part["interrupted"] and part["steps"] == 1
-    ck = T.load_checkpoint(tmp_path / "part" / T.CHECKPOINT, cfg)
+    ck = load_checkpoint(tmp_path / "part" / T.CHECKPOINT, cfg)
     assert ck.step == 1 and len(ck.history) == 1
     res = T.train(cfg, tmp_path / "part", resume=True, progress=False)
     assert res["resumed_from"] == 1 and res["steps"] == 2 and res["new_steps"] == 1
-    a = T.load_checkpoint(tmp_path / "full" / T.CHECKPOINT, cfg)
-    b = T.load_checkpoint(tmp_path / "part" / T.CHECKPOINT, cfg)
+    a = load_checkpoint(tmp_path / "full" / T.CHECKPOINT, cfg)
+    b = load_checkpoint(tmp_path / "part" / T.CHECKPOINT, cfg)
     assert a.step == b.step == 2
     for n in cfg.params.names:  # bitwise: same steps, same data, same compiled function
         assert float(a.u[n]) == float(b.u[n]), n
@@ -186,7 +191,7 @@ def test_checkpoint_resume_continues_with_identical_params(cfg, tmp_path):
     # binary rates are reported per step (never differentiated); survival implies upright
     assert all(0.0 <= r["train_survival"] <= r["train_upright"] <= 1.0 for r in a.history)
     # one compiled function across steps and runs (traced at most once, by the first test)
-    assert T.TRACE_COUNT.get(vg.trace_key, 0) - traces0 <= 1
+    assert TRACE_COUNT.get(vg.trace_key, 0) - traces0 <= 1
 
     # the tuned schedule is a run config that load_config accepts, with the tuned values
     tuned = load_config(tmp_path / "full" / T.TUNED)
@@ -207,13 +212,13 @@ def test_annealed_tau_follows_the_schedule_without_recompiling(cfg, tmp_path):
                               rel_to=Path(cfg.source).parent)
     assert ann.digest() != cfg.digest()  # a checkpoint of the constant-tau run does not resume here
     assert [ann.tau_at(k) for k in range(ann.optimizer.steps)] == pytest.approx([0.005, 0.003], rel=1e-6)
-    vg = T.value_and_grad_fn(T.make_context(cfg).spec)
+    vg = value_and_grad_fn(make_context(cfg).spec)
     T.train(cfg, tmp_path / "warm", progress=False, max_new_steps=1)  # traced here at the latest
-    traces0 = T.TRACE_COUNT.get(vg.trace_key, 0)
+    traces0 = TRACE_COUNT.get(vg.trace_key, 0)
     res = T.train(ann, tmp_path / "ann", progress=False)
-    hist = T.load_checkpoint(tmp_path / "ann" / T.CHECKPOINT, ann).history
+    hist = load_checkpoint(tmp_path / "ann" / T.CHECKPOINT, ann).history
     assert [r["tau"] for r in hist] == pytest.approx([0.005, 0.003], rel=1e-6)
-    assert res["steps"] == 2 and T.TRACE_COUNT.get(vg.trace_key, 0) == traces0
+    assert res["steps"] == 2 and TRACE_COUNT.get(vg.trace_key, 0) == traces0
     with pytest.raises(ConfigError, match="select"):  # "best" would compare losses across tau
         T.parse_tune_config({**cfg.raw, "tau_final": 0.003}, "ann.toml", rel_to=Path(cfg.source).parent)
 
@@ -261,8 +266,8 @@ ZO_IDENTITY_TOL = 1e-5
 @pytest.fixture(scope="module")
 def split_point(cfg, ctx):
     """(u, loss, grads) of the split gradient at FD point 0 (shared by the identity and blend tests)."""
-    u = T.init_params(dataclasses.replace(cfg.run.params.schedule, **FD_POINTS[0]), cfg.params)
-    (loss, aux), g = T.value_and_grad_fn(ctx.spec)(u, T.training_set(cfg), ctx)
+    u = init_params(dataclasses.replace(cfg.run.params.schedule, **FD_POINTS[0]), cfg.params)
+    (loss, aux), g = value_and_grad_fn(ctx.spec)(u, training_set(cfg), ctx)
     return u, float(loss), {n: float(v) for n, v in g.items()}
 
 
@@ -273,7 +278,7 @@ def test_forward_split_gradient_equals_the_full_tape(cfg, ctx, split_point):
     assert spec.grad_from == 250 and spec.window == 270  # 0.25 s untaped, one cut at 0.52 s
     u, loss, g = split_point
     full = dataclasses.replace(ctx, spec=dataclasses.replace(spec, grad_from=0, window=0))
-    (loss0, _), g0 = T.value_and_grad_fn(full.spec)(u, T.training_set(cfg), full)
+    (loss0, _), g0 = value_and_grad_fn(full.spec)(u, training_set(cfg), full)
     g0 = {n: float(v) for n, v in g0.items()}
     norm = math.sqrt(sum(v * v for v in g0.values()))
     diff = math.sqrt(sum((g[n] - g0[n]) ** 2 for n in g0))
@@ -297,14 +302,14 @@ def test_blended_estimator_mean_matches_central_differences(cfg, ctx, split_poin
     eps = (math.sqrt(d) * q)[None]  # (N = 1, P = d, d)
     zcfg = dataclasses.replace(cfg, objective=dataclasses.replace(cfg.objective, n_pairs=d,
                                                                    sigma=FD_STEP / math.sqrt(d)))
-    batch = T.training_set(cfg)
-    loss, aux, g, info = T.estimate(zcfg, u, batch, ctx, forward_context(cfg, ctx), rng, "blend", eps=eps)
+    batch = training_set(cfg)
+    loss, aux, g, info = estimators.estimate(zcfg, u, batch, ctx, forward_context(cfg, ctx), rng, "blend", eps=eps)
     zo = np.asarray(info["mean_zo"])
     fo = np.asarray([g_fo[n] for n in names])
     assert info["w_fo"] == [0.5] * d  # one case: no variance to weigh by
     np.testing.assert_allclose(np.asarray([float(g[n]) for n in names]), 0.5 * (fo + zo), rtol=1e-6)
     # identity: g_ZO . q_p equals the central difference along q_p (the same compiled function)
-    fn = T.case_losses_fn(forward_context(cfg, ctx).spec)
+    fn = case_losses_fn(forward_context(cfg, ctx).spec)
     x = np.asarray([float(u[n]) for n in names])
     sigma = zcfg.objective.sigma
     U = np.concatenate([x + sigma * eps[0], x - sigma * eps[0]])  # (2d, d): the estimator's inputs, h = FD_STEP
@@ -332,24 +337,24 @@ def test_blend_weights_follow_the_measured_variances():
     g_fo = rng.normal([1.0, -2.0], [0.1, 1.0], size=(64, 2))
     g_zo = rng.normal([1.2, -1.5], [0.5, 0.2], size=(64, 2))
     ok = np.ones(64, bool)
-    b = T.blend(g_fo, ok, g_zo, ok)
+    b = estimators.blend(g_fo, ok, g_zo, ok)
     v_fo, v_zo = g_fo.var(0, ddof=1) / 64, g_zo.var(0, ddof=1) / 64
     np.testing.assert_allclose(b["w_fo"], v_zo / (v_fo + v_zo), rtol=1e-12)
     np.testing.assert_allclose(b["grad"], b["w_fo"] * g_fo.mean(0) + (1 - b["w_fo"]) * g_zo.mean(0), rtol=1e-12)
     assert b["w_fo"][0] > 0.9 and b["w_fo"][1] < 0.1  # the lower-variance estimator dominates
     g_fo[3] = [1e9, -1e9]  # one chaotic case
-    b = T.blend(g_fo, ok, g_zo, ok)
+    b = estimators.blend(g_fo, ok, g_zo, ok)
     assert np.all(b["w_fo"] < 1e-6) and np.allclose(b["grad"], g_zo.mean(0), rtol=1e-3)
-    # a linear loss: P = d orthogonal directions (T.directions) recover its gradient exactly
+    # a linear loss: P = d orthogonal directions (estimators.directions) recover its gradient exactly
     grad = np.array([0.3, -1.0, 2.0])
-    eps = T.directions(rng, 5, 3, 3, "orthogonal")
+    eps = estimators.directions(rng, 5, 3, 3, "orthogonal")
     x = np.zeros(3)
     lp, lm = (x + 0.1 * eps) @ grad, (x - 0.1 * eps) @ grad  # (N, P)
-    g_zo, ok_zo = T.zeroth_order(lp, lm, eps, 0.1)
+    g_zo, ok_zo = estimators.zeroth_order(lp, lm, eps, 0.1)
     assert ok_zo.all()
     # exact only for the sqrt(d)-scaled orthonormal set; chi norms: unbiased, so compare the mean of many
-    many = T.directions(rng, 4000, 3, 3, "orthogonal")
-    gm, _ = T.zeroth_order(many @ grad * 0.1, -(many @ grad) * 0.1, many, 0.1)
+    many = estimators.directions(rng, 4000, 3, 3, "orthogonal")
+    gm, _ = estimators.zeroth_order(many @ grad * 0.1, -(many @ grad) * 0.1, many, 0.1)
     np.testing.assert_allclose(gm.mean(0), grad, atol=0.05)
 
 
@@ -365,8 +370,8 @@ def test_test_split_never_enters_selection(cfg, tmp_path, monkeypatch):
                                 "heldout": {"n": 3, "seed": 1},
                                 "optimizer": {**cfg.raw["optimizer"], "steps": 3, "select": "validation"}},
                                "val.toml", rel_to=Path(cfg.source).parent)
-    val_keys = T.validation_set(vcfg).values
-    test_keys = T.heldout_set(vcfg).values
+    val_keys = validation_set(vcfg).values
+    test_keys = heldout_set(vcfg).values
     calls = []
     made_up = iter([0.2, 0.5, 0.3])  # validations at steps 0, 1, 2: the best is step 1, then patience 1 stops
 
@@ -389,9 +394,9 @@ def test_test_split_never_enters_selection(cfg, tmp_path, monkeypatch):
     assert all(written for split, written in calls if split == "test")  # the selection was final
     assert not any(written for split, written in calls if split == "validation")
     assert res["selected_step"] == 1 and res["steps"] == 2  # validation argmax; stopped early
-    st = T.load_checkpoint(tmp_path / "v" / T.CHECKPOINT, vcfg)
+    st = load_checkpoint(tmp_path / "v" / T.CHECKPOINT, vcfg)
     assert st.stopped and [r["step"] for r in st.validation] == [0, 1, 2]
-    assert {n: float(v) for n, v in T.select_params(vcfg, st)[0].items()} == st.validation[1]["u"]
+    assert {n: float(v) for n, v in select_params(vcfg, st)[0].items()} == st.validation[1]["u"]
 
 
 def test_fall_time_interpolates_the_crossing_and_has_its_sensitivity():
@@ -413,11 +418,11 @@ def test_fall_time_interpolates_the_crossing_and_has_its_sensitivity():
 
 def test_wilson_interval_and_spearman():
     """The race's binomial interval (Wilson 1927, known values) and the rank statistic (ties)."""
-    lo, hi = T.wilson(50, 100)
+    lo, hi = wilson(50, 100)
     assert (lo, hi) == pytest.approx((0.4038, 0.5962), abs=1e-4)
-    assert T.wilson(0, 2048)[0] == 0.0 and T.wilson(0, 2048)[1] == pytest.approx(0.001872, abs=1e-5)
-    assert T.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
-    assert T.spearman([1, 2, 3, 4], [1, 1, 2, 2]) == pytest.approx(0.8944272, rel=1e-6)  # scipy's value
+    assert wilson(0, 2048)[0] == 0.0 and wilson(0, 2048)[1] == pytest.approx(0.001872, abs=1e-5)
+    assert spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert spearman([1, 2, 3, 4], [1, 1, 2, 2]) == pytest.approx(0.8944272, rel=1e-6)  # scipy's value
 
 
 def test_new_tune_keys_are_validated():

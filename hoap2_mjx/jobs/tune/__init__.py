@@ -28,11 +28,13 @@ al. ICLR 2022, AHAC: Georgiev et al. ICML 2024, Onoda et al. 2026):
   - `race` (`tune compare`): equal device seconds, validation selection, one test judgement;
   - `rank` (`tune rank`): Spearman agreement of the surrogate with binary survival.
 
-Modules (the public names below are re-exported here, use ``tune.X``; private helpers stay in
-their modules):
+The package exports its commands and what they take and return (`__all__`): `train` (`tune`),
+`compare` (= `race`, `tune compare`), `rank_agreement` (`tune rank`), `bench_grad_step` (`bench
+grad`), `gradient_check`; the config they take (`TuneConfig`, `parse_tune_config`,
+`load_tune_config`) and the names of the files they write (`CHECKPOINT`, `TUNED`). Everything else
+is imported from its module (``from hoap2_mjx.jobs.tune.objective import make_context``):
 
-    config     TuneConfig, its section dataclasses, ParamSpec, DEFAULT_BOUNDS; parse_tune_config,
-               load_tune_config (through the one config mechanism, `hoap2_mjx.config.schema`)
+    specs      the RolloutSpecs tuning trains, validates and tests on (from a TuneConfig)
     params     the bounded sigmoid reparameterisation: init_params, bounded, apply, to/from_vector
     objective  training_set / heldout_set (`hoap2_mjx.sim.cases` sampled from [scenarios]), Context,
                objective, objective_value_and_grad, the compiled value_and_grad_fn / population_fn,
@@ -49,9 +51,8 @@ their modules):
     rank       rank_agreement, spearman
     checks     gradient_check (finite differences), bench_grad_step (timing with the forward
                split, rollout-cost factor, card)
-
-(The function names `train` and `objective` shadow their submodules as package attributes:
-reach the modules with ``from hoap2_mjx.jobs.tune.train import ...`` or ``importlib.import_module``.)
+(The config itself: `hoap2_mjx.config.tune`. The function `train` shadows its submodule as a
+package attribute: reach the module with ``from hoap2_mjx.jobs.tune.train import ...``.)
 
 Layout of a tune config (TOML; unknown keys are errors, messages are one line naming the key):
 
@@ -116,47 +117,13 @@ by rollouts with a fixed factor is `compare_rollout_budget`.
 
 from __future__ import annotations
 
-from hoap2_mjx.config.tune import (DEFAULT_BOUNDS, DEFAULT_SCENARIOS, DEFAULT_WEIGHTS, MIN_TAU_STEPS,
-                                   NOT_TUNABLE, TRANSFORMS, ParamSpec, TuneConfig, TuneFile, as_config,
-                                   load_tune_config, parse_tune_config)
-from hoap2_mjx.jobs.tune.params import INIT_MARGIN, apply, bounded, from_vector, init_params, to_vector
-from hoap2_mjx.jobs.tune.objective import (TRACE_COUNT, Context, case_losses, case_losses_fn, engine, heldout_set,
-                                      make_context, objective, objective_value_and_grad, population_fn, scenario_loss,
-                                      scenario_metrics, training_set, validation_set, value_and_grad_fn, weighted_cost)
-from hoap2_mjx.jobs.tune.figures import plot_compare, plot_heldout_map, plot_learning_curves, plot_race
-from hoap2_mjx.jobs.tune.files import toml_dumps, tuned_run_config, write_tuned_schedule
-from hoap2_mjx.jobs.tune.train import (CHECKPOINT, TUNED, TrainState, early_stop, evaluate, init_state,
-                                  load_checkpoint, make_optimizer, save_checkpoint, select_params, train,
-                                  train_step, validate)
-from hoap2_mjx.jobs.tune.baselines import cma_search, compare_rollout_budget, random_search
+from hoap2_mjx.config.tune import TuneConfig, load_tune_config, parse_tune_config
+from hoap2_mjx.jobs.tune.train import CHECKPOINT, TUNED, train
 from hoap2_mjx.jobs.tune.checks import bench_grad_step, gradient_check
-from hoap2_mjx.jobs.tune.estimators import blend, directions, estimate, zeroth_order
-from hoap2_mjx.jobs.tune.race import race, wilson
-from hoap2_mjx.jobs.tune.rank import rank_agreement, spearman
+from hoap2_mjx.jobs.tune.race import race
+from hoap2_mjx.jobs.tune.rank import rank_agreement
 
 compare = race  # `tune compare`: the equal-device-seconds race
 
-__all__ = [
-    # config
-    "DEFAULT_BOUNDS", "DEFAULT_SCENARIOS", "DEFAULT_WEIGHTS", "MIN_TAU_STEPS", "NOT_TUNABLE", "TRANSFORMS",
-    "ParamSpec", "TuneConfig", "TuneFile", "as_config", "load_tune_config", "parse_tune_config",
-    # params
-    "INIT_MARGIN", "apply", "bounded", "from_vector", "init_params", "to_vector",
-    # objective
-    "TRACE_COUNT", "Context", "case_losses", "case_losses_fn", "validation_set", "engine", "heldout_set",
-    "make_context", "objective",
-    "objective_value_and_grad", "population_fn", "scenario_loss", "scenario_metrics",
-    "training_set", "value_and_grad_fn", "weighted_cost",
-    # train
-    "CHECKPOINT", "TUNED", "TrainState", "evaluate", "init_state", "load_checkpoint", "make_optimizer",
-    "save_checkpoint", "select_params", "toml_dumps", "train", "train_step", "tuned_run_config",
-    "write_tuned_schedule", "validate", "early_stop",
-    # figures
-    "plot_compare", "plot_heldout_map", "plot_learning_curves", "plot_race",
-    # baselines
-    "cma_search", "compare", "compare_rollout_budget", "random_search",
-    # checks
-    "bench_grad_step", "gradient_check",
-    # estimators, race, rank
-    "blend", "directions", "estimate", "zeroth_order", "race", "wilson", "rank_agreement", "spearman",
-]
+__all__ = ["TuneConfig", "load_tune_config", "parse_tune_config", "train", "compare", "race",
+           "rank_agreement", "bench_grad_step", "gradient_check", "CHECKPOINT", "TUNED"]
