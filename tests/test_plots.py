@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from hoap2_mjx.outputs import plots, signals_io
+from hoap2_mjx.outputs import plots, signals_io, timeplot
 
 JOINTS = (["body_joint_1"] + [f"lleg_joint_{i}" for i in (1, 3, 2, 4, 5, 6)]
           + [f"rleg_joint_{i}" for i in (1, 3, 2, 4, 5, 6)]
@@ -111,10 +111,10 @@ def test_paper_figures(runs, tmp_path):
 
 def test_divergence_cut():
     sig = synthetic(diverge=True)
-    cut, t_div = plots._cut(sig)
+    cut, t_div = timeplot.cut(sig)
     assert len(cut["time"]) == len(sig["time"]) - 10
     assert t_div == pytest.approx(float(sig["time"][-10]))
-    assert plots._cut(synthetic())[1] is None
+    assert timeplot.cut(synthetic())[1] is None
 
 
 def test_signals_roundtrip(tmp_path):

@@ -5,13 +5,8 @@ returns; NumPy or JAX arrays with a leading time axis) and an output path, write
 returns the path (`pathlib.Path`). Figures are built with `matplotlib.figure.Figure` (the Agg
 canvas, no pyplot state), so they are safe to call from any thread and never open a window.
 
-Common decorations on every time plot:
-
-- the detected touchdown (first sample with ``touched`` > 0.5) is a vertical dashed line;
-- the RAA damper window(s) (samples with ``raa_gate`` > 0.5) are shaded;
-- a simulation that diverged numerically (non-finite state, or the CoM more than
-  `DIVERGED_M` from where it started: the physics exploded after a fall) is cut at the last
-  sane sample, and the title says so; otherwise auto-scaled axes would show only the blow-up.
+Every time plot carries the common decorations of `hoap2_mjx.outputs.timeplot` (touchdown line,
+damper shading, the cut at a numerical divergence).
 
 Figures (DESIGN.md §2): `angular_momentum` = Fig. 2 (system angular momentum about the CoM,
 damped vs undamped); `cop_x` = Fig. 3 (whole-body and per-foot CoP x with heel/toe
@@ -27,115 +22,14 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-DIVERGED_M = 2.0  # CoM excursion (m) beyond which the samples are a numerical blow-up
+from hoap2_mjx.outputs import timeplot
+
 LOAD_N = 1.0  # total normal force (N) below which the whole-body CoP is undefined
 LIFT_M = 0.003  # swing-sole rise (m) that counts as lift-off for drawing its boundaries
-DPI = 110
 
 _AXES = "xyz"
 _FOOT = ("left (stance)", "right (swing)")
 _FOOT_COLOR = ("tab:blue", "tab:orange")
-_TD_STYLE = dict(color="k", ls="--", lw=1.0, alpha=0.8)
-_DAMP_STYLE = dict(color="tab:green", alpha=0.15, lw=0)
-
-
-# ----------------------------------------------------------------------------- helpers
-
-
-def _np(signals: Mapping, key: str) -> np.ndarray | None:
-    v = signals.get(key)
-    return None if v is None else np.asarray(v, dtype=float)
-
-
-def _valid_len(signals: Mapping) -> int:
-    """Number of leading samples before the simulation diverged (all of them if it did not)."""
-    t = _np(signals, "time")
-    n = len(t)
-    bad = np.zeros(n, dtype=bool)
-    com = _np(signals, "com")
-    if com is not None and len(com) == n:
-        c = com.reshape(n, -1)
-        ok0 = np.isfinite(c).all(axis=1)
-        ref = c[np.argmax(ok0)] if ok0.any() else np.zeros(c.shape[1])
-        with np.errstate(invalid="ignore"):
-            bad |= ~ok0 | (np.linalg.norm(c - ref, axis=1) > DIVERGED_M)
-    qpos = _np(signals, "qpos")
-    if qpos is not None and len(qpos) == n:
-        bad |= ~np.isfinite(qpos.reshape(n, -1)).all(axis=1)
-    return int(np.argmax(bad)) if bad.any() else n
-
-
-def _cut(signals: Mapping) -> tuple[dict, float | None]:
-    """The signals truncated to the sane samples, and the divergence time (None if none)."""
-    t = np.asarray(signals["time"])
-    n_all = len(t)
-    n = _valid_len(signals)
-    out = {}
-    for k, v in signals.items():
-        a = np.asarray(v)
-        out[k] = a[:n] if a.ndim >= 1 and len(a) == n_all else a
-    t_div = float(t[n]) if n < n_all else None
-    return out, t_div
-
-
-def _touchdown(sig: Mapping) -> float | None:
-    """The latched touchdown time t_td (the metric's value), not the recording grid's sample."""
-    touched = _np(sig, "touched")
-    if touched is None or not (touched > 0.5).any():
-        return None
-    t_td = _np(sig, "t_td")
-    if t_td is not None:
-        return float(np.asarray(t_td, dtype=float)[np.argmax(touched > 0.5)])
-    return float(np.asarray(sig["time"], dtype=float)[np.argmax(touched > 0.5)])
-
-
-def _spans(t: np.ndarray, gate: np.ndarray | None) -> list[tuple[float, float]]:
-    """Time intervals where ``gate`` > 0.5, bounded by midpoints between samples."""
-    if gate is None or len(t) == 0:
-        return []
-    on = np.asarray(gate).reshape(len(t), -1)[:, 0] > 0.5
-    if not on.any():
-        return []
-    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
-    edges = np.diff(np.concatenate([[0], on.astype(int), [0]]))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
-    return [(t[s] - dt / 2, t[e] + dt / 2) for s, e in zip(starts, ends)]
-
-
-def _decorate(axes, sig: Mapping, color=None, label_suffix: str = "", legend_items=None):
-    """Touchdown line and damper shading on every axis of ``axes``."""
-    t = _np(sig, "time")
-    td = _touchdown(sig)
-    spans = _spans(t, _np(sig, "raa_gate"))
-    td_style = dict(_TD_STYLE, **({"color": color} if color else {}))
-    damp_style = dict(_DAMP_STYLE, **({"color": color, "alpha": 0.12} if color else {}))
-    for i, ax in enumerate(np.ravel(axes)):
-        first = i == 0
-        if td is not None:
-            ax.axvline(td, **td_style,
-                       label=f"touchdown{label_suffix} ({td:.3f} s)" if first else None)
-        for j, (a, b) in enumerate(spans):
-            ax.axvspan(a, b, **damp_style,
-                       label=f"RAA damper on{label_suffix}" if first and j == 0 else None)
-
-
-def _title(base: str, t_div: float | None) -> str:
-    if t_div is None:
-        return base
-    return f"{base}\n(simulation diverged at t = {t_div:.3f} s; later samples not shown)"
-
-
-def _save(fig: Figure, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI)
-    return path
-
-
-def _xlim(axes, t: np.ndarray):
-    if len(t) > 1:
-        for ax in np.ravel(axes):
-            ax.set_xlim(float(t[0]), float(t[-1]))
 
 
 # ----------------------------------------------------------------------------- figures
@@ -148,15 +42,15 @@ def angular_momentum(runs: Sequence[tuple[str, Mapping]], path) -> Path:
     colors = [f"C{i}" for i in range(10)]
     notes, t_end = [], 0.0
     for r, (label, sig) in enumerate(runs):
-        s, t_div = _cut(sig)
+        s, t_div = timeplot.cut(sig)
         c = colors[r % len(colors)]
-        t = _np(s, "time")
-        lc = _np(s, "l_C").reshape(len(t), 3)
+        t = timeplot.signal_array(s, "time")
+        lc = timeplot.signal_array(s, "l_C").reshape(len(t), 3)
         for k in range(3):
             axes[k].plot(t, lc[:, k], color=c, lw=1.4, label=label)
         axes[3].plot(t, np.linalg.norm(lc, axis=1), color=c, lw=1.4, label=label)
         sfx = f" [{label}]" if len(runs) > 1 else ""
-        _decorate(axes, s, color=c if len(runs) > 1 else None, label_suffix=sfx)
+        timeplot.decorate(axes, s, color=c if len(runs) > 1 else None, label_suffix=sfx)
         if t_div is not None:
             notes.append(f"{label}: diverged at {t_div:.3f} s")
         if len(t):
@@ -179,7 +73,7 @@ def angular_momentum(runs: Sequence[tuple[str, Mapping]], path) -> Path:
     if notes:
         title += "\n" + "\n".join(notes) + " (later samples not shown)"
     fig.suptitle(title)
-    return _save(fig, path)
+    return timeplot.save(fig, path)
 
 
 def cop_x(signals: Mapping, half_extent, path) -> Path:
@@ -192,14 +86,14 @@ def cop_x(signals: Mapping, half_extent, path) -> Path:
     detected touchdown. The whole-body CoP is
     hidden while the total normal force is below `LOAD_N` (no support, CoP undefined).
     """
-    s, t_div = _cut(signals)
-    t = _np(s, "time")
+    s, t_div = timeplot.cut(signals)
+    t = timeplot.signal_array(s, "time")
     n = len(t)
     hx = float(np.ravel(np.asarray(half_extent, dtype=float))[0])
-    fp = _np(s, "foot_pos").reshape(n, 2, 3)
-    ff = _np(s, "foot_force").reshape(n, 2)
-    cf = _np(s, "cop_feet").reshape(n, 2, 2)
-    cop = _np(s, "cop").reshape(n, 2)[:, 0].copy()
+    fp = timeplot.signal_array(s, "foot_pos").reshape(n, 2, 3)
+    ff = timeplot.signal_array(s, "foot_force").reshape(n, 2)
+    cf = timeplot.signal_array(s, "cop_feet").reshape(n, 2, 2)
+    cop = timeplot.signal_array(s, "cop").reshape(n, 2)[:, 0].copy()
     cop[ff.sum(axis=1) < LOAD_N] = np.nan
 
     # Swing-foot boundaries: before lift-off (sole LIFT_M above its start height) and from the
@@ -209,7 +103,7 @@ def cop_x(signals: Mapping, half_extent, path) -> Path:
         lifted = fp[:, 1, 2] - fp[0, 1, 2] > LIFT_M
         if lifted.any():
             show[int(np.argmax(lifted)):, 1] = False
-            td = _touchdown(s)
+            td = timeplot.touchdown(s)
             if td is not None:
                 show[t >= td, 1] = True
 
@@ -226,21 +120,21 @@ def cop_x(signals: Mapping, half_extent, path) -> Path:
         ax.plot(t, heel, color=c, ls="--", lw=1.0, label=f"{_FOOT[f]} heel")
         ax.plot(t, toe, color=c, ls=":", lw=1.3, label=f"{_FOOT[f]} toe")
         ax.plot(t, cf[:, f, 0], color=c, lw=1.5, label=f"CoP {_FOOT[f]} foot", zorder=3)
-    _decorate(ax, s)
-    _xlim(ax, t)
+    timeplot.decorate(ax, s)
+    timeplot.xlim(ax, t)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("x (m)")
     ax.grid(alpha=0.3)
     ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
-    ax.set_title(_title("Centre of pressure along x (sole boundaries: heel dashed, toe dotted)",
+    ax.set_title(timeplot.title("Centre of pressure along x (sole boundaries: heel dashed, toe dotted)",
                         t_div))
-    return _save(fig, path)
+    return timeplot.save(fig, path)
 
 
 def tracking(signals: Mapping, path) -> Path:
     """CoM, DCM vs desired DCM, and reference VRP: x, y, z panels."""
-    s, t_div = _cut(signals)
-    t = _np(s, "time")
+    s, t_div = timeplot.cut(signals)
+    t = timeplot.signal_array(s, "time")
     n = len(t)
     fig = Figure(figsize=(8.5, 8.5), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True)
@@ -249,7 +143,7 @@ def tracking(signals: Mapping, path) -> Path:
               ("dcm_des", "DCM desired", dict(color="tab:red", lw=1.2, ls="--")),
               ("vrp_ref", "VRP reference", dict(color="tab:purple", lw=1.2, ls=":"))]
     for key, label, style in series:
-        v = _np(s, key)
+        v = timeplot.signal_array(s, key)
         if v is None:
             continue
         v = v.reshape(n, 3)
@@ -259,11 +153,11 @@ def tracking(signals: Mapping, path) -> Path:
         axes[k].set_ylabel(f"{_AXES[k]} (m)")
         axes[k].grid(alpha=0.3)
     axes[2].set_xlabel("time (s)")
-    _decorate(axes, s)
-    _xlim(axes, t)
+    timeplot.decorate(axes, s)
+    timeplot.xlim(axes, t)
     axes[0].legend(loc="best", fontsize=8, ncol=2)
-    fig.suptitle(_title("CoM, DCM tracking and reference VRP (world frame)", t_div))
-    return _save(fig, path)
+    fig.suptitle(timeplot.title("CoM, DCM tracking and reference VRP (world frame)", t_div))
+    return timeplot.save(fig, path)
 
 
 def _group(name: str) -> str:
@@ -281,9 +175,9 @@ def torques(signals: Mapping, joint_names: Sequence[str], torque_limit, path) ->
     ``torque_limit``: a scalar or one value per joint (N m). Joints are grouped by name
     ("leg" / "arm" / anything else).
     """
-    s, t_div = _cut(signals)
-    t = _np(s, "time")
-    tau = _np(s, "tau").reshape(len(t), -1)
+    s, t_div = timeplot.cut(signals)
+    t = timeplot.signal_array(s, "time")
+    tau = timeplot.signal_array(s, "tau").reshape(len(t), -1)
     names = list(joint_names)
     if len(names) != tau.shape[1]:
         raise ValueError(f"{len(names)} joint names for {tau.shape[1]} torque columns")
@@ -315,22 +209,22 @@ def torques(signals: Mapping, joint_names: Sequence[str], torque_limit, path) ->
         ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7,
                   ncol=2 if len(members) > 8 else 1)
     axes[-1].set_xlabel("time (s)")
-    _decorate(axes, s)
-    _xlim(axes, t)
-    fig.suptitle(_title("Joint torques (solid = left, dashed = right)", t_div))
-    return _save(fig, path)
+    timeplot.decorate(axes, s)
+    timeplot.xlim(axes, t)
+    fig.suptitle(timeplot.title("Joint torques (solid = left, dashed = right)", t_div))
+    return timeplot.save(fig, path)
 
 
 def schedule(signals: Mapping, path) -> Path:
     """Gain schedule: K_X, K_oB / K_wB, and raa_gate / touched (and the left-foot share) vs time."""
-    s, t_div = _cut(signals)
-    t = _np(s, "time")
+    s, t_div = timeplot.cut(signals)
+    t = timeplot.signal_array(s, "time")
     n = len(t)
     fig = Figure(figsize=(8.5, 7.5), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True)
 
     def plot(ax, key, label, **style):
-        v = _np(s, key)
+        v = timeplot.signal_array(s, key)
         if v is None:
             return
         v = v.reshape(n, -1)
@@ -352,12 +246,12 @@ def schedule(signals: Mapping, path) -> Path:
     axes[2].set_xlabel("time (s)")
     for ax in axes:
         ax.grid(alpha=0.3)
-    _decorate(axes, s)
-    _xlim(axes, t)
+    timeplot.decorate(axes, s)
+    timeplot.xlim(axes, t)
     for ax in axes:
         ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
-    fig.suptitle(_title("Gain schedule and phase flags", t_div))
-    return _save(fig, path)
+    fig.suptitle(timeplot.title("Gain schedule and phase flags", t_div))
+    return timeplot.save(fig, path)
 
 
 def damper_diagnostics(runs: Sequence[tuple[str, Mapping]], domega_groups: Sequence[str],
@@ -400,7 +294,7 @@ def damper_diagnostics(runs: Sequence[tuple[str, Mapping]], domega_groups: Seque
         a.axhline(0, color="k", lw=0.6)
         a.legend(fontsize=7)
     fig.suptitle("Damper diagnostics")
-    return _save(fig, path)
+    return timeplot.save(fig, path)
 
 
 def paper_figures(runs: Sequence[tuple[str, Mapping]], half_extent, joint_names,
