@@ -8,6 +8,7 @@ References that need exact linear algebra are computed with NumPy in float64.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -541,8 +542,8 @@ def _g(sched, t, t_td):
 
 
 def _check(gains, **expected):
-    for name, val in expected.items():
-        assert float(getattr(gains, name)) == pytest.approx(val, abs=1e-3), (name, gains)
+    for name, val in expected.items():  # D_omega is (3,): every axis checked against val
+        np.testing.assert_allclose(np.asarray(getattr(gains, name)), val, atol=1e-3, err_msg=name)
 
 
 def test_obstacle_schedule_paper_numbers():
@@ -572,7 +573,7 @@ def test_nodamping_and_flat_schedules():
 
 def _gain_sum(sched, t, t_td):
     g = schedule.gains_at(sched, t, t_td)
-    return g.K_X + g.K_oB + g.K_wB + 100.0 * g.raa_gate + g.D_omega + g.D_theta
+    return g.K_X + g.K_oB + g.K_wB + 100.0 * g.raa_gate + jnp.sum(g.D_omega) + g.D_theta
 
 
 def test_schedule_gradient_matches_finite_difference():
@@ -593,6 +594,48 @@ def test_schedule_gradient_matches_finite_difference():
     fd = (float(_gain_sum(dataclasses.replace(base, damper_duration=0.03 + h), 0.792, t_td))
           - float(_gain_sum(dataclasses.replace(base, damper_duration=0.03 - h), 0.792, t_td))) / (2 * h)
     assert float(g.damper_duration) == pytest.approx(fd, rel=SCHED_FD_RTOL)
+
+
+def test_per_axis_damper_gains_and_the_impact_gate():
+    """D_ω,i = D_omega · a_i · s(v_td), s = 1 − α + α σ((v_td − v₀)/w): off (α = 0) it is the
+    paper's D_ω on every axis whatever the impact speed; a zero axis factor is a zero gain on
+    that axis only; α = 1 gives σ exactly (1/2 at v₀, the exact step at w = 0)."""
+    s = schedule.paper_obstacle()
+    for v in (0.0, 0.2, 1.0):
+        np.testing.assert_array_equal(np.asarray(schedule.gains_at(s, 0.77, T_TD_OBST, v).D_omega), 100.0)
+    s = dataclasses.replace(s, damper_axis_x=0.5, damper_axis_z=0.0)
+    np.testing.assert_allclose(np.asarray(_g(s, 0.77, T_TD_OBST).D_omega), [50.0, 100.0, 0.0], rtol=1e-6)
+    g = dataclasses.replace(s, impact_gating=1.0, impact_speed_center=0.3, impact_speed_width=0.05)
+    np.testing.assert_allclose(float(schedule.impact_scale(g, 0.3)), 0.5, rtol=1e-6)
+    np.testing.assert_allclose(float(schedule.impact_scale(g, 0.4)), 1.0 / (1.0 + math.exp(-2.0)), rtol=1e-6)
+    half = dataclasses.replace(g, impact_gating=0.25)
+    np.testing.assert_allclose(float(schedule.impact_scale(half, 0.3)), 0.75 + 0.25 * 0.5, rtol=1e-6)
+    step = dataclasses.replace(g, impact_speed_width=0.0)
+    assert float(schedule.impact_scale(step, 0.29)) == 0.0 and float(schedule.impact_scale(step, 0.3)) == 1.0
+    np.testing.assert_allclose(np.asarray(schedule.gains_at(g, 0.77, T_TD_OBST, 0.3).D_omega),
+                               [25.0, 50.0, 0.0], rtol=1e-6)
+
+
+def test_impact_gate_gradient_matches_finite_differences():
+    """∂D_ω,y/∂(v₀, w, α, a_y) by jax.grad against central differences (smooth: w > 0)."""
+    base = dataclasses.replace(schedule.paper_obstacle(), impact_gating=0.7, impact_speed_center=0.3,
+                               impact_speed_width=0.05, damper_axis_y=0.8)
+    fields = ("impact_speed_center", "impact_speed_width", "impact_gating", "damper_axis_y")
+    v_td = jnp.float32(0.33)
+
+    def f(x):
+        sc = dataclasses.replace(base, **dict(zip(fields, x)))
+        return schedule.gains_at(sc, jnp.float32(0.77), jnp.float32(T_TD_OBST), v_td).D_omega[1]
+
+    x0 = jnp.asarray([getattr(base, k) for k in fields], jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    ad = np.asarray(jax.grad(f)(x0))
+    h = 1e-3
+    for j in range(len(fields)):
+        e = np.zeros(len(fields), np.float32)
+        e[j] = h
+        fd = (float(f(x0 + e)) - float(f(x0 - e))) / (2 * h)
+        assert ad[j] == pytest.approx(fd, rel=SCHED_FD_RTOL, abs=1e-3), fields[j]
+    assert np.all(np.abs(ad) > 1.0)  # every field moves the gain here
 
 
 def test_schedule_gradients_nonzero_near_boundaries_when_smooth():

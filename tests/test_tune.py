@@ -325,20 +325,91 @@ def test_blended_estimator_mean_matches_central_differences(cfg, ctx, split_poin
 
 
 def test_blend_weights_follow_the_measured_variances():
-    """Inverse-variance weights per parameter (synthetic per-case estimates): the exact formula,
-    and a chaotic first-order case (norm 1e9) moves the weight to the zeroth-order estimate."""
+    """Minimum-variance weights per parameter with the covariance term (synthetic per-case
+    estimates), measured on the other fold: the exact formula, and a chaotic first-order case
+    (norm 1e9) moves the weight of the other fold's mean to the zeroth-order estimate."""
+    from hoap2_mjx.jobs.tune.estimators import blend_weights
+
     rng = np.random.default_rng(1)
-    g_fo = rng.normal([1.0, -2.0], [0.1, 1.0], size=(64, 2))
-    g_zo = rng.normal([1.2, -1.5], [0.5, 0.2], size=(64, 2))
-    ok = np.ones(64, bool)
+    n = 64
+    g_fo = rng.normal([1.0, -2.0], [0.1, 1.0], size=(n, 2))
+    g_zo = rng.normal([1.2, -1.5], [0.5, 0.2], size=(n, 2))
+    g_zo[:, 0] += 0.5 * (g_fo[:, 0] - 1.0)  # correlated errors on parameter 0
+    ok = np.ones(n, bool)
+    odd = np.arange(n) % 2 == 1
+    x, y = g_fo[odd], g_zo[odd]
+    m = odd.sum()
+    v_fo, v_zo = x.var(0, ddof=1) / m, y.var(0, ddof=1) / m
+    c = np.sum((x - x.mean(0)) * (y - y.mean(0)), axis=0) / (m - 1) / m
+    np.testing.assert_allclose(blend_weights(g_fo, g_zo, odd), np.clip((v_zo - c) / (v_fo + v_zo - 2 * c), 0, 1),
+                               rtol=1e-12)
     b = T.blend(g_fo, ok, g_zo, ok)
-    v_fo, v_zo = g_fo.var(0, ddof=1) / 64, g_zo.var(0, ddof=1) / 64
-    np.testing.assert_allclose(b["w_fo"], v_zo / (v_fo + v_zo), rtol=1e-12)
-    np.testing.assert_allclose(b["grad"], b["w_fo"] * g_fo.mean(0) + (1 - b["w_fo"]) * g_zo.mean(0), rtol=1e-12)
+    w0, w1 = blend_weights(g_fo, g_zo, odd), blend_weights(g_fo, g_zo, ~odd)  # fold 0's, fold 1's weights
+    ev = w0 * g_fo[~odd].mean(0) + (1 - w0) * g_zo[~odd].mean(0)
+    od = w1 * g_fo[odd].mean(0) + (1 - w1) * g_zo[odd].mean(0)
+    np.testing.assert_allclose(b["grad"], 0.5 * (ev + od), rtol=1e-12)
     assert b["w_fo"][0] > 0.9 and b["w_fo"][1] < 0.1  # the lower-variance estimator dominates
-    g_fo[3] = [1e9, -1e9]  # one chaotic case
-    b = T.blend(g_fo, ok, g_zo, ok)
-    assert np.all(b["w_fo"] < 1e-6) and np.allclose(b["grad"], g_zo.mean(0), rtol=1e-3)
+    g_fo[3] = [1e9, -1e9]  # one chaotic case (fold 1): fold 0's mean is weighed by fold 1's variances
+    w = blend_weights(g_fo, g_zo, odd)
+    assert np.all(w < 1e-6)
+
+
+# A chaotic first-order estimator (synthetic, ground truth known): most cases sit just below the
+# true slope, one in ten jumps far above it (mean exact, heavy right tail); the zeroth order is
+# unbiased with moderate noise. Weights measured on the same cases as the means fall exactly when
+# the mean is high, which biases the blend (measured: -0.40 of a slope of 1 at N = 16); measured on
+# the other fold they are independent of the mean they weigh. BLEND_TRIALS draws of N cases; the
+# bias bound is BLEND_BIAS_SE standard errors of the cross-fitted mean, and the measured bias of the
+# same-sample weights is far outside it.
+BLEND_TRIALS = 4000
+BLEND_BIAS_SE = 4.0
+BLEND_VAR_FACTOR = 0.25  # the blend's variance / the chaotic first order's, N = 64 (measured 0.06; 0.58 at N = 16)
+
+
+@pytest.mark.parametrize("n_cases", [16, 64])
+def test_cross_fitted_blend_is_unbiased_where_same_sample_weights_are_not(n_cases):
+    from hoap2_mjx.jobs.tune.estimators import _mean_var
+
+    rng = np.random.default_rng(7)
+    p, jump = 0.1, 20.0
+    cross, same, fo, zo = [], [], [], []
+    ok = np.ones(n_cases, bool)
+    for _ in range(BLEND_TRIALS):
+        chaos = rng.random(n_cases) < p
+        g_fo = (1.0 + np.where(chaos, jump, -p * jump / (1 - p)) + rng.normal(0, 0.1, n_cases))[:, None]
+        g_zo = (1.0 + rng.normal(0, 1.0, n_cases))[:, None]
+        cross.append(T.blend(g_fo, ok, g_zo, ok)["grad"][0])
+        (m_fo, v_fo), (m_zo, v_zo) = _mean_var(g_fo, ok), _mean_var(g_zo, ok)
+        w = v_zo / (v_fo + v_zo)
+        same.append(float((w * m_fo + (1 - w) * m_zo)[0]))
+        fo.append(float(m_fo[0]))
+        zo.append(float(m_zo[0]))
+    cross, same = np.asarray(cross), np.asarray(same)
+    se = cross.std() / math.sqrt(BLEND_TRIALS)
+    print(f"N={n_cases}: bias cross-fitted {cross.mean() - 1:.4f} (se {se:.4f}), same-sample "
+          f"{same.mean() - 1:.4f}; variance cross {cross.var():.3f}, first order {np.var(fo):.3f}, "
+          f"zeroth order {np.var(zo):.3f}")
+    assert abs(cross.mean() - 1.0) < BLEND_BIAS_SE * se
+    assert same.mean() - 1.0 < -BLEND_BIAS_SE * (same.std() / math.sqrt(BLEND_TRIALS))  # biased low
+    assert cross.var() < np.var(fo)  # the blend never does worse than the chaotic estimator alone
+    if n_cases >= 64:
+        assert cross.var() < BLEND_VAR_FACTOR * np.var(fo)
+
+
+def test_blend_uses_first_order_samples_unclipped(cfg, ctx, split_point):
+    """With case_clip_norm > 0 the compiled function clips each case before its mean, but the
+    per-case gradients it returns (the blend's samples) are the unclipped ones."""
+    u, _, g = split_point
+    clipped = dataclasses.replace(ctx, case_clip_norm=1e-9)
+    (_, aux), gc = T.value_and_grad_fn(clipped.spec)(u, T.training_set(cfg), clipped)
+    norm = math.sqrt(sum(v * v for v in g.values()))
+    assert math.sqrt(sum(float(v) ** 2 for v in gc.values())) <= 1.01e-9  # the mean is clipped
+    for n, v in g.items():  # one case: its unclipped gradient is the unclipped mean
+        assert float(aux["case_grads"][n][0]) == pytest.approx(v, rel=1e-6, abs=1e-6 * norm)
+
+
+def test_zeroth_order_recovers_a_linear_gradient():
+    rng = np.random.default_rng(1)
     # a linear loss: P = d orthogonal directions (T.directions) recover its gradient exactly
     grad = np.array([0.3, -1.0, 2.0])
     eps = T.directions(rng, 5, 3, 3, "orthogonal")

@@ -30,6 +30,12 @@ from hoap2_mjx.config.schema import fail
 # a config may give its own, inside the physical constraints of config.CONSTRAINTS).
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "D_omega": (0.0, 300.0),
+    "damper_axis_x": (0.0, 2.0),
+    "damper_axis_y": (0.0, 2.0),
+    "damper_axis_z": (0.0, 2.0),
+    "impact_gating": (0.0, 1.0),
+    "impact_speed_center": (0.05, 1.0),
+    "impact_speed_width": (0.01, 0.3),
     "damper_delay": (0.0, 0.05),
     "damper_duration": (0.005, 0.2),
     "K_X_impact": (0.5, 100.0),
@@ -39,7 +45,9 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "impact_duration": (0.0, 0.1),
     "D_theta": (0.0, 300.0),
 }
-NOT_TUNABLE = ("tau",)  # the gate temperature is set by the tune config, not learnt
+NOT_TUNABLE = ("tau",)
+NOT_DEFAULT_TUNED = ("impact_duration", "D_theta", "damper_axis_x", "damper_axis_y", "damper_axis_z",
+                     "impact_gating", "impact_speed_center", "impact_speed_width")  # the gate temperature is set by the tune config, not learnt
 # Schedule fields that act before the latched touchdown (schedule.gains_at: the pre-touchdown
 # phase; D_theta: the null-space joint damping ξ = −D_θ θ̇ of eq. 30 in every phase). All other
 # fields enter through the touchdown gate γ_td or the damper window, both exactly 0 with zero
@@ -78,8 +86,10 @@ class ParamSpec:
 
     @classmethod
     def default(cls) -> "ParamSpec":
-        return cls(tuple((n, lo, hi) for n, (lo, hi) in DEFAULT_BOUNDS.items() if n != "impact_duration"
-                         and n != "D_theta"))
+        """The paper's post-impact fields (no per-axis factors, no impact gate, no
+        impact_duration, no D_theta): the tune file's [params] adds the others."""
+        return cls(tuple((n, lo, hi) for n, (lo, hi) in DEFAULT_BOUNDS.items()
+                         if n not in NOT_DEFAULT_TUNED))
 
 
 # --------------------------------------------------------------------------- the file's tables

@@ -7,7 +7,16 @@ Phases (t absolute, t_td the latched, *detected* touchdown time):
   post-impact II     quintic ramp over recovery_duration from the post-impact-I values to
                      the final values, then final
   RAA damper window  [t_td + damper_delay, t_td + damper_delay + damper_duration),
-                     raa_gate = damper_gain · window (separate from the gain phases)
+                     raa_gate = damper_gain · window (separate from the gain phases;
+                     `damper_window`, also the window the diagnostics measure over)
+  RAA damper gain    D_ω,i = D_omega · a_i · s(v_td), i ∈ {x, y, z} (world axes, eq. 28):
+                     a = (damper_axis_x, damper_axis_y, damper_axis_z) the per-axis factors (a
+                     zero factor keeps the row, asking Δω̇_i = 0: no damping, not no task;
+                     removing a row is the static ``options.raa_axes``), and the impact gate
+                     s(v_td) = 1 − α + α·σ((v_td − v₀)/w), α = impact_gating, v₀ =
+                     impact_speed_center, w = impact_speed_width, v_td the swing sole's
+                     downward speed latched at its first contact (`impact_scale`). α = 0 (the
+                     default) is s ≡ 1: the paper's schedule.
 
   K(t) = (1 − γ_td) K_pre(t) + γ_td · ramp(t, t_td + impact_duration, recovery_duration,
                                            K_impact, K_final),
@@ -18,7 +27,7 @@ All boundaries go through ``smooth.gate`` / ``smooth.ramp``: τ = 0 is exact (an
 default); with τ > 0 every field, phase lengths included, has a non-zero gradient near its
 boundary. Before touchdown pass t_td = NO_TOUCHDOWN (a finite far-future sentinel, so the
 gates are 0 with zero gradient; never inf, which would give inf·0 = NaN in gradients).
-Gains: K_X [1/s], K_oB [1/s²], K_ωB [1/s], D_ω [1/s], D_θ [1/s]; times in seconds.
+Gains: K_X [1/s], K_oB [1/s²], K_ωB [1/s], D_ω [1/s], D_θ [1/s]; times in seconds, speeds in m/s.
 """
 
 from __future__ import annotations
@@ -55,6 +64,12 @@ class GainSchedule:
     damper_duration: float = 0.03      # RAA window length [s]
     D_omega: float = 100.0
     damper_gain: float = 1.0           # 0 = damper off (RAA level removed), 1 = on
+    damper_axis_x: float = 1.0         # factor of D_omega about world x (roll) [-]
+    damper_axis_y: float = 1.0         # factor of D_omega about world y (pitch) [-]
+    damper_axis_z: float = 1.0         # factor of D_omega about world z (yaw) [-]
+    impact_gating: float = 0.0         # α ∈ [0, 1]: weight of the impact-speed gate (0 = off)
+    impact_speed_center: float = 0.3   # v₀: impact speed where the gate is 1/2 [m/s]
+    impact_speed_width: float = 0.05   # w: its width [m/s]; 0 = exact step at v₀
     recovery_duration: float = 0.5     # post-impact II ramp length [s]
     K_X_final: float = 100.0
     K_oB_final: float = 300.0
@@ -66,13 +81,14 @@ class GainSchedule:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Gains:
-    """Gains at one instant (scalars). raa_gate ∈ [0, 1] is the gate of the RAA task level."""
+    """Gains at one instant: scalars, D_omega (3,) per world axis. raa_gate ∈ [0, 1] is the
+    gate of the RAA task level."""
 
     K_X: Array
     K_oB: Array
     K_wB: Array
     raa_gate: Array
-    D_omega: Array
+    D_omega: Array  # (3,) D_ω,i = D_omega · a_i · s(v_td) [1/s]
     D_theta: Array
 
 
@@ -93,15 +109,40 @@ def paper_flat() -> GainSchedule:
         GainSchedule(), impact_duration=0.0, K_X_impact=100.0, damper_gain=0.0)
 
 
-def gains_at(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike) -> Gains:
+def damper_window(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, tau: ArrayLike) -> Array:
+    """The RAA window w(t) = gate(t, t₀, τ)·(1 − gate(t, t₀ + Δ, τ)), t₀ = t_td + damper_delay,
+    Δ = damper_duration: the exact indicator of [t₀, t₀ + Δ) at τ = 0; 0 before touchdown
+    (t_td = NO_TOUCHDOWN). Not scaled by damper_gain (the diagnostics measure a run without
+    the damper over the same interval)."""
+    t0 = t_td + schedule.damper_delay
+    return smooth.window(t, t0, t0 + schedule.damper_duration, tau)
+
+
+def impact_scale(schedule: GainSchedule, v_td: ArrayLike) -> Array:
+    """s(v_td) = 1 − α + α·σ((v_td − v₀)/w) ∈ [1 − α, 1]: the damper gain's impact gate
+    (module docstring). v_td [m/s] ≥ 0 the latched downward speed of the swing sole; w ≤ 0 is
+    the exact step 1[v_td ≥ v₀] (smooth.gate). Differentiable in α, v₀ and w > 0."""
+    a = schedule.impact_gating
+    return 1.0 - a + a * smooth.gate(v_td, schedule.impact_speed_center, schedule.impact_speed_width)
+
+
+def damper_gains(schedule: GainSchedule, v_td: ArrayLike) -> Array:
+    """(3,) D_ω,i = D_omega · a_i · s(v_td) [1/s] about world x, y, z."""
+    axes = jnp.stack(jnp.broadcast_arrays(
+        schedule.damper_axis_x, schedule.damper_axis_y, schedule.damper_axis_z))
+    return schedule.D_omega * axes * impact_scale(schedule, v_td)
+
+
+def gains_at(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, v_td: ArrayLike = 0.0) -> Gains:
     """Evaluate the schedule at absolute time t given the latched touchdown time t_td.
 
     Args:
       schedule: a ``GainSchedule``.  t: () [s].  t_td: () detected touchdown [s], or
       ``NO_TOUCHDOWN`` before touchdown (apply ``jax.lax.stop_gradient`` to a detected t_td,
-      DESIGN §6.5).
+      DESIGN §6.5).  v_td: () the latched impact speed [m/s] (``impact_scale``; it matters only
+      with impact_gating > 0; 0 before the first contact).
     Returns:
-      ``Gains`` of scalars.
+      ``Gains`` of scalars, D_omega (3,).
     """
     sc = schedule
     tau = sc.tau
@@ -117,8 +158,7 @@ def gains_at(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike) -> Gains:
     K_X = phase_value(sc.K_X_pre, sc.K_X_pre, sc.K_X_impact, sc.K_X_final)
     K_oB = phase_value(sc.K_oB_stiff, sc.K_oB_swing, sc.K_oB_impact, sc.K_oB_final)
     K_wB = phase_value(sc.K_wB_stiff, sc.K_wB_swing, sc.K_wB_impact, sc.K_wB_final)
-    t_d0 = t_td + sc.damper_delay
-    raa_gate = sc.damper_gain * smooth.window(t, t_d0, t_d0 + sc.damper_duration, tau)
+    raa_gate = sc.damper_gain * damper_window(sc, t, t_td, tau)
     one = jnp.ones_like(jnp.asarray(raa_gate))
     return Gains(K_X=K_X * one, K_oB=K_oB * one, K_wB=K_wB * one, raa_gate=raa_gate,
-                 D_omega=sc.D_omega * one, D_theta=sc.D_theta * one)
+                 D_omega=damper_gains(sc, v_td) * one, D_theta=sc.D_theta * one)

@@ -127,8 +127,12 @@ class Command:
 
 def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTables,
             params: ControllerParams, plan: Plan, touched: Array, t_td: Array,
-            opts: ControllerOptions = ControllerOptions()) -> Command:
-    """One tick of the whole-body controller (module docstring). Pure; jit/vmap/grad-safe."""
+            opts: ControllerOptions = ControllerOptions(), v_td: Array | float = 0.0) -> Command:
+    """One tick of the whole-body controller (module docstring). Pure; jit/vmap/grad-safe.
+
+    touched, t_td: the detector's latched touchdown flag and time; v_td: its latched impact
+    speed [m/s] (the damper's impact gate, schedule.impact_scale; only read when
+    schedule.impact_gating > 0)."""
     st, sw, hp = params.step, params.swing, params.hold
     t = d.time
     # named scopes "wbc_<stage>" label every op of the tick in the compiled HLO (jobs/gpu_trace)
@@ -138,7 +142,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         ft = mixed.feet(m, d, idx, tables)
         mm = mixed.mixed(m, d, idx, c, ft)
     with jax.named_scope("wbc_commands"):
-        gn = schedule.gains_at(params.schedule, t, jax.lax.stop_gradient(t_td))
+        gn = schedule.gains_at(params.schedule, t, jax.lax.stop_gradient(t_td), jax.lax.stop_gradient(v_td))
         theta, dtheta = d.qpos[idx.joint_qadr], d.qvel[idx.joint_dadr]
         n = theta.shape[0]
 
@@ -156,7 +160,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
             sw.K_o * quat_error(plan.quat_swing, d.xquat[idx.foot_body[RIGHT]]) - sw.K_w * twist_R[3:],
         ])
         d_omega = c.J_omega @ dtheta  # Δω = J_ω θ̇
-        ddomega_ref = -gn.D_omega * d_omega  # eq. 28
+        ddomega_ref = -gn.D_omega * d_omega  # eq. 28, D_ω per world axis (3,)
 
     with jax.named_scope("wbc_priority_solve"):
         # --- joint accelerations by priority (eq. 21); right foot: contact before the step and

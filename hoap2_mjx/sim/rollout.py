@@ -24,7 +24,7 @@ from mujoco import mjx
 from hoap2_mjx.plant import contacts, dynamics
 from hoap2_mjx.sim import diagnostics, metrics, support, touchdown
 from hoap2_mjx.plant import scenario as scen
-from hoap2_mjx.controller import wbc
+from hoap2_mjx.controller import schedule, wbc
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.plant.model import DEFAULT_JOINTS, RIGHT, ModelIndex, check_joints
 from hoap2_mjx.sim.diagnostics import DOMEGA_GROUPS, MOTOR_GROUPS, DamperDiag  # noqa: F401  (importers)
@@ -59,6 +59,14 @@ class RolloutSpec:
     margin, `metrics.FullAcc`, the diagnostics and the costs are not computed, and reading one of
     them from the metrics raises `metrics.MetricAbsent`. Its metrics equal the full rollout's
     bitwise (tests/test_rollout_outputs.py). Signals (record_every > 0) need "full".
+
+    safe_after_fall: once a rollout has fallen, the step is fed a safe state (the stand keyframe
+    at rest) instead of the held fallen one and its result is discarded (the double-where
+    pattern): the held state of a fall can step to NaN or inf, and a discarded NaN still reaches
+    the backward pass as 0·NaN, so the case's whole first-order gradient would be non-finite and
+    masked. Metrics are unchanged (every accumulator is frozen at the fall). Not with recorded
+    signals (they show the held state) or after_fall. False: the held state is stepped (the
+    comparison of scripts/masked_cases.py only).
     """
 
     horizon: int = 2500
@@ -71,6 +79,7 @@ class RolloutSpec:
     window: int = 0
     after_fall: bool = False
     outputs: str = "full"
+    safe_after_fall: bool = True
 
     def __post_init__(self):
         check_joints(self.joints)
@@ -202,15 +211,24 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
     dom_masks, motor_masks = diagnostics.group_masks(idx)
     full = spec.outputs == "full"
 
+    # the state a fallen rollout's (discarded) step is fed: the stand keyframe at rest
+    substitute = spec.safe_after_fall and not spec.after_fall and not spec.record_every
+    safe_q, safe_v = d_nom.qpos, jnp.zeros_like(d_nom.qvel)
+
     def step(carry: Carry, _):
-        d = template.replace(qpos=carry.qpos, qvel=carry.qvel,
-                             qacc_warmstart=carry.qacc_warmstart, time=carry.time)
+        q_in, v_in, w_in = carry.qpos, carry.qvel, carry.qacc_warmstart
+        if substitute:  # double where: no NaN of a fallen state reaches the backward pass
+            down = carry.acc.fallen
+            q_in, v_in = jnp.where(down, safe_q, q_in), jnp.where(down, safe_v, v_in)
+            w_in = jnp.where(down, safe_v, w_in)
+        d = template.replace(qpos=q_in, qvel=v_in, qacc_warmstart=w_in, time=carry.time)
         d = mjx.fwd_position(plant, d)
         d = mjx.fwd_velocity(plant, d)
         det = carry.det
         # the controller, on its model (the plant's body, or the nominal body's inertial stages)
         d_ctrl = d if ctrl is plant else scen.inertial_state(ctrl, d)
-        cmd = wbc.control(ctrl, d_ctrl, idx, tables, params, plan, det.touched, det.t_td, spec.opts)
+        cmd = wbc.control(ctrl, d_ctrl, idx, tables, params, plan, det.touched, det.t_td, spec.opts,
+                          touchdown.impact_speed(det))
         d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
         d1 = mjx.fwd_acceleration(plant, d1)
         d1 = mjx.solve(plant, d1)
@@ -260,9 +278,7 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
                                  jnp.linalg.norm(cmd.feet.twist[RIGHT, :2]), 0.0))
         # the schedule's damper window [t_td + δ, t_td + δ + Δ), also when the damper is off, so
         # that a run without the damper is measured over the same interval
-        sc = params.schedule
-        t_w = det.t_td + sc.damper_delay
-        in_window = (det.touched > 0.5) & (d.time >= t_w) & (d.time < t_w + sc.damper_duration)
+        in_window = schedule.damper_window(params.schedule, d.time, det.t_td, 0.0) > 0.5
         diag = diagnostics.update_diag(
             carry.diag, alive=alive, touched=det.touched > 0.5, in_window=in_window, dt=dt, cmd=cmd,
             dtheta=d.qvel[idx.joint_dadr], cf=cf, dom_masks=dom_masks, motor_masks=motor_masks)

@@ -71,6 +71,15 @@ def update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Array
         force_prev=f)
 
 
+def impact_speed(det: Detector) -> Array:
+    """v_td = max(−v_z, 0) [m/s]: the swing sole's downward speed at the last step before its
+    first contact (the latched `impact_vel`; 0 before it and after a timed switch without
+    contact). Latched like t_td, it carries no gradient (DESIGN §6.5). The damper's impact gate
+    reads it (schedule.impact_scale): the first contact comes at or before the force latch, so
+    it is known whenever the damper window is open."""
+    return jax.lax.stop_gradient(jnp.maximum(-det.impact_vel[2], 0.0))
+
+
 def detector_metrics(det: Detector) -> dict:
     """The touchdown and impact metrics of the final detector state."""
     return dict(t_td=det.t_td, touched=det.touched > 0.5, timed_switch=det.timed_switch,

@@ -9,9 +9,12 @@ L(u) = mean_i ℓ_i(u) over the batch. Per case i, on the same scenarios:
                 (Nesterov & Spokoiny 2017); "orthogonal" directions draw each block of d
                 directions orthogonal with Gaussian norms (Choromanski et al. 2018), which keeps
                 the marginals and removes the cross terms: for a linear ℓ and P = d it is exact.
-  blend         ĝ_j = w_j ḡ_j^FO + (1 − w_j) ḡ_j^ZO,  w_j = v_j^ZO / (v_j^FO + v_j^ZO),
-                v_j^E = Var_i(g_ij^E) / n^E  (the variance of each batch mean, measured on the
-                batch: inverse-variance weighting per parameter, Onoda et al. 2026). Through stiff
+  blend         ĝ_j = w_j ḡ_j^FO + (1 − w_j) ḡ_j^ZO,  w_j = (v_j^ZO − c_j) / (v_j^FO + v_j^ZO − 2c_j),
+                v_j^E = Var_i(g_ij^E) / n, c_j = Cov_i(g_ij^FO, g_ij^ZO) / n (the variance of
+                each batch mean and their covariance: the minimum-variance combination of two
+                correlated estimates, per parameter), cross-fitted: the weights of one half of
+                the cases are measured on the other half (`blend`), so a chaotic case cannot
+                lower the weight of the very mean it inflates (same-sample bias). Through stiff
                 contact the first-order estimate is high-variance (chaotic cases: per-case norms
                 1e2–1e9) and the weight moves to the bounded zeroth-order estimate (log1p losses),
                 the α-order idea of Suh et al. ICML 2022 ("Do Differentiable Simulators Give
@@ -73,22 +76,70 @@ def _mean_var(g: np.ndarray, ok: np.ndarray):
     return x.mean(axis=0), var
 
 
-def blend(g_fo: np.ndarray, ok_fo: np.ndarray, g_zo: np.ndarray, ok_zo: np.ndarray) -> dict:
-    """Inverse-variance blend per parameter of the two batch means (see the module docstring).
+def blend_weights(g_fo: np.ndarray, g_zo: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Variance-minimising weight of the first-order mean per parameter (d,), from the cases in
+    ok where both estimates are finite:  w_FO = (v_ZO − c) / (v_FO + v_ZO − 2c),  clipped to
+    [0, 1], with v_E = Var_i(g_ij^E)/n and c = Cov_i(g_ij^FO, g_ij^ZO)/n (the two estimators are
+    computed on the same cases, so their errors are correlated). 1/2 where fewer than 2 cases
+    or a degenerate denominator leave it undefined."""
+    n = int(ok.sum())
+    if n < 2:
+        return np.full(g_fo.shape[1], 0.5)
+    x, y = g_fo[ok], g_zo[ok]
+    v_fo, v_zo = x.var(axis=0, ddof=1) / n, y.var(axis=0, ddof=1) / n
+    c = np.sum((x - x.mean(0)) * (y - y.mean(0)), axis=0) / (n - 1) / n
+    den = v_fo + v_zo - 2.0 * c
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        w = np.where(np.isfinite(den) & (den > 0), (v_zo - c) / den, 0.5)
+    return np.clip(np.where(np.isfinite(w), w, 0.5), 0.0, 1.0)
 
-    g_*: (N, d) per-case estimates, ok_*: (N,) masks. Where a variance is unknown (< 2 cases) or
-    both are 0 the weight is 1/2; where one estimator has no finite case the other is used.
-    Returns grad (d,), w_fo (d,), mean_fo, mean_zo, var_fo, var_zo (d,).
+
+def _fold_mean(g: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    return g[ok].mean(axis=0) if ok.any() else np.full(g.shape[1], np.nan)
+
+
+def blend(g_fo: np.ndarray, ok_fo: np.ndarray, g_zo: np.ndarray, ok_zo: np.ndarray,
+          folds: int = 2) -> dict:
+    """Cross-fitted, covariance-aware blend per parameter of the two estimators (module docstring).
+
+    g_*: (N, d) per-case estimates (the first order unclipped), ok_*: (N,) masks. The cases are
+    split into `folds` folds by index (i mod folds); each fold's two means are combined with
+    the weights `blend_weights` measures on the *other* folds, and the fold estimates are
+    averaged (weighted by their case counts). A weight estimated on the same cases as the means
+    is correlated with them (a chaotic case raises both its mean and its variance), which biases
+    the blend; across folds it is independent of them. In a fold where one estimator has no
+    finite case the other is used. Returns grad (d,), w_fo (d,: the mean of the fold weights),
+    mean_fo, mean_zo, var_fo, var_zo, cov (d,: over all cases).
     """
+    n, d = g_fo.shape
+    both = ok_fo & ok_zo
+    fold = np.arange(n) % folds
+    est, counts, ws = [], [], []
+    for k in range(folds):
+        own = fold == k
+        if not (own & (ok_fo | ok_zo)).any():
+            continue
+        w = blend_weights(g_fo, g_zo, both & ~own)
+        m_fo, m_zo = _fold_mean(g_fo, ok_fo & own), _fold_mean(g_zo, ok_zo & own)
+        w = np.where(~np.isfinite(m_zo), 1.0, np.where(~np.isfinite(m_fo), 0.0, w))
+        est.append(w * np.nan_to_num(m_fo) + (1 - w) * np.nan_to_num(m_zo))
+        counts.append(int((own & (ok_fo | ok_zo)).sum()))
+        ws.append(w)
     m_fo, v_fo = _mean_var(g_fo, ok_fo)
     m_zo, v_zo = _mean_var(g_zo, ok_zo)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.where(np.isfinite(v_fo) & np.isfinite(v_zo) & (v_fo + v_zo > 0), v_zo / (v_fo + v_zo), 0.5)
-    w = np.where(~np.isfinite(m_zo), 1.0, np.where(~np.isfinite(m_fo), 0.0, w))
-    grad = w * np.nan_to_num(m_fo) + (1 - w) * np.nan_to_num(m_zo)
-    if not (np.isfinite(m_fo).any() or np.isfinite(m_zo).any()):
-        grad = np.full_like(w, np.nan)
-    return {"grad": grad, "w_fo": w, "mean_fo": m_fo, "mean_zo": m_zo, "var_fo": v_fo, "var_zo": v_zo}
+    nb = int(both.sum())
+    if nb >= 2:
+        x, y = g_fo[both], g_zo[both]
+        cov = np.sum((x - x.mean(0)) * (y - y.mean(0)), axis=0) / (nb - 1) / nb
+    else:
+        cov = np.full(d, np.nan)
+    if est:
+        grad = np.average(np.stack(est), axis=0, weights=np.asarray(counts, float))
+        w_fo = np.mean(np.stack(ws), axis=0)
+    else:
+        grad, w_fo = np.full(d, np.nan), np.full(d, 0.5)
+    return {"grad": grad, "w_fo": w_fo, "mean_fo": m_fo, "mean_zo": m_zo, "var_fo": v_fo,
+            "var_zo": v_zo, "cov": cov}
 
 
 def zo_candidates(u: Mapping[str, Array], eps: np.ndarray, sigma: float, names) -> dict:
@@ -98,9 +149,6 @@ def zo_candidates(u: Mapping[str, Array], eps: np.ndarray, sigma: float, names) 
     minus = x[None, None] - sigma * eps.transpose(1, 0, 2)
     both = np.concatenate([plus, minus], axis=0)
     return {n: jnp.asarray(both[..., j], jnp.float32) for j, n in enumerate(names)}
-
-
-Array = jax.Array
 
 
 def clipped_mean(g: np.ndarray, ok: np.ndarray, clip: float) -> np.ndarray:
@@ -124,9 +172,11 @@ def estimate(cfg: TuneConfig, u: Mapping[str, Array], batch: Cases, ctx: Context
     overrides the random directions (tests). Returns (loss, aux, grads (name -> f32), info) with
     info: estimator, device_s (wall time of the compiled calls), rollouts (forward-equivalent
     scenario rollouts: a reverse pass counts 1, the ZO candidates 2P per case) and, for the
-    blend, the weights and variances per parameter. `clip` > 0 clips each case's first-order
-    gradient on the host (the race: one compiled function, ctx.case_clip_norm = 0, with and
-    without clipping); None keeps what the compiled function did (ctx.case_clip_norm).
+    blend, the weights, variances and covariances per parameter. `clip` > 0 clips each case's
+    first-order gradient on the host for the first-order estimate (the race: one compiled
+    function, ctx.case_clip_norm = 0, with and without clipping); None keeps what the compiled
+    function did (ctx.case_clip_norm). The blend always weighs the unclipped samples (clipping
+    biases them).
     """
     est = estimator or cfg.objective.estimator
     names = list(cfg.params.names)
@@ -140,16 +190,13 @@ def estimate(cfg: TuneConfig, u: Mapping[str, Array], batch: Cases, ctx: Context
         grads = jax.block_until_ready(grads)
         info["device_s"] += time.perf_counter() - t0
         info["rollouts"] += n
-        g_fo = np.stack([np.asarray(aux["case_grads"][nm], np.float64) for nm in names], axis=1)  # (N, d)
+        # (N, d) unclipped per-case gradients (0 where masked)
+        g_fo = np.stack([np.asarray(aux["case_grads"][nm], np.float64) for nm in names], axis=1)
         ok_fo = np.asarray(aux["case_ok"], bool)
-        if clip is not None and clip > 0:
-            g_fo = np.where(ok_fo[:, None], g_fo, 0.0)
-            norms = np.linalg.norm(g_fo, axis=1, keepdims=True)
-            g_fo = g_fo * np.minimum(1.0, clip / np.maximum(norms, 1e-30))
-            if est == "first_order":
+        if est == "first_order":
+            if clip is not None and clip > 0:
                 mean = clipped_mean(g_fo, ok_fo, clip)
                 grads = {nm: jnp.float32(mean[j]) for j, nm in enumerate(names)}
-        if est == "first_order":
             return loss, aux, grads, info
     ob = cfg.objective
     if eps is None:
@@ -176,6 +223,6 @@ def estimate(cfg: TuneConfig, u: Mapping[str, Array], batch: Cases, ctx: Context
                "case_grad_norm": np.linalg.norm(g_zo, axis=1)}
         return loss, aux, grads, info
     b = blend(g_fo, ok_fo, g_zo, ok_zo)
-    info.update({k: [float(x) for x in b[k]] for k in ("w_fo", "mean_fo", "mean_zo", "var_fo", "var_zo")})
+    info.update({k: [float(x) for x in b[k]] for k in ("w_fo", "mean_fo", "mean_zo", "var_fo", "var_zo", "cov")})
     grads = {nm: jnp.float32(b["grad"][j]) for j, nm in enumerate(names)}
     return loss, aux, grads, info

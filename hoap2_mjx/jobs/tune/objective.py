@@ -158,7 +158,7 @@ def objective_value_and_grad(u: Mapping[str, Array], batch: Cases, ctx: Context)
     finite is left out of both the mean and its gradient (counted in aux["masked"]). With
     case_clip_norm = c > 0, each ∇ℓ_i is scaled to norm ≤ c before the mean (per-case clipping:
     through contact a few chaotic cases carry gradients 10³–10⁶ × the others). aux adds
-    case_grad_norm (N,), case_grads (name -> (N,)) and case_ok (N,) (pure)."""
+    case_grad_norm (N,), case_grads (name -> (N,), unclipped) and case_ok (N,) (pure)."""
     vg1 = jax.value_and_grad(scenario_loss, has_aux=True)
     (per, m), g = jax.vmap(vg1, in_axes=(None, 0, None))(u, batch, ctx)
     ok = jnp.isfinite(per)
@@ -167,13 +167,16 @@ def objective_value_and_grad(u: Mapping[str, Array], batch: Cases, ctx: Context)
     if not ctx.mask_nonfinite:
         ok = jnp.ones(per.shape, bool)
     norms = jnp.sqrt(sum(jnp.square(x) for x in jax.tree.leaves(g)))  # (N,) per-case ‖∇ℓ_i‖
+    g_mean = g
     if ctx.case_clip_norm > 0:  # each case's gradient clipped before the mean (one chaotic case
         scale = jnp.minimum(1.0, ctx.case_clip_norm / jnp.maximum(norms, 1e-30))  # cannot dominate)
-        g = jax.tree.map(lambda x: jnp.where(ok, x * scale, 0.0), g)
-    grads = jax.tree.map(lambda x: masked_mean(x, ok), g)
+        g_mean = jax.tree.map(lambda x: jnp.where(ok, x * scale, 0.0), g)
+    grads = jax.tree.map(lambda x: masked_mean(x, ok), g_mean)
     aux = _aux(per, m, ok)
     aux["case_grad_norm"] = norms
-    aux["case_grads"] = g  # name -> (N,) per-case gradients (clipped as configured; the blend)
+    # name -> (N,) per-case gradients, unclipped (the blend weighs unbiased samples; masked
+    # cases are 0 and flagged by case_ok)
+    aux["case_grads"] = jax.tree.map(lambda x: jnp.where(ok, x, 0.0), g)
     aux["case_ok"] = ok
     return (masked_mean(per, ok), aux), grads
 
