@@ -242,8 +242,11 @@ def test_map_rate_summary_counts_survival_and_no_fall_apart(tmp_path):
                             "descent": [0.08, 0.09], "obstacle_height": [0.01, 0.02]})
     sel = maps.parse_select(["body_model=authors_as_run"])
     s = maps.rate_summary(ds, sel)
-    assert s["no_damping"] == {"cells": 4, "survival_rate": 0.25, "no_fall_rate": 0.5}
-    assert s["paper"] == {"cells": 4, "survival_rate": 0.75, "no_fall_rate": 0.75}
+    # cells (descent, height) on body 0: no_damping survives (.08, .01); paper all but (.09, .02)
+    assert s["no_damping"] == {"cells": 4, "survival_rate": 0.25, "no_fall_rate": 0.5,
+                               "vs_paper": {"rescued": 0, "broken": 2, "reference_falls": 1}}
+    assert s["paper"] == {"cells": 4, "survival_rate": 0.75, "no_fall_rate": 0.75,
+                          "vs_no_damping": {"rescued": 2, "broken": 0, "reference_falls": 3}}
     assert maps.rate_summary(ds)["paper"]["no_fall_rate"] == 3 / 8
     files = maps.survival_maps(ds, tmp_path, "obstacle_height", "descent", sel, fmt=("png",))
     assert json.loads((tmp_path / "summary.json").read_text())["schedules"] == s

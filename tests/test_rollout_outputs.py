@@ -1,8 +1,9 @@
 """RolloutSpec.outputs: the survival rollout gives the full rollout's survival, fall, touchdown
 and impact metrics bitwise, and nothing else (absent metrics are absent and say so).
 
-Two compiled batched rollouts (4 scenarios x 1.5 s: flat, obstacle without and with the damper,
-a torque-limited robot that falls after the impact) shared by the tests of this module.
+Three compiled batched rollouts (4 scenarios x 1.5 s: flat, obstacle without and with the damper,
+a torque-limited robot that falls after the impact; full, survival, survival stepping the held
+fallen state) shared by the tests of this module.
 """
 
 from __future__ import annotations
@@ -36,11 +37,36 @@ def both(mx, idx, tables):
     params = _stack([P.ControllerParams(schedule=s()) for s, _ in SCENARIOS])
     scen = _stack([sc for _, sc in SCENARIOS])
     out = {}
-    for outputs in Mt.OUTPUTS:
-        spec = R.RolloutSpec(horizon=HORIZON, outputs=outputs)
+    specs = {o: R.RolloutSpec(horizon=HORIZON, outputs=o) for o in Mt.OUTPUTS}
+    # the fallen state itself stepped (and discarded) instead of the safe one
+    specs["survival_held"] = R.RolloutSpec(horizon=HORIZON, outputs="survival", safe_after_fall=False)
+    for name, spec in specs.items():
         f = jax.jit(jax.vmap(lambda p, sc: R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0]))
-        out[outputs] = jax.tree.map(np.asarray, f(params, scen))
+        out[name] = jax.tree.map(np.asarray, f(params, scen))
     return out
+
+
+def test_safe_state_after_a_fall_changes_no_metric(both):
+    """Feeding the safe state into the steps after a fall (the default) leaves every metric
+    bitwise as it is when the held fallen state is stepped: the step's result is discarded."""
+    assert both["survival"]["fallen"].any()
+    for k in Mt.SURVIVAL_METRICS:
+        np.testing.assert_array_equal(both["survival"][k], both["survival_held"][k], err_msg=k)
+
+
+def test_step_input_keeps_nan_of_a_fallen_state_out_of_the_gradient():
+    """The double where: a step whose result is discarded after a fall still puts 0·NaN into
+    the gradient when it is fed the fallen state (here the square root of a negative state); fed the safe
+    state by `step_input` the gradient is exact (0 once fallen, the step's slope before)."""
+    def loss(x, fallen, substitute):
+        x_in = R.step_input(fallen, (x,), (jnp.float32(1.0),))[0] if substitute else x
+        return jnp.where(fallen, x, jnp.sqrt(x_in))  # kept: x itself once fallen, the step before
+
+    for substitute, finite in ((False, False), (True, True)):
+        g = jax.grad(loss)(jnp.float32(-2.0), jnp.bool_(True), substitute)
+        assert bool(jnp.isfinite(g)) == finite
+    assert float(jax.grad(loss)(jnp.float32(-2.0), jnp.bool_(True), True)) == 1.0  # d x / d x
+    assert float(jax.grad(loss)(jnp.float32(4.0), jnp.bool_(False), True)) == 0.25  # d sqrt(x) / d x
 
 
 def test_survival_metrics_equal_the_full_rollouts_bitwise(both):

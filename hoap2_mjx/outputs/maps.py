@@ -95,17 +95,33 @@ def rate_summary(ds: xr.Dataset, select: dict | None = None) -> dict:
     d = select_cells(ds, select)
     scheds = [str(s) for s in d["schedule"].values] if "schedule" in d.dims else [str(select.get("schedule"))]
     out = {}
+    refs = [r for r in REFERENCE_SCHEDULES if r in scheds]
     for s in scheds:
         di = d.sel(schedule=s) if "schedule" in d.dims else d
         out[s] = {"cells": int(di["survived"].size),
                   "survival_rate": float(di["survived"].astype(float).mean()),
                   "no_fall_rate": float(1.0 - di["fallen"].astype(float).mean())}
+        for r in refs:
+            if r == s:
+                continue
+            mine, ref = di["survived"].values.astype(bool), d.sel(schedule=r)["survived"].values.astype(bool)
+            out[s][f"vs_{r}"] = {"rescued": int(np.sum(mine & ~ref)), "broken": int(np.sum(~mine & ref)),
+                                 "reference_falls": int(np.sum(~ref))}
     return out
 
 
+# the schedules a map's other schedules are counted against (cells rescued / broken), when present
+REFERENCE_SCHEDULES = ("no_damping", "paper")
+
+
 def summary_lines(summary: dict) -> list[str]:
-    return [f"{s}: survival {r['survival_rate']:.1%} (no fall and settled), no-fall {r['no_fall_rate']:.1%} "
-            f"(the paper's count), {r['cells']} cells" for s, r in summary.items()]
+    lines = []
+    for s, r in summary.items():
+        vs = "".join(f"; vs {k[3:]}: {v['rescued']} rescued, {v['broken']} broken"
+                     for k, v in r.items() if k.startswith("vs_"))
+        lines.append(f"{s}: survival {r['survival_rate']:.1%} (no fall and settled), no-fall "
+                     f"{r['no_fall_rate']:.1%} (the paper's count), {r['cells']} cells{vs}")
+    return lines
 
 
 def survival_maps(ds: xr.Dataset, out_dir, x: str | None = None, y: str | None = None,

@@ -183,6 +183,14 @@ def _batched_like(tree, ref):
     return jax.tree.map(lambda x: jnp.where(pred, x, x), tree)
 
 
+def step_input(fallen: Array, state: tuple, safe: tuple) -> tuple:
+    """The state a step is fed: `safe` once fallen, else `state` (leafwise). The first where of
+    the double-where pattern: the step's result is then discarded by a second where, and since
+    its input is a finite, ordinary state, no 0·NaN of a fallen state's step reaches the
+    gradient of the state it replaced (d(output)/d(state) is exactly 0 once fallen)."""
+    return jax.tree.map(lambda s, x: jnp.where(fallen, s, x), safe, state)
+
+
 def _cut(carry: Carry) -> Carry:
     """The carry with its state behind stop_gradient and the cost integrals unchanged."""
     return dataclasses.replace(jax.lax.stop_gradient(carry), cost=carry.cost)
@@ -218,9 +226,7 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
     def step(carry: Carry, _):
         q_in, v_in, w_in = carry.qpos, carry.qvel, carry.qacc_warmstart
         if substitute:  # double where: no NaN of a fallen state reaches the backward pass
-            down = carry.acc.fallen
-            q_in, v_in = jnp.where(down, safe_q, q_in), jnp.where(down, safe_v, v_in)
-            w_in = jnp.where(down, safe_v, w_in)
+            q_in, v_in, w_in = step_input(carry.acc.fallen, (q_in, v_in, w_in), (safe_q, safe_v, safe_v))
         d = template.replace(qpos=q_in, qvel=v_in, qacc_warmstart=w_in, time=carry.time)
         d = mjx.fwd_position(plant, d)
         d = mjx.fwd_velocity(plant, d)
