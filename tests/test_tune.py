@@ -402,6 +402,37 @@ def test_cross_fitted_blend_is_unbiased_where_same_sample_weights_are_not(n_case
         assert cross.var() < BLEND_VAR_FACTOR * np.var(fo)
 
 
+BLEND_PRIOR_VAR_FACTOR = 1.25  # with a prior of earlier batches: variance / the better estimator's (measured 1.00)
+
+
+def test_blend_prior_of_earlier_batches_gives_the_better_estimators_variance():
+    """With few cases per fold (N = 8: folds of 4) the other fold rarely holds a chaotic case, so
+    cross-fitting alone weighs a chaotic fold by the first order. Pooling the per-case statistics
+    of 10 earlier, independent batches (the training loop's prior) keeps the blend unbiased and
+    brings its variance to the better (here zeroth-order) estimator's."""
+    from hoap2_mjx.jobs.tune.estimators import case_stats, pool_stats
+
+    rng = np.random.default_rng(7)
+    p, jump, n = 0.1, 20.0, 8
+    ok = np.ones(n, bool)
+
+    def draw():
+        chaos = rng.random(n) < p
+        return ((1.0 + np.where(chaos, jump, -p * jump / (1 - p)) + rng.normal(0, 0.1, n))[:, None],
+                (1.0 + rng.normal(0, 1.0, n))[:, None])
+
+    out, zo = [], []
+    for _ in range(BLEND_TRIALS):
+        prior = pool_stats([case_stats(*draw(), ok) for _ in range(10)])
+        g_fo, g_zo = draw()
+        out.append(estimators.blend(g_fo, ok, g_zo, ok, prior=prior)["grad"][0])
+        zo.append(float(g_zo.mean()))
+    out = np.asarray(out)
+    print(f"N={n} with prior: bias {out.mean() - 1:.4f}, variance {out.var():.3f} (zeroth order {np.var(zo):.3f})")
+    assert abs(out.mean() - 1.0) < BLEND_BIAS_SE * out.std() / math.sqrt(BLEND_TRIALS)
+    assert out.var() < BLEND_PRIOR_VAR_FACTOR * np.var(zo)
+
+
 def test_blend_uses_first_order_samples_unclipped(cfg, ctx, split_point):
     """With case_clip_norm > 0 the compiled function clips each case before its mean, but the
     per-case gradients it returns (the blend's samples) are the unclipped ones."""

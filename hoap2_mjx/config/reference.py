@@ -139,7 +139,7 @@ TUNE_DOCS: dict[str, tuple[str, str]] = {
     "base_override": ("-", "tables merged into the base run config (same keys as a run config)"),
     "scenarios": ("-", "case key = [lo, hi], sampled uniformly (lo = hi: fixed); any float leaf of "
                   "scenario.* or controller.*, or an unambiguous last part (descent); absent: "
-                  "tune.DEFAULT_SCENARIOS; keys not listed keep the base value"),
+                  "config.tune.DEFAULT_SCENARIOS; keys not listed keep the base value"),
     "params": ("-", "tuned controller.schedule field = [lo, hi] (sigmoid bounds) or true (DEFAULT_BOUNDS); "
                "absent: the damper window and post-impact gains"),
     "train.n": ("-", "training scenarios"),
@@ -268,7 +268,7 @@ def config_reference_markdown() -> str:
               "A tune file (`configs/tune_*.toml`, packaged: "
               + ", ".join(sweep_config.schema.packaged("configs", with_table="scenarios"))
               + ") tunes schedule fields through the simulation; load one with "
-              "`hoap2_mjx.jobs.tune.load_tune_config`. Absent [weights]: tune.DEFAULT_WEIGHTS; a "
+              "`hoap2_mjx.jobs.tune.load_tune_config`. Absent [weights]: config.tune.DEFAULT_WEIGHTS; a "
               "[weights] table sets the listed terms, the others are 0.", "",
               "| section | key | default | unit | meaning |", "|---|---|---|---|---|"]
     for name, tp, default in field_specs(tune_config.TuneFile):

@@ -76,21 +76,42 @@ def _mean_var(g: np.ndarray, ok: np.ndarray):
     return x.mean(axis=0), var
 
 
-def blend_weights(g_fo: np.ndarray, g_zo: np.ndarray, ok: np.ndarray) -> np.ndarray:
-    """Variance-minimising weight of the first-order mean per parameter (d,), from the cases in
-    ok where both estimates are finite:  w_FO = (v_ZO − c) / (v_FO + v_ZO − 2c),  clipped to
-    [0, 1], with v_E = Var_i(g_ij^E)/n and c = Cov_i(g_ij^FO, g_ij^ZO)/n (the two estimators are
-    computed on the same cases, so their errors are correlated). 1/2 where fewer than 2 cases
-    or a degenerate denominator leave it undefined."""
+def case_stats(g_fo: np.ndarray, g_zo: np.ndarray, ok: np.ndarray) -> dict | None:
+    """Per-case statistics of the two estimates over the cases in ok (both finite): n, the
+    per-case variances s_fo, s_zo and covariance c (d,), or None for fewer than 2 cases."""
     n = int(ok.sum())
     if n < 2:
-        return np.full(g_fo.shape[1], 0.5)
+        return None
     x, y = g_fo[ok], g_zo[ok]
-    v_fo, v_zo = x.var(axis=0, ddof=1) / n, y.var(axis=0, ddof=1) / n
-    c = np.sum((x - x.mean(0)) * (y - y.mean(0)), axis=0) / (n - 1) / n
-    den = v_fo + v_zo - 2.0 * c
+    return {"n": n, "s_fo": x.var(axis=0, ddof=1), "s_zo": y.var(axis=0, ddof=1),
+            "c": np.sum((x - x.mean(0)) * (y - y.mean(0)), axis=0) / (n - 1)}
+
+
+def pool_stats(stats: list) -> dict | None:
+    """Pooled per-case statistics (weights n − 1: the pooled-variance estimate) of several
+    batches' `case_stats` (None entries skipped); None if there are none."""
+    stats = [s for s in stats if s is not None]
+    if not stats:
+        return None
+    dof = np.asarray([s["n"] - 1 for s in stats], float)
+    pool = lambda k: np.sum([w * np.asarray(s[k], float) for w, s in zip(dof, stats)], axis=0) / dof.sum()
+    return {"n": int(dof.sum()) + 1, "s_fo": pool("s_fo"), "s_zo": pool("s_zo"), "c": pool("c")}
+
+
+def blend_weights(g_fo: np.ndarray, g_zo: np.ndarray, ok: np.ndarray, prior: dict | None = None) -> np.ndarray:
+    """Variance-minimising weight of the first-order mean per parameter (d,), from the cases in
+    ok where both estimates are finite (pooled with `prior`, per-case statistics of earlier,
+    independent batches):  w_FO = (s_ZO − c) / (s_FO + s_ZO − 2c),  clipped to [0, 1], s_E the
+    per-case variances and c their covariance (the two estimators see the same cases, so their
+    errors are correlated; over the same n cases the 1/n of each mean's variance cancels). 1/2
+    where fewer than 2 cases or a degenerate denominator leave it undefined."""
+    st = pool_stats([case_stats(g_fo, g_zo, ok), prior])
+    if st is None:
+        return np.full(g_fo.shape[1], 0.5)
+    s_fo, s_zo, c = st["s_fo"], st["s_zo"], st["c"]
+    den = s_fo + s_zo - 2.0 * c
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        w = np.where(np.isfinite(den) & (den > 0), (v_zo - c) / den, 0.5)
+        w = np.where(np.isfinite(den) & (den > 0), (s_zo - c) / den, 0.5)
     return np.clip(np.where(np.isfinite(w), w, 0.5), 0.0, 1.0)
 
 
@@ -99,17 +120,21 @@ def _fold_mean(g: np.ndarray, ok: np.ndarray) -> np.ndarray:
 
 
 def blend(g_fo: np.ndarray, ok_fo: np.ndarray, g_zo: np.ndarray, ok_zo: np.ndarray,
-          folds: int = 2) -> dict:
+          folds: int = 2, prior: dict | None = None) -> dict:
     """Cross-fitted, covariance-aware blend per parameter of the two estimators (module docstring).
 
     g_*: (N, d) per-case estimates (the first order unclipped), ok_*: (N,) masks. The cases are
     split into `folds` folds by index (i mod folds); each fold's two means are combined with
-    the weights `blend_weights` measures on the *other* folds, and the fold estimates are
-    averaged (weighted by their case counts). A weight estimated on the same cases as the means
-    is correlated with them (a chaotic case raises both its mean and its variance), which biases
-    the blend; across folds it is independent of them. In a fold where one estimator has no
-    finite case the other is used. Returns grad (d,), w_fo (d,: the mean of the fold weights),
-    mean_fo, mean_zo, var_fo, var_zo, cov (d,: over all cases).
+    the weights `blend_weights` measures on the *other* folds (pooled with `prior`: earlier
+    batches' per-case statistics, `pool_stats`), and the fold estimates are averaged (weighted
+    by their case counts). A weight estimated on the same cases as the means is correlated with
+    them (a chaotic case raises both its mean and its variance), which biases the blend; across
+    folds and batches it is independent of them. With few cases per fold a chaotic case the
+    other fold has not seen gets the other fold's first-order weight: the prior (the training
+    loop's recent steps) is what makes the weights reliable there. In a fold where one estimator
+    has no finite case the other is used. Returns grad (d,), w_fo (d,: the mean of the fold
+    weights), mean_fo, mean_zo, var_fo, var_zo, cov (d,: of the batch means, over all cases)
+    and stats (this batch's `case_stats`, for the next steps' prior).
     """
     n, d = g_fo.shape
     both = ok_fo & ok_zo
@@ -119,7 +144,7 @@ def blend(g_fo: np.ndarray, ok_fo: np.ndarray, g_zo: np.ndarray, ok_zo: np.ndarr
         own = fold == k
         if not (own & (ok_fo | ok_zo)).any():
             continue
-        w = blend_weights(g_fo, g_zo, both & ~own)
+        w = blend_weights(g_fo, g_zo, both & ~own, prior)
         m_fo, m_zo = _fold_mean(g_fo, ok_fo & own), _fold_mean(g_zo, ok_zo & own)
         w = np.where(~np.isfinite(m_zo), 1.0, np.where(~np.isfinite(m_fo), 0.0, w))
         est.append(w * np.nan_to_num(m_fo) + (1 - w) * np.nan_to_num(m_zo))
@@ -127,19 +152,15 @@ def blend(g_fo: np.ndarray, ok_fo: np.ndarray, g_zo: np.ndarray, ok_zo: np.ndarr
         ws.append(w)
     m_fo, v_fo = _mean_var(g_fo, ok_fo)
     m_zo, v_zo = _mean_var(g_zo, ok_zo)
-    nb = int(both.sum())
-    if nb >= 2:
-        x, y = g_fo[both], g_zo[both]
-        cov = np.sum((x - x.mean(0)) * (y - y.mean(0)), axis=0) / (nb - 1) / nb
-    else:
-        cov = np.full(d, np.nan)
+    stats = case_stats(g_fo, g_zo, both)
+    cov = stats["c"] / stats["n"] if stats is not None else np.full(d, np.nan)
     if est:
         grad = np.average(np.stack(est), axis=0, weights=np.asarray(counts, float))
         w_fo = np.mean(np.stack(ws), axis=0)
     else:
         grad, w_fo = np.full(d, np.nan), np.full(d, 0.5)
     return {"grad": grad, "w_fo": w_fo, "mean_fo": m_fo, "mean_zo": m_zo, "var_fo": v_fo,
-            "var_zo": v_zo, "cov": cov}
+            "var_zo": v_zo, "cov": cov, "stats": stats}
 
 
 def zo_candidates(u: Mapping[str, Array], eps: np.ndarray, sigma: float, names) -> dict:
@@ -162,7 +183,7 @@ def clipped_mean(g: np.ndarray, ok: np.ndarray, clip: float) -> np.ndarray:
 
 def estimate(cfg: TuneConfig, u: Mapping[str, Array], batch: Cases, ctx: Context, fctx: Context,
              rng: np.random.Generator, estimator: str | None = None, eps: np.ndarray | None = None,
-             clip: float | None = None):
+             clip: float | None = None, prior: dict | None = None):
     """One gradient estimate of L at u on the batch (host side, impure: timers, RNG).
 
     estimator ("first_order" | "zeroth_order" | "blend", default cfg.objective.estimator):
@@ -176,7 +197,8 @@ def estimate(cfg: TuneConfig, u: Mapping[str, Array], batch: Cases, ctx: Context
     first-order gradient on the host for the first-order estimate (the race: one compiled
     function, ctx.case_clip_norm = 0, with and without clipping); None keeps what the compiled
     function did (ctx.case_clip_norm). The blend always weighs the unclipped samples (clipping
-    biases them).
+    biases them). `prior`: pooled per-case statistics of earlier batches for the blend's
+    weights (`pool_stats` of earlier info["blend_stats"]); the blend's info has this batch's.
     """
     est = estimator or cfg.objective.estimator
     names = list(cfg.params.names)
@@ -222,7 +244,10 @@ def estimate(cfg: TuneConfig, u: Mapping[str, Array], batch: Cases, ctx: Context
                "terms": {}, "masked": info["zo_masked"], "diverged": 0,
                "case_grad_norm": np.linalg.norm(g_zo, axis=1)}
         return loss, aux, grads, info
-    b = blend(g_fo, ok_fo, g_zo, ok_zo)
+    b = blend(g_fo, ok_fo, g_zo, ok_zo, prior=prior)
     info.update({k: [float(x) for x in b[k]] for k in ("w_fo", "mean_fo", "mean_zo", "var_fo", "var_zo", "cov")})
+    st = b["stats"]
+    info["blend_stats"] = None if st is None else {
+        "n": st["n"], **{k: [float(x) for x in st[k]] for k in ("s_fo", "s_zo", "c")}}
     grads = {nm: jnp.float32(b["grad"][j]) for j, nm in enumerate(names)}
     return loss, aux, grads, info

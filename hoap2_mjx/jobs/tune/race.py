@@ -39,7 +39,7 @@ import numpy as np
 from hoap2_mjx.config import ConfigError
 from hoap2_mjx.config.tune import TuneConfig, as_config
 from hoap2_mjx.sim.cases import Cases
-from hoap2_mjx.jobs.tune.estimators import estimate
+from hoap2_mjx.jobs.tune.estimators import estimate, pool_stats
 from hoap2_mjx.jobs.tune.figures import plot_race
 from hoap2_mjx.jobs.tune import search
 from hoap2_mjx.jobs.tune.objective import (engine, heldout_set, make_context, minibatch, training_set,
@@ -47,7 +47,7 @@ from hoap2_mjx.jobs.tune.objective import (engine, heldout_set, make_context, mi
 from hoap2_mjx.jobs.tune.params import apply, from_vector, init_params, to_vector
 from hoap2_mjx.jobs.tune.files import write_tuned_schedule
 from hoap2_mjx.outputs.json_io import write_json
-from hoap2_mjx.jobs.tune.train import evaluate, finite_or_none, forward_context, make_optimizer
+from hoap2_mjx.jobs.tune.train import BLEND_PRIOR_STEPS, evaluate, finite_or_none, forward_context, make_optimizer
 from hoap2_mjx.jobs.tune import specs
 
 RACE_DIR = "race"
@@ -119,9 +119,11 @@ class _Run:
         u = from_vector(self.x0 if x0 is None else x0, cfg.params)
         opt, update = make_optimizer(cfg)
         opt_state = opt.init(u)
+        stats = []  # the blend's per-case statistics of this run's steps (its weights' prior)
         while self.clock.fits():
             loss, aux, grads, info = estimate(cfg, u, self.batch(), self.ctx, self.fctx, self.rng, estimator,
-                                              clip=clip)
+                                              clip=clip, prior=pool_stats(stats[-BLEND_PRIOR_STEPS:]))
+            stats.append(info.get("blend_stats"))
             self.clock.add(info["device_s"], info["rollouts"])
             gn = math.sqrt(sum(float(g) ** 2 for g in grads.values()))
             x = to_vector(u, cfg.params)

@@ -28,7 +28,7 @@ from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.config.tune import TuneConfig, as_config
 from hoap2_mjx.jobs.tune.figures import plot_heldout_map, plot_learning_curves
-from hoap2_mjx.jobs.tune.estimators import estimate
+from hoap2_mjx.jobs.tune.estimators import estimate, pool_stats
 from hoap2_mjx.jobs.tune.objective import (Context, cache_size, engine, f32_tree, heldout_set, make_context, minibatch, traces,
                                       training_set, validation_set, value_and_grad_fn)
 from hoap2_mjx.jobs.tune.files import write_tuned_schedule
@@ -38,6 +38,9 @@ from hoap2_mjx.jobs.tune import specs
 
 CHECKPOINT = "checkpoint.npz"
 TUNED = "tuned_schedule.toml"
+# the blend's weights pool the per-case statistics of the last this-many steps (their records,
+# so a resumed run keeps them) with the other fold of the current batch (estimators.blend)
+BLEND_PRIOR_STEPS = 10
 
 
 # =========================================================================== optimizer
@@ -109,7 +112,9 @@ def train_step(cfg: TuneConfig, state: TrainState, batch: Cases, ctx: Context | 
     """
     ctx = ctx if ctx is not None else make_context(cfg)
     t0 = time.perf_counter()
-    loss, aux, grads, info = estimate(cfg, state.u, batch, ctx, forward_context(cfg, ctx), state.rng, estimator)
+    prior = pool_stats([r.get("blend_stats") for r in state.history[-BLEND_PRIOR_STEPS:]])
+    loss, aux, grads, info = estimate(cfg, state.u, batch, ctx, forward_context(cfg, ctx), state.rng, estimator,
+                                      prior=prior)
     wall = time.perf_counter() - t0
     gnorm = _global_norm(grads)
     finite = math.isfinite(gnorm) and math.isfinite(float(loss))
@@ -134,7 +139,8 @@ def train_step(cfg: TuneConfig, state: TrainState, batch: Cases, ctx: Context | 
            "estimator": info["estimator"], "step_device_s": info["device_s"],
            "device_s": prev.get("device_s", 0.0) + info["device_s"],
            "rollouts": prev.get("rollouts", 0.0) + rollouts,
-           **{k: info[k] for k in ("w_fo", "var_fo", "var_zo", "mean_fo", "mean_zo", "zo_masked") if k in info}}
+           **{k: info[k] for k in ("w_fo", "var_fo", "var_zo", "cov", "mean_fo", "mean_zo", "zo_masked", "blend_stats")
+              if k in info}}
     state.step += 1
     state.history.append(rec)
     return rec
