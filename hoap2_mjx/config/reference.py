@@ -170,7 +170,7 @@ TUNE_DOCS: dict[str, tuple[str, str]] = {
     "objective.window": ("s", "truncated backprop: stop-gradient through the state every window s of the "
                          "taped part (0 = off; biased once a cut follows touchdown)"),
     "objective.estimator": ("-", '"first_order" (reverse mode), "zeroth_order" (antithetic Gaussian '
-                            'smoothing) or "blend" (inverse-variance weighting per parameter)'),
+                            'smoothing) or "blend" (minimum-variance weighting per parameter, cross-fitted)'),
     "objective.sigma": ("-", "Gaussian-smoothing scale in u (zeroth order)"),
     "objective.n_pairs": ("-", "antithetic direction pairs per case (zeroth order)"),
     "objective.directions": ("-", '"gaussian" (iid) or "orthogonal" (blocks of d orthogonal directions, '

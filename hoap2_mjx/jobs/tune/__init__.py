@@ -24,7 +24,7 @@ al. ICLR 2022, AHAC: Georgiev et al. ICML 2024, Onoda et al. 2026):
     refused), exact (tests: equals the full tape); truncation windows (objective.window, SHAC):
     exact while the cuts precede touchdown, biased after (bias traded for variance);
   - estimators ([objective] estimator, sigma, n_pairs, directions): first order, antithetic
-    zeroth order, their per-parameter inverse-variance blend (`estimators`);
+    zeroth order, their per-parameter cross-fitted minimum-variance blend (`estimators`);
   - `race` (`tune compare`): equal device seconds, validation selection, one test judgement;
   - `rank` (`tune rank`): Spearman agreement of the surrogate with binary survival.
 

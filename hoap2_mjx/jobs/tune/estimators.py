@@ -1,5 +1,5 @@
 """Gradient estimators of the tuning objective: first order (reverse mode through the rollout),
-zeroth order (antithetic Gaussian smoothing) and their per-parameter inverse-variance blend.
+zeroth order (antithetic Gaussian smoothing) and their per-parameter minimum-variance blend.
 
 L(u) = mean_i ℓ_i(u) over the batch. Per case i, on the same scenarios:
 
@@ -13,15 +13,17 @@ L(u) = mean_i ℓ_i(u) over the batch. Per case i, on the same scenarios:
                 v_j^E = Var_i(g_ij^E) / n, c_j = Cov_i(g_ij^FO, g_ij^ZO) / n (the variance of
                 each batch mean and their covariance: the minimum-variance combination of two
                 correlated estimates, per parameter), cross-fitted: the weights of one half of
-                the cases are measured on the other half (`blend`), so a chaotic case cannot
-                lower the weight of the very mean it inflates (same-sample bias). Through stiff
+                the cases are measured on the other half (`blend`), pooled with the per-case
+                statistics of earlier batches (the training loop's prior, `pool_stats`), so a
+                chaotic case cannot lower the weight of the very mean it inflates (same-sample
+                bias) and a small fold still sees the chaos it is weighted against. Through stiff
                 contact the first-order estimate is high-variance (chaotic cases: per-case norms
                 1e2–1e9) and the weight moves to the bounded zeroth-order estimate (log1p losses),
                 the α-order idea of Suh et al. ICML 2022 ("Do Differentiable Simulators Give
                 Better Policy Gradients?") with α chosen per parameter from the measured variances.
 
 The two estimate different things where the loss is rough (the local slope vs the σ-smoothed
-slope; at u-scales below ~0.3 they differ by 2x or more, issue 13); the blend trusts the local
+slope; at u-scales below ~0.3 they differ by 2x or more); the blend trusts the local
 slope only where it is consistent across cases. Cases with a non-finite loss or gradient leave
 the estimator that saw it (counted). The pure parts (`directions`, `zeroth_order`, `blend`) are
 NumPy on the host (d ≤ 9 parameters); `estimate` calls the compiled functions (host side, impure).

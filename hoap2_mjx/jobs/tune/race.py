@@ -3,7 +3,7 @@ SECONDS of compiled training calls on the same card, selects its result on the v
 and is judged once on the test split.
 
 Methods ([race] methods): "gradient" (Adam on the first-order estimate), "blend" (Adam on the
-inverse-variance blend of first- and zeroth-order estimates, `estimators`), "cma" (CMA-ES,
+cross-fitted minimum-variance blend of first- and zeroth-order estimates, `estimators`), "cma" (CMA-ES,
 pycma, in u), "random" (uniform in the bounded box, first candidate the base schedule),
 "cma_gradient" (CMA-ES for race.cma_share of the budget, then Adam from CMA's best on the blend
 if objective.estimator = "blend", else on the first-order estimate). "gradient" clips each
