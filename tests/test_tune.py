@@ -303,9 +303,12 @@ def test_blended_estimator_mean_matches_central_differences(cfg, ctx, split_poin
     zcfg = dataclasses.replace(cfg, objective=dataclasses.replace(cfg.objective, n_pairs=d,
                                                                    sigma=FD_STEP / math.sqrt(d)))
     batch = training_set(cfg)
-    loss, aux, g, info = estimators.estimate(zcfg, u, batch, ctx, forward_context(cfg, ctx), rng, "blend", eps=eps)
+    # clip: the first-order estimate's per-case clip; the blend must weigh the unclipped samples
+    loss, aux, g, info = estimators.estimate(zcfg, u, batch, ctx, forward_context(cfg, ctx), rng, "blend", eps=eps,
+                                             clip=1e-9)
     zo = np.asarray(info["mean_zo"])
     fo = np.asarray([g_fo[n] for n in names])
+    np.testing.assert_allclose(info["mean_fo"], fo, rtol=1e-6)  # unclipped (|fo| >> 1e-9)
     assert info["w_fo"] == [0.5] * d  # one case: no variance to weigh by
     np.testing.assert_allclose(np.asarray([float(g[n]) for n in names]), 0.5 * (fo + zo), rtol=1e-6)
     # identity: g_ZO . q_p equals the central difference along q_p (the same compiled function)
@@ -431,18 +434,6 @@ def test_blend_prior_of_earlier_batches_gives_the_better_estimators_variance():
     print(f"N={n} with prior: bias {out.mean() - 1:.4f}, variance {out.var():.3f} (zeroth order {np.var(zo):.3f})")
     assert abs(out.mean() - 1.0) < BLEND_BIAS_SE * out.std() / math.sqrt(BLEND_TRIALS)
     assert out.var() < BLEND_PRIOR_VAR_FACTOR * np.var(zo)
-
-
-def test_blend_uses_first_order_samples_unclipped(cfg, ctx, split_point):
-    """With case_clip_norm > 0 the compiled function clips each case before its mean, but the
-    per-case gradients it returns (the blend's samples) are the unclipped ones."""
-    u, _, g = split_point
-    clipped = dataclasses.replace(ctx, case_clip_norm=1e-9)
-    (_, aux), gc = value_and_grad_fn(clipped.spec)(u, training_set(cfg), clipped)
-    norm = math.sqrt(sum(v * v for v in g.values()))
-    assert math.sqrt(sum(float(v) ** 2 for v in gc.values())) <= 1.01e-9  # the mean is clipped
-    for n, v in g.items():  # one case: its unclipped gradient is the unclipped mean
-        assert float(aux["case_grads"][n][0]) == pytest.approx(v, rel=1e-6, abs=1e-6 * norm)
 
 
 def test_zeroth_order_recovers_a_linear_gradient():
