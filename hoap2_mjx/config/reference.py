@@ -3,14 +3,17 @@ Markdown reference generated from them.
 
 Documentation only (no validation: that is `hoap2_mjx.config.schema` with `config`, `sweep_config`,
 `tune.config`). The keys, types and defaults come from the dataclasses of each file kind; this
-module adds the unit and meaning of each (FIELD_DOCS, SWEEP_DOCS, TUNE_DOCS; a test fails when
-a field has no entry or an entry has no field) and renders the tables:
+module reads the unit and meaning of each run-config field from its metadata (FIELD_DOCS, from
+`hoap2_mjx.fields.documented`), adds those of the sweep, study and tune file keys (SWEEP_DOCS,
+STUDY_DOCS, TUNE_DOCS; a test fails when a field has no entry or an entry has no field) and
+renders the tables:
 
     python -m hoap2_mjx.config.reference > docs/config_reference.md
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -21,84 +24,22 @@ from hoap2_mjx.config import tune as tune_config
 from hoap2_mjx.plant.bodies import DEFAULT_BODY_MODEL
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario
 from hoap2_mjx.config.schema import field_specs
+from hoap2_mjx.fields import unit_and_doc
 
-# Units and meanings of the dataclass fields, keyed "section.key". A test fails if a field has
-# no entry or an entry has no field, so this table cannot drift from the dataclasses.
-FIELD_DOCS: dict[str, tuple[str, str]] = {
-    "scenario.obstacle_height": ("m", "top of the obstacle above the floor; 0 = flat ground"),
-    "scenario.obstacle_offset": ("m", "rear edge of the obstacle relative to the nominal landing heel (world x; < 0 = behind)"),
-    "scenario.obstacle_length": ("m", "obstacle length along x"),
-    "scenario.friction": ("-", "sole-floor / sole-obstacle tangential friction coefficient"),
-    "scenario.contact_timeconst": ("s", "contact solref time constant"),
-    "scenario.contact_dampratio": ("-", "contact solref damping ratio"),
-    "scenario.body_model": ("-", '"authors_as_run" (default: the authors\' HOAP-2 as their simulator ran it, 6.24 kg, lumped-trunk inertia about 3.6x physical, a known error in their file), "authors" (the same masses, physically consistent trunk) or "webots" (the MJCF\'s Webots masses, 7.16 kg): every body\'s mass, COM and inertia (plant/bodies.py)'),
-    "scenario.torso_mass_scale": ("-", "plant torso mass and inertia multiplier, after the body model (the controller follows it unless options.controller_model = \"nominal\")"),
-    "scenario.torque_limit": ("N m", 'motor torque limit of every joint; "none" = no limit (the authors\' Choreonoid plant)'),
-    "scenario.torque_limit_legs": ("N m", 'limit of the 12 leg motors (a joint gets min(torque_limit, its group\'s)); "none" = no limit'),
-    "scenario.torque_limit_arms": ("N m", 'limit of the shoulder, elbow and wrist motors; "none" = no limit'),
-    "scenario.torque_limit_torso": ("N m", 'limit of the waist and neck motors; "none" = no limit'),
-    "scenario.armature": ("kg m²", "rotor inertia of every hinge (the MJCF's value; plant and controller model)"),
-    "scenario.joint_damping": ("N m s/rad", "viscous damping of every hinge (plant and controller model)"),
-    "controller.step.t_start": ("s", "step start"),
-    "controller.step.duration": ("s", "step duration T_step"),
-    "controller.step.length": ("m", "step length along +x"),
-    "controller.step.apex": ("m", "swing apex height above the start"),
-    "controller.step.descent": ("s", "duration of the downward swing quintic (rise = duration - descent)"),
-    "controller.step.com_shift_x": ("m", "CoM pre-shift along x before the step"),
-    "controller.step.com_shift_y": ("m", "CoM pre-shift along y before the step"),
-    "controller.step.t_shift_start": ("s", "start of the CoM pre-shift quintic (ends at t_start)"),
-    "controller.swing.K_p": ("1/s²", "swing-foot position gain K_pS (eq. 22)"),
-    "controller.swing.K_o": ("1/s²", "swing-foot orientation gain K_oS (eq. 22)"),
-    "controller.swing.K_v": ("1/s", "swing-foot linear velocity gain K_vS (eq. 22)"),
-    "controller.swing.K_w": ("1/s", "swing-foot angular velocity gain K_ωS (eq. 22)"),
-    "controller.hold.K_p": ("1/s²", "stiffness of the joint hold on waist, wrists, neck"),
-    "controller.hold.K_d": ("1/s", "damping of the joint hold on waist, wrists, neck"),
-    "controller.touchdown.threshold": ("N", "swing-sole normal force that detects touchdown"),
-    "controller.touchdown.arm_time": ("s", "time the swing sole must stay unloaded before the detector arms"),
-    "controller.touchdown.fallback": ("s", "switch contact by time this long after the step end if nothing is detected"),
-    "controller.schedule.K_X_pre": ("1/s", "DCM gain K_X before touchdown"),
-    "controller.schedule.K_oB_stiff": ("1/s²", "base orientation gain K_oB before t_compliant"),
-    "controller.schedule.K_wB_stiff": ("1/s", "base angular velocity gain K_ωB before t_compliant"),
-    "controller.schedule.t_compliant": ("s", "absolute time the base turns compliant (swing II)"),
-    "controller.schedule.K_oB_swing": ("1/s²", "K_oB from t_compliant to touchdown"),
-    "controller.schedule.K_wB_swing": ("1/s", "K_ωB from t_compliant to touchdown"),
-    "controller.schedule.impact_duration": ("s", "post-impact I length from the detected touchdown"),
-    "controller.schedule.K_X_impact": ("1/s", "K_X in post-impact I (start of the post-impact II ramp)"),
-    "controller.schedule.K_oB_impact": ("1/s²", "K_oB in post-impact I (start of the ramp)"),
-    "controller.schedule.K_wB_impact": ("1/s", "K_ωB in post-impact I (start of the ramp)"),
-    "controller.schedule.damper_delay": ("s", "RAA damper window start after the detected touchdown"),
-    "controller.schedule.damper_duration": ("s", "RAA damper window length"),
-    "controller.schedule.D_omega": ("1/s", "RAA angular-velocity damping D_ω (eq. 28)"),
-    "controller.schedule.damper_gain": ("-", "RAA level gate in the window: 0 = damper off, 1 = on"),
-    "controller.schedule.damper_axis_x": ("-", "factor of D_ω about world x (roll): D_ω,x = D_ω·a_x·s(v_td)"),
-    "controller.schedule.damper_axis_y": ("-", "factor of D_ω about world y (pitch)"),
-    "controller.schedule.damper_axis_z": ("-", "factor of D_ω about world z (yaw); 0 keeps the row undamped (options.raa_axes removes it)"),
-    "controller.schedule.impact_gating": ("-", "weight α of the impact gate s(v_td) = 1 − α + α·σ((v_td − v₀)/w); 0 = off (s = 1)"),
-    "controller.schedule.impact_speed_center": ("m/s", "v₀: the swing sole's impact speed at which the gate is half open"),
-    "controller.schedule.impact_speed_width": ("m/s", "w: the gate's width; 0 = exact step at v₀"),
-    "controller.schedule.recovery_duration": ("s", "post-impact II quintic ramp length"),
-    "controller.schedule.K_X_final": ("1/s", "K_X after the ramp"),
-    "controller.schedule.K_oB_final": ("1/s²", "K_oB after the ramp"),
-    "controller.schedule.K_wB_final": ("1/s", "K_ωB after the ramp"),
-    "controller.schedule.D_theta": ("1/s", "joint velocity damping D_θ of the null space (eq. 30)"),
-    "controller.schedule.tau": ("s", "phase gate temperature; 0 = exact phase boundaries"),
-    "options.dcm_gi_index": ("-", '"dcm" (measured DCM) or "vrp" (reference VRP): index point of the DCM-GI support share'),
-    "options.momentum_reference": ("-", '"crb" = the authors\' damper: in the RAA window DCM-GI gets the CRB rate of seed eq. 8 and ω̇_B is re-solved (REFERENCE §5.3); "whole_body" = A_M q̈_M,ref + Ȧ_M q̇_M of the commanded motion'),
-    "options.solver": ("-", '"gauss_jordan" (in-place inverse by static fused steps, default), "unrolled" (Cholesky as static vector steps) or "xla" (cho_factor / cho_solve): the small SPD solves of the controller'),
-    "options.torque": ("-", '"exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32)'),
-    "options.hold_extra_joints": ("-", "hold waist, wrists and neck with the top-priority joint PD"),
-    "options.priority": ("-", '"hierarchical" (strict priority, eq. 21) or "stacked"'),
-    "options.controller_model": ("-", '"plant" (default: the controller knows the simulated body, as in the authors\' setup) or "nominal" (it keeps the default body model with an unscaled torso while the plant varies: a model-error study)'),
-    "options.cop_margin": ("m", '"none" = plain DCM-GI; a number = clip each foot\'s CoP into its sole shrunk by this margin'),
-    "options.raa_damping": ("-", "relative damped-least-squares damping of the RAA level"),
-    "options.raa_axes": ("-", "weights of the RAA rows about world x, y, z (1 = on, 0 = off)"),
-    "fall.height_ratio": ("-", "fall if the torso is below this fraction of its initial height"),
-    "fall.max_tilt_deg": ("deg", "fall if the torso tilts more than this"),
-    "fall.clearance": ("m", "fall if a non-foot site comes this close to the ground"),
-    "fall.max_flight": ("s", "fall if both soles stay unloaded this long after touchdown"),
-    "fall.unloaded_force": ("N", "normal force below which a sole counts as unloaded"),
-    "fall.final_speed": ("m/s", "CoM speed bound at the end (settled)"),
-}
+def _field_docs() -> dict[str, tuple[str, str]]:
+    """(unit, meaning) of every run-config section field, keyed "section.key", read from the
+    dataclass fields' metadata (`hoap2_mjx.fields.documented`: the one place of each). A test
+    fails if a field has none."""
+    out = {}
+    for sec, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            ud = unit_and_doc(f)
+            if ud is not None:
+                out[f"{sec}.{f.name}"] = ud
+    return out
+
+
+FIELD_DOCS: dict[str, tuple[str, str]] = _field_docs()
 
 
 # Sweep files (sweep_config.SweepFile, AxisTable; [schedules] entries: preset / file + any

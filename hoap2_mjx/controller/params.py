@@ -6,6 +6,7 @@ import dataclasses
 
 import jax
 
+from hoap2_mjx.fields import documented
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.controller.tasks import SOLVERS
 
@@ -31,24 +32,25 @@ class StepParams:
     over its heel-inner corner (tested: flat step falls; with the shift it survives).
     """
 
-    t_start: float = 0.5
-    duration: float = 0.3
-    length: float = 0.15
-    apex: float = 0.05
-    descent: float = 0.09
-    com_shift_x: float = 0.02
-    com_shift_y: float = 0.02
-    t_shift_start: float = 0.0
+    t_start: float = documented(0.5, 's', 'step start')
+    duration: float = documented(0.3, 's', 'step duration T_step')
+    length: float = documented(0.15, 'm', 'step length along +x')
+    apex: float = documented(0.05, 'm', 'swing apex height above the start')
+    descent: float = documented(0.09, 's',
+        'duration of the downward swing quintic (rise = duration - descent)')
+    com_shift_x: float = documented(0.02, 'm', 'CoM pre-shift along x before the step')
+    com_shift_y: float = documented(0.02, 'm', 'CoM pre-shift along y before the step')
+    t_shift_start: float = documented(0.0, 's', 'start of the CoM pre-shift quintic (ends at t_start)')
 
 
 @_pytree
 class SwingGains:
     """Swing-foot PD (eq. 22): K_pS, K_oS position/orientation; K_vS, K_ωS velocity."""
 
-    K_p: float = 1000.0
-    K_o: float = 1000.0
-    K_v: float = 60.0
-    K_w: float = 60.0
+    K_p: float = documented(1000.0, '1/s²', 'swing-foot position gain K_pS (eq. 22)')
+    K_o: float = documented(1000.0, '1/s²', 'swing-foot orientation gain K_oS (eq. 22)')
+    K_v: float = documented(60.0, '1/s', 'swing-foot linear velocity gain K_vS (eq. 22)')
+    K_w: float = documented(60.0, '1/s', 'swing-foot angular velocity gain K_ωS (eq. 22)')
 
 
 @_pytree
@@ -56,8 +58,8 @@ class HoldGains:
     """Top-priority joint PD on the joints the lab's 20-DoF model lacks (waist, wrists, neck):
     θ̈ = K_p (θ_0 − θ) − K_d θ̇ (critically damped at 20 rad/s)."""
 
-    K_p: float = 400.0
-    K_d: float = 40.0
+    K_p: float = documented(400.0, '1/s²', 'stiffness of the joint hold on waist, wrists, neck')
+    K_d: float = documented(40.0, '1/s', 'damping of the joint hold on waist, wrists, neck')
 
 
 @_pytree
@@ -66,9 +68,11 @@ class TouchdownParams:
     `threshold` [N] for `arm_time` [s]; the first crossing latches t_td; if nothing is detected
     by step end + `fallback` [s] the contact switches by time (flagged)."""
 
-    threshold: float = 2.0
-    arm_time: float = 0.02
-    fallback: float = 0.1
+    threshold: float = documented(2.0, 'N', 'swing-sole normal force that detects touchdown')
+    arm_time: float = documented(0.02, 's',
+        'time the swing sole must stay unloaded before the detector arms')
+    fallback: float = documented(0.1, 's',
+        'switch contact by time this long after the step end if nothing is detected')
 
 
 @_pytree
@@ -114,16 +118,31 @@ class ControllerOptions:
       stages once more per tick.
     """
 
-    dcm_gi_index: str = "dcm"
-    momentum_reference: str = "crb"
-    torque: str = "exact"
-    hold_extra_joints: bool = True
-    priority: str = "hierarchical"
-    cop_margin: float | None = 0.005
-    raa_damping: float = 1e-3
-    raa_axes: tuple = (1.0, 1.0, 1.0)
-    solver: str = "gauss_jordan"
-    controller_model: str = "plant"
+    dcm_gi_index: str = documented("dcm", '-',
+        '"dcm" (measured DCM) or "vrp" (reference VRP): index point of the DCM-GI support'
+        ' share')
+    momentum_reference: str = documented("crb", '-',
+        '"crb" = the authors\' damper: in the RAA window DCM-GI gets the CRB rate of seed '
+        'eq. 8 and ω̇_B is re-solved (REFERENCE §5.3); "whole_body" = A_M q̈_M,ref + Ȧ_M '
+        'q̇_M of the commanded motion')
+    torque: str = documented("exact", '-', '"exact" (joint rows of the mixed EoM) or "paper" (eq. 31-32)')
+    hold_extra_joints: bool = documented(True, '-',
+        'hold waist, wrists and neck with the top-priority joint PD')
+    priority: str = documented("hierarchical", '-', '"hierarchical" (strict priority, eq. 21) or "stacked"')
+    cop_margin: float | None = documented(0.005, 'm',
+        '"none" = plain DCM-GI; a number = clip each foot\'s CoP into its sole shrunk by '
+        'this margin')
+    raa_damping: float = documented(1e-3, '-', 'relative damped-least-squares damping of the RAA level')
+    raa_axes: tuple = documented((1.0, 1.0, 1.0), '-',
+        'weights of the RAA rows about world x, y, z (1 = on, 0 = off)')
+    solver: str = documented("gauss_jordan", '-',
+        '"gauss_jordan" (in-place inverse by static fused steps, default), "unrolled" '
+        '(Cholesky as static vector steps) or "xla" (cho_factor / cho_solve): the small '
+        'SPD solves of the controller')
+    controller_model: str = documented("plant", '-',
+        '"plant" (default: the controller knows the simulated body, as in the authors\' '
+        'setup) or "nominal" (it keeps the default body model with an unscaled torso '
+        'while the plant varies: a model-error study)')
 
     def __post_init__(self):
         for name, allowed in (("dcm_gi_index", ("dcm", "vrp")), ("torque", ("exact", "paper")),

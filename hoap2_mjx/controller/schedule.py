@@ -27,7 +27,7 @@ All boundaries go through ``smooth.gate`` / ``smooth.ramp``: τ = 0 is exact (an
 default); with τ > 0 every field, phase lengths included, has a non-zero gradient near its
 boundary. Before touchdown pass t_td = NO_TOUCHDOWN (a finite far-future sentinel, so the
 gates are 0 with zero gradient; never inf, which would give inf·0 = NaN in gradients).
-Gains: K_X [1/s], K_oB [1/s²], K_ωB [1/s], D_ω [1/s], D_θ [1/s]; times in seconds, speeds in m/s.
+Each field's unit and meaning are its metadata (`hoap2_mjx.fields.documented`).
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from hoap2_mjx.fields import documented
 from hoap2_mjx.controller import smooth
 
 ArrayLike = jax.typing.ArrayLike
@@ -50,32 +51,45 @@ NO_TOUCHDOWN: float = 1e3  # sentinel t_td before touchdown [s]: far beyond any 
 class GainSchedule:
     """Float-only schedule (a pytree: grad / vmap / optax apply). Defaults: Table 2 with damping."""
 
-    K_X_pre: float = 100.0
-    K_oB_stiff: float = 300.0
-    K_wB_stiff: float = 50.0
-    t_compliant: float = 0.65          # absolute time [s] (T_step/2 after the 0.5 s step start)
-    K_oB_swing: float = 4.0
-    K_wB_swing: float = 4.0
-    impact_duration: float = 0.03      # post-impact I length [s], from t_td
-    K_X_impact: float = 1.0
-    K_oB_impact: float = 4.0
-    K_wB_impact: float = 4.0
-    damper_delay: float = 0.0          # RAA window start after t_td [s]
-    damper_duration: float = 0.03      # RAA window length [s]
-    D_omega: float = 100.0
-    damper_gain: float = 1.0           # 0 = damper off (RAA level removed), 1 = on
-    damper_axis_x: float = 1.0         # factor of D_omega about world x (roll) [-]
-    damper_axis_y: float = 1.0         # factor of D_omega about world y (pitch) [-]
-    damper_axis_z: float = 1.0         # factor of D_omega about world z (yaw) [-]
-    impact_gating: float = 0.0         # α ∈ [0, 1]: weight of the impact-speed gate (0 = off)
-    impact_speed_center: float = 0.3   # v₀: impact speed where the gate is 1/2 [m/s]
-    impact_speed_width: float = 0.05   # w: its width [m/s]; 0 = exact step at v₀
-    recovery_duration: float = 0.5     # post-impact II ramp length [s]
-    K_X_final: float = 100.0
-    K_oB_final: float = 300.0
-    K_wB_final: float = 50.0
-    D_theta: float = 100.0
-    tau: float = 0.0                   # gate temperature [s]; 0 = exact phase boundaries
+    K_X_pre: float = documented(100.0, '1/s', 'DCM gain K_X before touchdown')
+    K_oB_stiff: float = documented(300.0, '1/s²', 'base orientation gain K_oB before t_compliant')
+    K_wB_stiff: float = documented(50.0, '1/s', 'base angular velocity gain K_ωB before t_compliant')
+    t_compliant: float = documented(0.65, 's',
+        'absolute time the base turns compliant (swing II; T_step/2 after the step start)')
+    K_oB_swing: float = documented(4.0, '1/s²', 'K_oB from t_compliant to touchdown')
+    K_wB_swing: float = documented(4.0, '1/s', 'K_ωB from t_compliant to touchdown')
+    impact_duration: float = documented(0.03, 's',
+        'post-impact I length from the detected touchdown')
+    K_X_impact: float = documented(1.0, '1/s', 'K_X in post-impact I (start of the post-impact II ramp)')
+    K_oB_impact: float = documented(4.0, '1/s²', 'K_oB in post-impact I (start of the ramp)')
+    K_wB_impact: float = documented(4.0, '1/s', 'K_ωB in post-impact I (start of the ramp)')
+    damper_delay: float = documented(0.0, 's',
+        'RAA damper window start after the detected touchdown')
+    damper_duration: float = documented(0.03, 's', 'RAA damper window length')
+    D_omega: float = documented(100.0, '1/s', 'RAA angular-velocity damping D_ω (eq. 28)')
+    damper_gain: float = documented(1.0, '-',
+        'RAA level gate in the window: 0 = damper off, 1 = on')
+    damper_axis_x: float = documented(1.0, '-',
+        'factor of D_ω about world x (roll): D_ω,x = D_ω·a_x·s(v_td)')
+    damper_axis_y: float = documented(1.0, '-',
+        'factor of D_ω about world y (pitch)')
+    damper_axis_z: float = documented(1.0, '-',
+        'factor of D_ω about world z (yaw); 0 keeps the row undamped (options.raa_axes '
+        'removes it)')
+    impact_gating: float = documented(0.0, '-',
+        'weight α of the impact gate s(v_td) = 1 − α + α·σ((v_td − v₀)/w); 0 = off (s = 1)')
+    impact_speed_center: float = documented(0.3, 'm/s',
+        "v₀: the swing sole's impact speed at which the gate is half open")
+    impact_speed_width: float = documented(0.05, 'm/s',
+        "w: the gate's width; 0 = exact step at v₀")
+    recovery_duration: float = documented(0.5, 's',
+        'post-impact II quintic ramp length')
+    K_X_final: float = documented(100.0, '1/s', 'K_X after the ramp')
+    K_oB_final: float = documented(300.0, '1/s²', 'K_oB after the ramp')
+    K_wB_final: float = documented(50.0, '1/s', 'K_ωB after the ramp')
+    D_theta: float = documented(100.0, '1/s', 'joint velocity damping D_θ of the null space (eq. 30)')
+    tau: float = documented(0.0, 's',
+        'phase gate temperature; 0 = exact phase boundaries')
 
 
 @jax.tree_util.register_dataclass

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
+from hoap2_mjx.fields import documented
 from hoap2_mjx.plant import bodies
 from hoap2_mjx.plant.model import ModelIndex
 
@@ -70,20 +71,36 @@ class Scenario:
     joint_damping:     viscous damping of every hinge (N·m·s/rad; the MJCF has none).
     """
 
-    obstacle_height: float = 0.02
-    obstacle_offset: float = -0.01
-    obstacle_length: float = 0.2
-    friction: float = 1.0
-    contact_timeconst: float = 0.005
-    contact_dampratio: float = 1.0
-    body_model: float = float(bodies.code(bodies.DEFAULT_BODY_MODEL))
-    torso_mass_scale: float = 1.0
-    torque_limit: float = math.inf
-    torque_limit_legs: float = math.inf
-    torque_limit_arms: float = math.inf
-    torque_limit_torso: float = math.inf
-    armature: float = 5e-4
-    joint_damping: float = 0.0
+    obstacle_height: float = documented(0.02, 'm', 'top of the obstacle above the floor; 0 = flat ground')
+    obstacle_offset: float = documented(-0.01, 'm',
+        'rear edge of the obstacle relative to the nominal landing heel (world x; < 0 = '
+        'behind)')
+    obstacle_length: float = documented(0.2, 'm', 'obstacle length along x')
+    friction: float = documented(1.0, '-', 'sole-floor / sole-obstacle tangential friction coefficient')
+    contact_timeconst: float = documented(0.005, 's', 'contact solref time constant')
+    contact_dampratio: float = documented(1.0, '-', 'contact solref damping ratio')
+    body_model: float = documented(float(bodies.code(bodies.DEFAULT_BODY_MODEL)), '-',
+        '"authors_as_run" (default: the authors\' HOAP-2 as their simulator ran it, 6.24 '
+        'kg, lumped-trunk inertia about 3.6x physical, a known error in their file), '
+        '"authors" (the same masses, physically consistent trunk) or "webots" (the MJCF\'s'
+        " Webots masses, 7.16 kg): every body's mass, COM and inertia (plant/bodies.py)")
+    torso_mass_scale: float = documented(1.0, '-',
+        'plant torso mass and inertia multiplier, after the body model (the controller '
+        'follows it unless options.controller_model = "nominal")')
+    torque_limit: float = documented(math.inf, 'N m',
+        'motor torque limit of every joint; "none" = no limit (the authors\' Choreonoid '
+        'plant)')
+    torque_limit_legs: float = documented(math.inf, 'N m',
+        'limit of the 12 leg motors (a joint gets min(torque_limit, its group\'s)); "none"'
+        ' = no limit')
+    torque_limit_arms: float = documented(math.inf, 'N m',
+        'limit of the shoulder, elbow and wrist motors; "none" = no limit')
+    torque_limit_torso: float = documented(math.inf, 'N m',
+        'limit of the waist and neck motors; "none" = no limit')
+    armature: float = documented(5e-4, 'kg m²',
+        "rotor inertia of every hinge (the MJCF's value; plant and controller model)")
+    joint_damping: float = documented(0.0, 'N m s/rad',
+        'viscous damping of every hinge (plant and controller model)')
 
 
 # Named plants: the scenario fields a preset sets ([scenario] plant = "..."; other keys override).

@@ -14,6 +14,7 @@ import enum
 
 import jax
 import jax.numpy as jnp
+from hoap2_mjx.fields import documented
 
 Array = jax.Array
 
@@ -38,12 +39,13 @@ class FallCriteria:
     unloaded after touchdown; unloaded_force [N]: "unloaded" threshold; final_speed [m/s]:
     ‖ṙ_C‖ bound at the end; (the DCM must also be inside the support polygon at the end)."""
 
-    height_ratio: float = 0.6
-    max_tilt_deg: float = 45.0
-    clearance: float = 0.01
-    max_flight: float = 0.05
-    unloaded_force: float = 2.0
-    final_speed: float = 0.05
+    height_ratio: float = documented(0.6, '-',
+        'fall if the torso is below this fraction of its initial height')
+    max_tilt_deg: float = documented(45.0, 'deg', 'fall if the torso tilts more than this')
+    clearance: float = documented(0.01, 'm', 'fall if a non-foot site comes this close to the ground')
+    max_flight: float = documented(0.05, 's', 'fall if both soles stay unloaded this long after touchdown')
+    unloaded_force: float = documented(2.0, 'N', 'normal force below which a sole counts as unloaded')
+    final_speed: float = documented(0.05, 'm/s', 'CoM speed bound at the end (settled)')
 
     @property
     def cos_max_tilt(self):
