@@ -597,3 +597,26 @@ def test_minibatch_draws_without_replacement_or_takes_all():
     got = minibatch(rows, 4, np.random.default_rng(1)).ids
     assert len(set(got)) == 4 and np.all(np.diff(got) > 0)
     assert minibatch(rows, 10, np.random.default_rng(1)) is rows
+
+
+def test_race_warm_up_calls_each_compiled_function_once(cfg, monkeypatch):
+    """The race's warm-up (compile excluded from every budget) calls the value-and-grad, the
+    population evaluator and the validation / test evaluator once each. Stand-ins record the
+    calls: no compile here (the warm-up once named an evaluator that no longer existed, found
+    only by running the race)."""
+    import importlib
+
+    race_module = importlib.import_module("hoap2_mjx.jobs.tune.race")  # (tune.race is the function)
+    calls = []
+    monkeypatch.setattr(race_module, "value_and_grad_fn",
+                        lambda spec: lambda u, b, c: calls.append(("value_and_grad", len(b))) or 0.0)
+    monkeypatch.setattr(race_module.search, "population_losses",
+                        lambda names, U, b, fctx: calls.append(("population", U.shape)) or (np.zeros(len(U)), 0.0))
+    monkeypatch.setattr(race_module, "evaluate",
+                        lambda c, scheds, cs, spec=None: calls.append(("evaluate", len(cs))) or {"b": {"survival": 0.5}})
+    train_b = training_set(cfg)
+    ctx = make_context(cfg)  # data only: the stand-ins compile nothing
+    out = race_module._warm(cfg, ctx, ctx, train_b, train_b, train_b, ["gradient", "cma"], lambda msg: None)
+    assert [c[0] for c in calls] == ["value_and_grad", "population", "evaluate", "evaluate"]
+    assert calls[1][1] == (cfg.baseline.popsize, len(cfg.params.names))
+    assert out["validation_base_survival"] == 0.5 and out["test_base_survival"] == 0.5

@@ -201,7 +201,7 @@ def _warm(cfg, ctx, fctx, train_b: Cases, val: Cases, test: Cases, methods, log)
         out["value_and_grad_s"] = time.perf_counter() - t0
     if {"blend", "cma", "random", "cma_gradient"} & set(methods) or cfg.objective.estimator != "first_order":
         t0 = time.perf_counter()
-        _losses(cfg, np.repeat(x0[None], cfg.baseline.popsize, 0), b, fctx)
+        search.population_losses(cfg.params.names, np.repeat(x0[None], cfg.baseline.popsize, 0), b, fctx)
         out["case_losses_s"] = time.perf_counter() - t0
     sched = cfg.run.params.schedule
     for name, cs in (("validation", val), ("test", test)):
