@@ -40,11 +40,11 @@ def main() -> None:
         t0 = time.perf_counter()
         (loss, aux), _ = jax.block_until_ready(value_and_grad_fn(c.spec)(u, batch, c))
         ok = np.asarray(aux["case_ok"], bool)
-        fallen = ~np.isfinite(np.asarray(aux["per_scenario"])) | False
+        nonfinite = ~np.isfinite(np.asarray(aux["per_scenario"]))  # cases whose loss itself is not finite
         out[name] = {"masked": int((~ok).sum()), "masked_cases": np.flatnonzero(~ok).tolist(),
                      "diverged": int(aux["diverged"]), "upright": float(aux["upright"]),
                      "loss": float(loss), "wall_s": round(time.perf_counter() - t0, 1),
-                     "nonfinite_loss": int(fallen.sum())}
+                     "nonfinite_loss": int(nonfinite.sum())}
         print(f"{name}: masked {out[name]['masked']}/{a.n} {out[name]['masked_cases']}, diverged "
               f"{out[name]['diverged']}, upright {out[name]['upright']:.3f}, loss {float(loss):.4f} "
               f"({out[name]['wall_s']} s incl. compile)", flush=True)
