@@ -47,6 +47,30 @@ def tables(mj_model):
     return dynamics.body_tables(mj_model)
 
 
+# --- the closed-loop batch of test_rollout and test_rollout_outputs (tests/paper_batch.py) -----
+@pytest.fixture(scope="session")
+def paper_batch(mx, idx, tables):
+    """spec -> the metrics (numpy) of tests/paper_batch.py's batch under that spec: one compile
+    and one call per spec in the session."""
+    import numpy as np
+
+    from paper_batch import inputs
+
+    from hoap2_mjx.sim import metrics as Mt
+    from hoap2_mjx.sim import rollout as R
+
+    params, scen = inputs()
+    done: dict = {}
+
+    def run(spec: R.RolloutSpec):
+        if spec not in done:
+            f = jax.jit(jax.vmap(lambda p, sc: R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0]))
+            done[spec] = jax.tree.map(np.asarray, f(params, scen))
+        return done[spec]
+
+    return run
+
+
 # --- two workers (pytest-xdist: `-n 2 --dist loadgroup` in pyproject's addopts) -----------------
 # The suite is compile-bound and XLA compiles on one core, so CI's 2 cores run two test
 # processes. A unit of work is one module (its module-scoped compiled fixtures are built once,
@@ -59,10 +83,15 @@ LONGEST_FIRST = ("test_tune", "test_rollout", "nb:03_tune_damper", "test_control
                  "test_controller_math", "nb:02_survival_maps", "nb:01_reproduce_paper", "test_dynamics")
 
 
+# modules that share compiled functions run as one unit (in one worker, one after the other)
+SHARED_UNITS = {"test_rollout_outputs": "test_rollout"}
+
+
 def _unit(item) -> str:
     if item.get_closest_marker("notebooks"):  # a notebook execution: a kernel of its own
         return f"nb:{item.callspec.id}"
-    return item.module.__name__.rpartition(".")[2]
+    module = item.module.__name__.rpartition(".")[2]
+    return SHARED_UNITS.get(module, module)
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the xdist_group marks

@@ -1,6 +1,8 @@
 """Closed-loop rollouts: the paper's step in the replica, batching, divergence, gradients.
 
-One compiled batched rollout (3 scenarios x 2.5 s) is shared by the tests of this module.
+The tests read their rows from one compiled batched rollout of 5 scenarios x 2.5 s
+(tests/paper_batch.py: flat, obstacle without / with the damper, a torque-limited fall, a NaN
+friction), shared with test_rollout_outputs.
 """
 
 from __future__ import annotations
@@ -12,9 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from paper_batch import FLAT, HORIZON, NO_DAMPING, PAPER, POISONED, WEAK
+
 from hoap2_mjx.sim import metrics as Mt
 from hoap2_mjx.sim import rollout as R
-from hoap2_mjx.plant import bodies as B
 from hoap2_mjx.plant import scenario as S
 from hoap2_mjx.controller import params as P
 from hoap2_mjx.controller import schedule as Sch
@@ -27,28 +30,21 @@ T_IMPACT_PAPER, T_IMPACT_TOL = 0.761, 0.004
 V_IMPACT_PAPER, V_IMPACT_TOL = 1.045, 0.05
 T_FLAT_TD = 0.8  # flat floor: the trajectory ends at 0.8 s; detection comes slightly before
 
-WEBOTS = float(B.code("webots"))
 # batched vs single programs round differently in float32; through the impact the difference grows
 # (peak |l_C| after touchdown: 1.8e-4 relative measured on the default body at the paper's point)
 BATCH_RTOL = {"survived": 0.0, "t_td": 1e-4, "impact_speed": 1e-4, "peak_lC": 1e-3, "t_fall": 1e-4}
 
 
-def _stack(items):
-    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *items)
+@pytest.fixture(scope="module")
+def runs(paper_batch):
+    """The shared batch under the default spec (every metric)."""
+    return paper_batch(R.RolloutSpec(horizon=HORIZON))
 
 
 @pytest.fixture(scope="module")
-def batch_rollout(mx, idx, tables):
-    spec = R.RolloutSpec(horizon=2500)
-    return jax.jit(jax.vmap(lambda p, sc: R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0]))
-
-
-@pytest.fixture(scope="module")
-def paper_runs(batch_rollout):
-    params = _stack([P.ControllerParams(schedule=s) for s in
-                     (Sch.paper_flat(), Sch.paper_obstacle_nodamping(), Sch.paper_obstacle())])
-    scen = _stack([S.Scenario(obstacle_height=h) for h in (0.0, 0.02, 0.02)])
-    return jax.tree.map(np.asarray, batch_rollout(params, scen))
+def paper_runs(runs):
+    """The paper's three runs: flat, obstacle without and with the damper."""
+    return {k: v[[FLAT, NO_DAMPING, PAPER]] for k, v in runs.items()}
 
 
 def test_flat_step_survives(paper_runs):
@@ -74,23 +70,19 @@ def test_metrics_are_finite_and_consistent(paper_runs):
     assert np.all(np.isinf(paper_runs["t_fall"]) == ~paper_runs["fallen"])
 
 
-def test_batch_equals_single(mx, idx, tables, batch_rollout, paper_runs):
+def test_batch_equals_single(mx, idx, tables, paper_runs):
     """Batching changes nothing: the vmapped cell equals the single rollout."""
-    spec = R.RolloutSpec(horizon=2500)
+    spec = R.RolloutSpec(horizon=HORIZON)
     single = jax.jit(lambda p, sc: R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0])(
         P.ControllerParams(schedule=Sch.paper_obstacle_nodamping()), S.Scenario(obstacle_height=0.02))
     for k in ("survived", "t_td", "impact_speed", "peak_lC", "t_fall"):
         np.testing.assert_allclose(np.asarray(single[k]), paper_runs[k][1], rtol=BATCH_RTOL[k], atol=1e-5, err_msg=k)
 
 
-def test_nan_state_is_marked_diverged_not_raised(batch_rollout):
-    params = _stack([P.ControllerParams()] * 3)
-    scen = _stack([S.Scenario(obstacle_height=0.02),
-                   S.Scenario(obstacle_height=0.02, friction=float("nan")),  # poisons the solver
-                   S.Scenario(obstacle_height=0.0)])
-    out = jax.tree.map(np.asarray, batch_rollout(params, scen))
-    assert out["diverged"][1] and out["cause"][1] == Mt.Cause.DIVERGED and not out["survived"][1]
-    assert not out["diverged"][0] and not out["diverged"][2]  # neighbours unaffected
+def test_nan_state_is_marked_diverged_not_raised(runs):
+    assert runs["diverged"][POISONED] and runs["cause"][POISONED] == Mt.Cause.DIVERGED
+    assert not runs["survived"][POISONED]
+    assert not runs["diverged"][:POISONED].any()  # the rest of the batch is unaffected
 
 
 def test_grad_wrt_damping_is_finite_on_short_horizon(mx, idx, tables):
@@ -134,24 +126,20 @@ def test_damper_diagnostics(paper_runs):
     assert abs(paper_runs["domega_td_total_y"][2]) > 1.0  # the ~4 rad/s pitch Δω the damper meets
 
 
-def test_fallen_rollout_is_frozen_at_the_fall(batch_rollout):
+def test_fallen_rollout_is_frozen_at_the_fall(runs):
     """A fall ends the rollout: the state and every cost integrand are held from the fall on (the
     scan keeps its length), end-of-run metrics are NaN (not applicable), nothing diverges."""
-    params = _stack([P.ControllerParams()] * 3)
-    # too weak: falls after the impact (on the heavier Webots body; the default authors' body,
-    # lighter, already falls before touchdown at 2 N m)
-    scen = _stack([S.Scenario(obstacle_height=0.02, torque_limit=2.0, body_model=WEBOTS),
-                   S.Scenario(obstacle_height=0.02), S.Scenario(obstacle_height=0.0)])
-    out = jax.tree.map(np.asarray, batch_rollout(params, scen))
-    assert out["fallen"][0] and not out["diverged"][0] and out["t_td"][0] < out["t_fall"][0] < 2.5
-    assert np.isnan(out["final_com_speed"][0]) and np.isnan(out["final_dcm_margin"][0])
-    assert np.isfinite(out["final_com_speed"][1]) and np.isfinite(out["final_dcm_margin"][1])
+    k = WEAK  # too weak (2 N m): falls after the impact
+    assert runs["fallen"][k] and not runs["diverged"][k] and runs["t_td"][k] < runs["t_fall"][k] < 2.5
+    assert np.isnan(runs["final_com_speed"][k]) and np.isnan(runs["final_dcm_margin"][k])
+    assert np.isfinite(runs["final_com_speed"][[FLAT, PAPER]]).all()
+    assert np.isfinite(runs["final_dcm_margin"][[FLAT, PAPER]]).all()
     # |l_C|² integrated only while upright: bounded by its peak over [t_td, t_fall] (+ one step)
-    bound = out["peak_lC"][0] ** 2 * (out["t_fall"][0] - out["t_td"][0] + 1e-3)
-    assert 0 < out["cost_lC_post"][0] <= bound
-    for k, v in out.items():
-        if v.dtype.kind == "f" and not k.startswith("final_") and k != "t_fall":
-            assert np.all(np.isfinite(v)), k
+    bound = runs["peak_lC"][k] ** 2 * (runs["t_fall"][k] - runs["t_td"][k] + 1e-3)
+    assert 0 < runs["cost_lC_post"][k] <= bound
+    for name, v in runs.items():
+        if v.dtype.kind == "f" and not name.startswith("final_") and name != "t_fall":
+            assert np.all(np.isfinite(v[[FLAT, PAPER, WEAK]])), name
 
 
 NOMINAL_TOL = 1e-7  # same operations, compiled separately: at most float32 rounding of O(1) values

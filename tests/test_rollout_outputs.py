@@ -1,9 +1,9 @@
 """RolloutSpec.outputs: the survival rollout gives the full rollout's survival, fall, touchdown
 and impact metrics bitwise, and nothing else (absent metrics are absent and say so).
 
-Three compiled batched rollouts (4 scenarios x 1.5 s: flat, obstacle without and with the damper,
-a torque-limited robot that falls after the impact; full, survival, survival stepping the held
-fallen state) shared by the tests of this module.
+The shared batch of tests/paper_batch.py (5 scenarios x 2.5 s: flat, obstacle without and with
+the damper, a torque-limited robot that falls after the impact, a NaN friction) under three
+specs: full (test_rollout's compiled call), survival, and survival stepping the held fallen state.
 """
 
 from __future__ import annotations
@@ -12,38 +12,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from paper_batch import HORIZON, POISONED
 
-from hoap2_mjx.controller import params as P
-from hoap2_mjx.controller import schedule as Sch
-from hoap2_mjx.plant import bodies as B
-from hoap2_mjx.plant import scenario as S
 from hoap2_mjx.sim import metrics as Mt
 from hoap2_mjx.sim import rollout as R
 
-HORIZON = 1500  # steps of 1 ms: touchdown at ~0.76-0.79 s, the survivors settled by 1.5 s
-SCENARIOS = ((Sch.paper_flat, S.Scenario(obstacle_height=0.0)),
-             (Sch.paper_obstacle_nodamping, S.Scenario(obstacle_height=0.02)),
-             (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02)),
-             (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02, torque_limit=2.0,
-                                              body_model=float(B.code("webots")))))  # falls after touchdown
-
-
-def _stack(items):
-    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *items)
-
 
 @pytest.fixture(scope="module")
-def both(mx, idx, tables):
-    params = _stack([P.ControllerParams(schedule=s()) for s, _ in SCENARIOS])
-    scen = _stack([sc for _, sc in SCENARIOS])
-    out = {}
+def both(paper_batch):
     specs = {o: R.RolloutSpec(horizon=HORIZON, outputs=o) for o in Mt.OUTPUTS}
     # the fallen state itself stepped (and discarded) instead of the safe one
     specs["survival_held"] = R.RolloutSpec(horizon=HORIZON, outputs="survival", safe_after_fall=False)
-    for name, spec in specs.items():
-        f = jax.jit(jax.vmap(lambda p, sc: R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0]))
-        out[name] = jax.tree.map(np.asarray, f(params, scen))
-    return out
+    return {name: paper_batch(spec) for name, spec in specs.items()}
 
 
 def test_safe_state_after_a_fall_changes_no_metric(both):
@@ -76,7 +56,7 @@ def test_survival_metrics_equal_the_full_rollouts_bitwise(both):
     6596.158 N, between the two, XLA summing the contact forces differently when the CoP and
     the diagnostics read them too; survival reads those forces only through thresholds.)"""
     surv, full = both["survival"], both["full"]
-    assert surv["survived"].any() and surv["fallen"].any() and surv["touched"].all()
+    assert surv["survived"].any() and surv["fallen"].any() and surv["touched"][:POISONED].all()
     assert np.isfinite(surv["t_fall"]).sum() == surv["fallen"].sum()
     for k in Mt.SURVIVAL_METRICS:
         np.testing.assert_array_equal(surv[k], full[k], err_msg=k)

@@ -1,4 +1,5 @@
-"""Sweeps: validation, one compiled function for all chunks, interrupt + resume, NaN cells."""
+"""Sweeps: validation, one compiled function for all chunks, interrupt + resume, NaN cells, the
+batch axis sharded over host devices."""
 
 from __future__ import annotations
 
@@ -216,6 +217,43 @@ def test_torque_limit_axis_compiles_once_and_limits_each_cell(tiny, tmp_path):
     assert float(ds["tau_peak_legs"].sel(schedule="paper", torque_limit=np.inf)) > 1.0
     eng = sweep.Engine.get(tiny.base.joints)
     assert eng.batched(sweep.chunk_spec(tiny, eng, "full"))._cache_size() == 1
+
+
+# The sweep's batch axis sharded over 2 forced host devices (a subprocess: the device count is
+# fixed at JAX's start) against this process's single device. The sweep has the torque-limit
+# test's chunk size, duration and outputs, so the single-device reference reuses that test's
+# compiled chunk function here; only the sharded program compiles anew.
+SHARD = {"name": "shard", "base": "paper_obstacle", "chunk_size": 2, "duration": 0.3,
+         "axes": {"scenario.obstacle_height": {"values": [0.0, 0.01, 0.02, 0.03]}},
+         "schedules": {"no_damping": {"preset": "paper_obstacle_nodamping"}, "paper": {"preset": "paper_obstacle"}}}
+SHARD_SCRIPT = """
+import json, sys
+import jax
+from hoap2_mjx.jobs import sweep
+sw = sweep.parse_sweep(json.loads(sys.argv[2]), "shard.toml")
+ds = sweep.open_results(sweep.run_sweep(sw, sys.argv[1], progress=False, outputs="full").parent)
+print(json.dumps({"devices": jax.local_device_count(), "peak_lC_pre": ds["peak_lC_pre"].values.tolist(),
+                  "dcm_err": ds["cost_dcm_err"].values.tolist()}))
+"""
+
+
+def test_two_host_devices_match_one(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, str(tmp_path / "two"), json.dumps(SHARD)], env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    two = json.loads(out.stdout.strip().splitlines()[-1])
+    one = sweep.open_results(sweep.run_sweep(sweep.parse_sweep(SHARD, "shard.toml"), tmp_path / "one",
+                                             progress=False, outputs="full").parent)
+    assert two["devices"] == 2
+    np.testing.assert_allclose(two["peak_lC_pre"], one["peak_lC_pre"].values, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(two["dcm_err"], one["cost_dcm_err"].values, rtol=1e-4, atol=1e-9)
 
 
 def test_fidelity_study_runs_variants_in_one_compilation_and_matches_simulate(tiny, tmp_path):
