@@ -1,12 +1,12 @@
 """Schedule tuning: gradient vs finite differences, NaN-gradient skipping, checkpoint/resume,
-the tuned schedule as a run config, config validation; the forward split (issue 13) against the
-full tape, the zeroth-order / blended estimators against central differences, model selection
+the tuned schedule as a run config, config validation; the forward split and truncation against
+the derivative over the whole horizon, the zeroth-order / blended estimators against central differences, model selection
 that never reads the test split, the fall-time penalty, the race's interval.
 
 The rollouts here go through three compiled functions: `tune.value_and_grad_fn(spec)` of the
 test config (reverse mode with remat, 1 scenario, 600 steps, untaped before 0.25 s, a truncation
-cut at 0.52 s; the finite differences evaluate the loss with it too), the same with the full tape
-(the identity test) and one forward `case_losses_fn` (the zeroth-order test). An early step
+cut at 0.52 s; the finite differences evaluate the loss with it too), one forward
+`case_losses_fn` (the zeroth-order test) and its forward-mode derivative (the split's identity). An early step
 (t_start = 0.3 s, CoM pre-shift from t = 0) puts the obstacle impact (detected at ≈ 0.56 s) and
 the whole 30 ms damper window inside the 0.6 s horizon; the earliest possible touchdown is
 t_start + arm_time = 0.32 s, so the untaped prefix and the cut at 0.52 s precede everything the
@@ -254,9 +254,15 @@ def test_packaged_tune_configs_load_from_any_folder(tmp_path, monkeypatch):
 # --- issue 13: forward split, estimators, selection, fall penalty -------------------------------
 # The forward split runs the first grad_from steps on stop_gradient(params): exact when nothing
 # differentiated acts before (the tuned fields act only after the latched touchdown, which cannot
-# come before t_start + arm_time = 0.32 s here), so the split gradient equals the full-tape one
-# up to float32 summation order. SPLIT_REL_TOL bounds that (measured: see the test's print).
-SPLIT_REL_TOL = 1e-4
+# come before t_start + arm_time = 0.32 s here), and so is the truncation cut at 0.52 s. So the
+# split, truncated reverse-mode gradient equals the derivative of the loss of the whole untaped,
+# uncut horizon, here taken in forward mode (jax.jvp, one tangent per coordinate) through the
+# forward function the zeroth-order test compiles anyway (a second reverse-mode compile of the
+# full tape cost ~150 s on 2 cores, the jvp ~100 s). The two are separate compilations of the
+# same float32 arithmetic: measured loss 0.0961959 vs 0.0961918 (4e-5 relative) and
+# |dg| / |g| = 1.7e-4; the tolerances leave 5x margin. A missing or doubled term is O(1).
+SPLIT_LOSS_RTOL = 2e-4
+SPLIT_REL_TOL = 1e-3
 # Zeroth order with P = d orthonormal directions scaled to norm sqrt(d) and sigma = FD_STEP / sqrt(d)
 # is, by algebra, the vector of central differences at h = FD_STEP along those directions:
 # g_ZO . q_p = fd_p exactly (float32 losses, float64 sums). ZO_IDENTITY_TOL is float32 round-off.
@@ -271,19 +277,34 @@ def split_point(cfg, ctx):
     return u, float(loss), {n: float(v) for n, v in g.items()}
 
 
-def test_forward_split_gradient_equals_the_full_tape(cfg, ctx, split_point):
-    """grad_from / window in the training spec; the full tape (grad_from = 0, window = 0: the
-    pre-issue-13 gradient) gives the same loss and gradient at the same point."""
-    spec = ctx.spec
-    assert spec.grad_from == 250 and spec.window == 270  # 0.25 s untaped, one cut at 0.52 s
+def test_forward_split_gradient_equals_the_full_horizon_derivative(cfg, ctx, split_point):
+    """grad_from / window in the training spec (0.25 s untaped, one cut at 0.52 s) change nothing:
+    the split gradient equals the forward-mode derivative of the loss over the whole horizon,
+    with no stop_gradient anywhere (grad_from = 0, window = 0)."""
+    from hoap2_mjx.jobs.tune.train import forward_context
+
+    assert ctx.spec.grad_from == 250 and ctx.spec.window == 270
+    fctx = forward_context(cfg, ctx)
+    assert fctx.spec.grad_from == 0 and fctx.spec.window == 0  # the whole horizon, no cut
     u, loss, g = split_point
-    full = dataclasses.replace(ctx, spec=dataclasses.replace(spec, grad_from=0, window=0))
-    (loss0, _), g0 = value_and_grad_fn(full.spec)(u, training_set(cfg), full)
-    g0 = {n: float(v) for n, v in g0.items()}
+    names = list(cfg.params.names)
+    fn = case_losses_fn(fctx.spec)
+    batch = training_set(cfg)
+    u11 = {n: jnp.full((1, 1), u[n], jnp.float32) for n in names}  # (λ = 1, N = 1)
+
+    @jax.jit
+    def coordinate_derivatives(u11):
+        def along(e):
+            tangent = {n: jnp.full((1, 1), e[j]) for j, n in enumerate(names)}
+            return jax.jvp(lambda v: fn(v, batch, fctx)["loss"][0, 0], (u11,), (tangent,))
+        return jax.vmap(along)(jnp.eye(len(names), dtype=jnp.float32))
+
+    losses, g0 = coordinate_derivatives(u11)
+    g0 = {n: float(v) for n, v in zip(names, g0)}
     norm = math.sqrt(sum(v * v for v in g0.values()))
     diff = math.sqrt(sum((g[n] - g0[n]) ** 2 for n in g0))
-    print(f"split vs full tape: loss {loss:.9g} / {float(loss0):.9g}, |dg| / |g| = {diff / norm:.2e}")
-    assert loss == pytest.approx(float(loss0), rel=1e-6)
+    print(f"split vs whole horizon: loss {loss:.9g} / {float(losses[0]):.9g}, |dg| / |g| = {diff / norm:.2e}")
+    assert loss == pytest.approx(float(losses[0]), rel=SPLIT_LOSS_RTOL)
     assert norm > 0 and diff / norm < SPLIT_REL_TOL, (g, g0)
 
 
