@@ -83,15 +83,20 @@ LONGEST_FIRST = ("test_tune", "test_rollout", "nb:03_tune_damper", "test_control
                  "test_controller_math", "nb:02_survival_maps", "nb:01_reproduce_paper", "test_dynamics")
 
 
-# modules that share compiled functions run as one unit (in one worker, one after the other)
-SHARED_UNITS = {"test_rollout_outputs": "test_rollout"}
+# units that share compiled functions run as one (in one worker, one after the other; its
+# notebooks last): test_rollout_outputs reads test_rollout's batch (tests/paper_batch.py), and
+# notebook 03's tiny run is the tune_smoke gradient test_rollout compiles (through JAX's
+# persistent compilation cache, when JAX_COMPILATION_CACHE_DIR is set, as .ci/run does)
+SHARED_UNITS = {"test_rollout_outputs": "test_rollout", "nb:03_tune_damper": "test_rollout"}
+
+
+def _is_notebook(item) -> bool:
+    return item.get_closest_marker("notebooks") is not None
 
 
 def _unit(item) -> str:
-    if item.get_closest_marker("notebooks"):  # a notebook execution: a kernel of its own
-        return f"nb:{item.callspec.id}"
-    module = item.module.__name__.rpartition(".")[2]
-    return SHARED_UNITS.get(module, module)
+    own = f"nb:{item.callspec.id}" if _is_notebook(item) else item.module.__name__.rpartition(".")[2]
+    return SHARED_UNITS.get(own, own)  # a notebook execution: a kernel of its own
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the xdist_group marks
@@ -99,4 +104,5 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         item.add_marker(pytest.mark.xdist_group(_unit(item)))
     rank = {u: i for i, u in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(_unit(item), len(rank)))  # stable: file order within a unit
+    # stable: file order within a unit, its notebooks last
+    items.sort(key=lambda item: (rank.get(_unit(item), len(rank)), _is_notebook(item)))

@@ -85,21 +85,25 @@ def test_nan_state_is_marked_diverged_not_raised(runs):
     assert not runs["diverged"][:POISONED].any()  # the rest of the batch is unaffected
 
 
-def test_grad_wrt_damping_is_finite_on_short_horizon(mx, idx, tables):
-    """Reverse mode with remat through the paper's step up to the end of the damper window."""
-    spec = R.RolloutSpec(horizon=820, remat=True)
-    sched = dataclasses.replace(Sch.paper_obstacle(), tau=0.005)
-    sc = S.Scenario(obstacle_height=0.02)
+def test_tuning_gradient_through_the_impact_is_finite():
+    """Reverse mode (remat) through the default robot and controller over the impact and the
+    damper window: the tune objective of the packaged smoke run (configs/tune_smoke.toml: an
+    early step, touchdown at ~0.56 s inside the 0.6 s horizon) has a finite, nonzero gradient in
+    every case. It is notebook 03's tiny run: the same compiled function, which the notebook
+    (later in this unit, conftest.SHARED_UNITS) finds in the persistent compilation cache."""
+    from hoap2_mjx.jobs import tune as T
+    from hoap2_mjx.jobs.tune.objective import make_context, training_set, value_and_grad_fn
+    from hoap2_mjx.jobs.tune.train import init_state
 
-    def loss(D_omega):
-        p = P.ControllerParams(schedule=dataclasses.replace(sched, D_omega=D_omega))
-        m = R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0]
-        return m["cost_lC_post"] + m["cost_tilt"], m["touched"]
-
-    (val, touched), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(jnp.float32(100.0))
-    assert bool(touched)  # the impact and the damper window are inside the horizon
-    assert np.isfinite(val) and np.isfinite(g)
-    assert g != 0.0
+    cfg = T.load_tune_config("tune_smoke")
+    ctx = make_context(cfg)
+    (loss, aux), g = value_and_grad_fn(ctx.spec)(init_state(cfg).u, training_set(cfg), ctx)
+    assert np.isfinite(float(loss)) and int(aux["masked"]) == 0 and np.asarray(aux["case_ok"]).all()
+    assert float(aux["terms"]["lC_post"]) > 0  # |l_C|² integrated after the touchdown: both touched
+    for n in cfg.params.names:
+        assert np.isfinite(float(g[n])), n
+        assert np.all(np.isfinite(np.asarray(aux["case_grads"][n]))), n
+    assert float(g["D_omega"]) != 0.0 and np.all(np.asarray(aux["case_grads"]["D_omega"]) != 0.0)
 
 
 # one control tick: the window [t_td + δ, t_td + δ + Δ) is counted in whole steps of 1 ms
