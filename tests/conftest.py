@@ -74,13 +74,15 @@ def paper_batch(mx, idx, tables):
 # --- two workers (pytest-xdist: `-n 2 --dist loadgroup` in pyproject's addopts) -----------------
 # The suite is compile-bound and XLA compiles on one core, so CI's 2 cores run two test
 # processes. A unit of work is one module (its module-scoped compiled fixtures are built once,
-# in one worker) or one notebook execution (a kernel of its own). Units start longest first
-# (cold durations measured on a 2-core machine, 2026-12-16: tune ~570 s, rollout ~450 s,
-# notebook 03 ~360 s, ...) so that both workers finish together; the rest keep file order.
-# Measured (2-core machine, empty compilation cache): 2,514 s in one process, 1,541 s in two.
+# in one worker) or one notebook execution (a kernel of its own), or several of them that share
+# compiled functions (SHARED_UNITS). Units start longest first so that both workers finish
+# together; the rest keep file order. Durations in the suite (2-core machine, empty compilation
+# cache, 2026-12-17, before the units were shared): tune ~680 s, rollout ~330 s + its outputs
+# ~240 s, notebook 03 ~350 s, sweep ~290 s + sharding ~130 s, controller ~150 s, welded ~100 s.
 # `pytest -n 0` (or `-p no:xdist`) runs everything in this process, in file order.
-LONGEST_FIRST = ("test_tune", "test_rollout", "nb:03_tune_damper", "test_controller", "test_sweep",
-                 "test_controller_math", "nb:02_survival_maps", "nb:01_reproduce_paper", "test_dynamics")
+LONGEST_FIRST = ("test_rollout", "test_tune", "test_sweep", "test_controller", "test_welded",
+                 "test_controller_math", "test_dynamics", "nb:02_survival_maps", "nb:01_reproduce_paper",
+                 "test_bodies")
 
 
 # units that share compiled functions run as one (in one worker, one after the other; its

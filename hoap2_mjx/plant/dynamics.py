@@ -193,7 +193,7 @@ def centroidal(m: mjx.Model, d: mjx.Data, idx: ModelIndex | None = None,
     # (3, nv) Jacobians. The subtree sums are products with the constant 0/1 mask: one GEMM over
     # the batch, at HIGHEST precision off the CPU (a default-precision GPU dot may round its
     # inputs to TF32). Not masked multiply-reduces: XLA's CPU SPMD partitioner computed
-    # (sub[:, :, None, None] * P).sum(1) wrongly with one rollout per device (tests/test_sharding).
+    # (sub[:, :, None, None] * P).sum(1) wrongly with one rollout per device (tests/test_sweep.py::test_two_host_devices_match_one).
     sub = jnp.asarray(tables.ancestor[1:].T, dtype=r.dtype)  # (nv, nb): sub[j, i] = anc[i, j]
     first = mass_i[:, None] * r
     hp = solve_precision()
