@@ -286,9 +286,15 @@ def bench_cmd(batches, steps, solver, priority, outputs, joints, out_dir) -> Non
     res = bench.run_bench(batches, steps, log=click.echo,
                           opts=ControllerOptions(solver=solver, priority=priority), outputs=outputs,
                           joints=joints)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / "bench.json", res)
-    click.echo(f"device {res['provenance']['device']}; wrote {out_dir / 'bench.json'}")
+    _save_result(res, out_dir / "bench.json")
+
+
+def _save_result(res: dict, path: Path) -> None:
+    """A benchmark's result as JSON at `path`, echoing the device it ran on and the file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, res)
+    device = res.get("provenance", {}).get("device")
+    click.echo(f"device {device}; wrote {path}" if device else f"wrote {path}")
 
 
 @main.command("trace")
@@ -304,9 +310,7 @@ def trace_cmd(batch, steps, grad_batch, grad_steps, out_dir) -> None:
     from hoap2_mjx.jobs import gpu_trace
 
     res = gpu_trace.run_trace(batch, steps, grad_batch=grad_batch, grad_steps=grad_steps, log=click.echo)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / "gpu_trace.json", res)
-    click.echo(f"device {res['provenance']['device']}; wrote {out_dir / 'gpu_trace.json'}")
+    _save_result(res, out_dir / "gpu_trace.json")
 
 
 @main.command("profile")
@@ -319,9 +323,7 @@ def profile_cmd(batch, repeats, out_dir) -> None:
     from hoap2_mjx.jobs import stage_profile
 
     res = stage_profile.run_profile(batch, repeats, log=click.echo)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / "stage_profile.json", res)
-    click.echo(f"wrote {out_dir / 'stage_profile.json'}")
+    _save_result(res, out_dir / "stage_profile.json")
 
 
 # the tune subcommands (their own module)
