@@ -80,7 +80,7 @@ def paper_batch(mx, idx, tables):
 # cache, 2026-12-17, before the units were shared): tune ~680 s, rollout ~330 s + its outputs
 # ~240 s, notebook 03 ~350 s, sweep ~290 s + sharding ~130 s, controller ~150 s, welded ~100 s.
 # `pytest -n 0` (or `-p no:xdist`) runs everything in this process, in file order.
-LONGEST_FIRST = ("test_rollout", "test_tune", "test_sweep", "test_controller", "test_welded",
+LONGEST_FIRST = ("test_rollout", "test_tune", "test_sweep", "test_controller",
                  "test_controller_math", "test_dynamics", "nb:02_survival_maps", "nb:01_reproduce_paper",
                  "test_bodies")
 
@@ -88,8 +88,10 @@ LONGEST_FIRST = ("test_rollout", "test_tune", "test_sweep", "test_controller", "
 # units that share compiled functions run as one (in one worker, one after the other; its
 # notebooks last): test_rollout_outputs reads test_rollout's batch (tests/paper_batch.py), and
 # notebook 03's tiny run is the tune_smoke gradient test_rollout compiles (through JAX's
-# persistent compilation cache, when JAX_COMPILATION_CACHE_DIR is set, as .ci/run does)
-SHARED_UNITS = {"test_rollout_outputs": "test_rollout", "nb:03_tune_damper": "test_rollout"}
+# persistent compilation cache, when JAX_COMPILATION_CACHE_DIR is set, as .ci/run does);
+# test_welded's closed loop is test_sweep's full-output chunk function
+SHARED_UNITS = {"test_rollout_outputs": "test_rollout", "nb:03_tune_damper": "test_rollout",
+                "test_welded": "test_sweep"}
 
 
 def _is_notebook(item) -> bool:

@@ -171,22 +171,26 @@ def test_controller_tick_on_welded_is_the_held_tick_with_the_hold_met(held, weld
 
 
 def test_closed_loop_rollout_on_the_welded_engine():
-    """paper_obstacle with sim.joints = "welded", 200 steps (the CoM pre-shift), batch 1,
-    through the engine (Engine.get(cfg.joints)): finite, upright."""
+    """paper_obstacle with sim.joints = "welded", 300 steps (the CoM pre-shift), through the
+    engine (Engine.get(cfg.joints)) and the chunk evaluator, batch 2: finite, upright. The spec,
+    chunk size and fall criteria are test_sweep's full-output tiny sweep's, whose compiled
+    function this reuses (conftest.SHARED_UNITS: the same worker, after test_sweep)."""
+    from hoap2_mjx.sim import batch
+
     base = config.load_config("paper_obstacle").to_dict()
-    cfg = config.parse_config({**base, "sim": {**base["sim"], "joints": "welded", "duration": 0.2,
+    cfg = config.parse_config({**base, "sim": {**base["sim"], "joints": "welded", "duration": 0.3,
                                                "record_every": 1}})
     eng = Engine.get(cfg.joints)
     assert eng is Engine.get("welded") and eng is not Engine.get("held") and eng.idx.nv == 26
     spec = dataclasses.replace(cfg.spec(eng.dt), record_every=0)
-    assert spec.horizon == 200 and spec.joints == "welded"
-    met = jax.tree.map(np.asarray, eng.batched(spec)(stack([cfg.params]), stack([cfg.scenario]), cfg.fall))
-    assert not met["fallen"][0] and not met["diverged"][0]
+    assert spec.horizon == 300 and spec.joints == "welded" and spec.outputs == "full"
+    met = batch.evaluator(spec, cfg.fall, eng)(stack([cfg.params] * 2), stack([cfg.scenario] * 2))
+    assert not met["fallen"].any() and not met["diverged"].any()
     for k, v in met.items():
         if k != "t_fall" and v.dtype.kind == "f":  # t_fall: NaN while upright
             assert np.all(np.isfinite(v)), k
-    assert met["min_cop_margin"][0] > 0  # the CoP stayed inside the support polygon
-    assert met["final_dcm_margin"][0] > 0
+    assert (met["min_cop_margin"] > 0).all()  # the CoP stayed inside the support polygon
+    assert (met["final_dcm_margin"] > 0).all()
     # a held spec on the welded engine is refused before anything is traced
     with pytest.raises(ValueError, match="Engine.get"):
         eng.batched(dataclasses.replace(spec, joints="held"))
