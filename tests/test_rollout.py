@@ -7,8 +7,6 @@ friction), shared with test_rollout_outputs.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -70,13 +68,13 @@ def test_metrics_are_finite_and_consistent(paper_runs):
     assert np.all(np.isinf(paper_runs["t_fall"]) == ~paper_runs["fallen"])
 
 
-def test_batch_equals_single(mx, idx, tables, paper_runs):
+def test_batch_equals_single(mx, idx, tables, runs):
     """Batching changes nothing: the vmapped cell equals the single rollout."""
     spec = R.RolloutSpec(horizon=HORIZON)
     single = jax.jit(lambda p, sc: R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0])(
         P.ControllerParams(schedule=Sch.paper_obstacle_nodamping()), S.Scenario(obstacle_height=0.02))
     for k in ("survived", "t_td", "impact_speed", "peak_lC", "t_fall"):
-        np.testing.assert_allclose(np.asarray(single[k]), paper_runs[k][1], rtol=BATCH_RTOL[k], atol=1e-5, err_msg=k)
+        np.testing.assert_allclose(np.asarray(single[k]), runs[k][NO_DAMPING], rtol=BATCH_RTOL[k], atol=1e-5, err_msg=k)
 
 
 def test_nan_state_is_marked_diverged_not_raised(runs):
