@@ -9,7 +9,11 @@ their own.
 
 from __future__ import annotations
 
-import jax
+from hoap2_mjx.controller import params as P
+from hoap2_mjx.controller import schedule as Sch
+from hoap2_mjx.plant import bodies as B
+from hoap2_mjx.plant import scenario as S
+from hoap2_mjx.sim.engine import stack
 
 FLAT, NO_DAMPING, PAPER, WEAK, POISONED = range(5)  # the rows of `inputs`
 HORIZON = 2500  # steps of 1 ms: touchdown at ~0.76-0.79 s, the survivors settled by 2.5 s
@@ -20,20 +24,12 @@ def inputs():
     without and with the damper, a torque-limited Webots robot that falls after the impact (the
     default authors' body, lighter, already falls before touchdown at 2 N m), and the obstacle
     with a NaN friction that poisons the solver (diverges)."""
-    import jax.numpy as jnp
-
-    from hoap2_mjx.controller import params as P
-    from hoap2_mjx.controller import schedule as Sch
-    from hoap2_mjx.plant import bodies as B
-    from hoap2_mjx.plant import scenario as S
-
     rows = ((Sch.paper_flat, S.Scenario(obstacle_height=0.0)),
             (Sch.paper_obstacle_nodamping, S.Scenario(obstacle_height=0.02)),
             (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02)),
             (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02, torque_limit=2.0,
                                              body_model=float(B.code("webots")))),
             (Sch.paper_obstacle, S.Scenario(obstacle_height=0.02, friction=float("nan"))))
-    stack = lambda items: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *items)
     return stack([P.ControllerParams(schedule=s()) for s, _ in rows]), stack([sc for _, sc in rows])
 
 
