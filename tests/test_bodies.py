@@ -189,3 +189,45 @@ def test_controller_model_nominal_keeps_the_nominal_body(mx, idx, tables, stand_
     for a, b, name in zip(plant, nominal, ("I_C", "M_M", "qfrc_bias")):
         assert np.max(np.abs(a - b)) > 100 * F32_TOL, f"the plant's {name} should differ"
     assert S.controller_model(mx, mx, varied, idx, heel, "plant") is mx
+
+
+# physics.inertial_frames and the shared stand kinematics run the operations of mjx.kinematics
+# and mjx.com_pos on the same inputs: equal to float32 rounding (seen: bitwise)
+REBASE_TOL = 1e-7
+REBASED_FIELDS = ("qpos", "xpos", "xquat", "xmat", "xipos", "ximat", "site_xpos", "site_xmat",
+                  "subtree_com", "cinert", "cdof", "cvel", "cdof_dot")
+
+
+def test_stand_state_rebased_on_each_body_model_is_its_own_forward(mx, idx, stand_states):
+    """The rollout traces the kinematics tree walk once (rollout.stand_kinematics, on the
+    default body) and rebases it on the plant's body model and torso scale
+    (physics.inertial_frames + com_pos): the fields the plan and the start read equal each body
+    model's own kinematics + com_pos + com_vel at rest; and inertial_frames of a moving state
+    equals mjx.kinematics on that body model."""
+    from hoap2_mjx.plant import physics
+    from hoap2_mjx.sim import rollout as R
+
+    qp = jnp.asarray(stand_states[0][0], jnp.float32)
+
+    @jax.jit
+    def f(code, scale):
+        sc = dataclasses.replace(S.Scenario(), body_model=code, torso_mass_scale=scale)
+        plant = S.apply_scenario(mx, sc, idx, 0.1)
+        rebased = R.nominal_state(plant, idx, R.stand_kinematics(mx, idx))
+        d0 = mjx.make_data(plant).replace(qpos=jnp.asarray(idx.stand_qpos, jnp.float32))
+        own = mjx.com_vel(plant, mjx.com_pos(plant, mjx.kinematics(plant, d0)))
+        moving = mjx.kinematics(plant, mjx.make_data(plant).replace(qpos=qp))
+        other = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=qp))
+        return rebased, own, moving, physics.inertial_frames(plant, other)
+
+    for name in B.BODY_MODELS:
+        rebased, own, moving, frames = f(jnp.float32(B.code(name)), jnp.float32(1.3))
+        for field in REBASED_FIELDS:
+            np.testing.assert_allclose(np.asarray(getattr(rebased, field)), np.asarray(getattr(own, field)),
+                                       rtol=0, atol=REBASE_TOL, err_msg=f"{name}: {field}")
+        for field in ("xipos", "ximat"):
+            np.testing.assert_allclose(np.asarray(getattr(frames, field)), np.asarray(getattr(moving, field)),
+                                       rtol=0, atol=REBASE_TOL, err_msg=f"{name}: moving {field}")
+        # not vacuous: the rebased CoM (body model, torso x 1.3) is not the unedited model's
+        com_mx = np.asarray(R.nominal_state(mx, idx).subtree_com[1])
+        assert np.abs(np.asarray(rebased.subtree_com[1]) - com_mx).max() > 1e-4, name

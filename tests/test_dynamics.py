@@ -192,3 +192,36 @@ def test_angular_momentum_gradient_finite(mx, idx, tables, states):
 
     g = jax.jit(jax.grad(l_norm))(qp)
     assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
+
+
+# physics.fwd_acceleration is mjx.fwd_acceleration less the xfrc_applied term (0 here): the same
+# float32 sum in the same order, so equal to rounding (seen: bitwise); against MuJoCo C's float64
+# qacc_smooth, the float32 rounding of M⁻¹ f relative to |qacc_smooth| (seen: 1.4e-6)
+SAME_STAGE_RTOL = 1e-6
+QACC_C_RTOL = 2e-5
+
+
+def test_fwd_acceleration_without_xfrc_matches_mjx_and_mujoco_c(mj_model, mx, idx, states):
+    from hoap2_mjx.plant import physics
+
+    qpos, qvel, _ = states
+    ctrl = np.random.default_rng(1).uniform(-1, 1, (len(qpos), mj_model.nu))
+
+    def stages(qp, qv, u):
+        d = mjx.make_data(mx).replace(qpos=qp, qvel=qv, ctrl=u)
+        return mjx.fwd_actuation(mx, mjx.fwd_velocity(mx, mjx.fwd_position(mx, d)))
+
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    d = jax.jit(jax.vmap(stages))(f32(qpos), f32(qvel), f32(ctrl))
+    ours = jax.jit(jax.vmap(lambda d: physics.fwd_acceleration(mx, d)))(d)
+    theirs = jax.jit(jax.vmap(lambda d: mjx.fwd_acceleration(mx, d)))(d)
+    for field in ("qfrc_smooth", "qacc_smooth"):
+        a, b = np.asarray(getattr(ours, field)), np.asarray(getattr(theirs, field))
+        np.testing.assert_allclose(a, b, rtol=SAME_STAGE_RTOL, atol=SAME_STAGE_RTOL * np.abs(b).max(),
+                                   err_msg=field)
+    for k in range(len(qpos)):
+        dc = mujoco.MjData(mj_model)
+        dc.qpos[:], dc.qvel[:], dc.ctrl[:] = qpos[k], qvel[k], ctrl[k]
+        mujoco.mj_forward(mj_model, dc)
+        err = np.linalg.norm(np.asarray(ours.qacc_smooth[k]) - dc.qacc_smooth)
+        assert err <= QACC_C_RTOL * np.linalg.norm(dc.qacc_smooth), (k, err)

@@ -13,6 +13,7 @@ def test_stage_of_takes_the_innermost_known_scope_and_marks_the_backward_pass():
     assert gpu_trace.stage_of("jit(f)/while/body/fwd_position/vmap(wbc_centroidal)/dot") == "wbc_centroidal"
     assert gpu_trace.stage_of("jit(f)/transpose(jvp(wbc_priority_solve))/mul") == "bwd:wbc_priority_solve"
     assert gpu_trace.stage_of("jit(f)/while/body/reduce_sum") == "other"
+    assert gpu_trace.stage_of("jit(f)/while/body/rollout_detector/add") == "rollout_detector"
     assert gpu_trace.stage_of("jit(f)/mywbc_solve/add") == "other"  # whole words only
 
 

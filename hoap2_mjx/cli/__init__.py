@@ -262,10 +262,18 @@ def render_cmd(sweep_dir: Path, select, out_path, camera) -> None:
     click.echo(f"wrote {path}")
 
 
+# the benchmarks' joint structure: the run default (config.run.DEFAULT_RUN_JOINTS) unless asked
+_joints_option = click.option(
+    "--joints", type=click.Choice(["welded", "held"]), default="welded", show_default=True,
+    help="Joint structure (sim.joints): the authors' 20 joints or the MJCF's 25.")
+
+
 @main.command("bench")
-@click.option("--batch", "batches", type=int, multiple=True, default=(64,), show_default=True,
+@click.option("--batch", "batches", type=click.IntRange(min=1), multiple=True, default=(64,), show_default=True,
               help="Batch sizes (repeatable), e.g. --batch 1024 --batch 8192.")
-@click.option("--steps", type=int, default=200, show_default=True, help="Steps per timed call.")
+@click.option("--steps", type=click.IntRange(min=1), default=200, show_default=True, help="Steps per timed call.")
+@click.option("--repeats", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Timed rounds (bare and closed loops in turn; best of each).")
 @click.option("--solver", type=click.Choice(["gauss_jordan", "unrolled", "xla"]), default="gauss_jordan", show_default=True,
               help="Cholesky of the controller's small solves (options.solver).")
 @click.option("--priority", type=click.Choice(["hierarchical", "stacked"]), default="hierarchical",
@@ -274,16 +282,15 @@ def render_cmd(sweep_dir: Path, select, out_path, camera) -> None:
               default=("full",), show_default=True,
               help="Rollout outputs to time (repeatable), each beside the same bare step: "
                    "--outputs full --outputs survival.")
-@click.option("--joints", type=click.Choice(["welded", "held"]), default="welded", show_default=True,
-              help="Joint structure (sim.joints): the authors' 20 joints or the MJCF's 25.")
+@_joints_option
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
-def bench_cmd(batches, steps, solver, priority, outputs, joints, out_dir) -> None:
+def bench_cmd(batches, steps, repeats, solver, priority, outputs, joints, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
 
-    res = bench.run_bench(batches, steps, log=click.echo,
+    res = bench.run_bench(batches, steps, repeats, log=click.echo,
                           opts=ControllerOptions(solver=solver, priority=priority), outputs=outputs,
                           joints=joints)
     _save_result(res, out_dir / "bench.json")
@@ -298,18 +305,22 @@ def _save_result(res: dict, path: Path) -> None:
 
 
 @main.command("trace")
-@click.option("--batch", type=int, default=8192, show_default=True, help="Rollouts per traced call.")
-@click.option("--steps", type=int, default=50, show_default=True, help="Steps per traced call.")
+@click.option("--batch", type=click.IntRange(min=1), default=8192, show_default=True, help="Rollouts per traced call.")
+@click.option("--steps", type=click.IntRange(min=1), default=50, show_default=True, help="Steps per traced call.")
 @click.option("--grad-batch", type=int, default=0, show_default=True,
               help="> 0: also trace one reverse pass of a schedule gradient over this many rollouts.")
 @click.option("--grad-steps", type=int, default=50, show_default=True)
+@click.option("--outputs", type=click.Choice(["survival", "full"]), default="survival", show_default=True,
+              help="Rollout outputs of the traced forward rollout (survival: what sweeps run).")
+@_joints_option
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/trace"), show_default=True)
-def trace_cmd(batch, steps, grad_batch, grad_steps, out_dir) -> None:
+def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, out_dir) -> None:
     """Device time per stage of a closed-loop step from a profiler trace; gpu_trace.json."""
     from hoap2_mjx.jobs import gpu_trace
 
-    res = gpu_trace.run_trace(batch, steps, grad_batch=grad_batch, grad_steps=grad_steps, log=click.echo)
+    res = gpu_trace.run_trace(batch, steps, grad_batch=grad_batch, grad_steps=grad_steps,
+                              outputs=outputs, joints=joints, log=click.echo)
     _save_result(res, out_dir / "gpu_trace.json")
 
 

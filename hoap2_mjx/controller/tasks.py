@@ -195,11 +195,11 @@ def prioritized_levels(
         raise ValueError(f"gate_mode must be 'rows' or 'blend', got {gate_mode!r}")
     n = jnp.asarray(tasks[0][0]).shape[1]
     dtype = jnp.result_type(*[jnp.asarray(t[0]) for t in tasks])
-    b_ndim = jnp.ndim(tasks[0][1])
-    if x is None:
-        cols = () if b_ndim == 1 else (jnp.shape(tasks[0][1])[1],)
-        x = jnp.zeros((n, *cols), dtype)
-    N = jnp.eye(n, dtype=dtype) if N is None else jnp.asarray(N)
+    # x is None while x_{k−1} = 0 and N is None while N_{k−1} = I (a fresh stack's first
+    # level): J x, J N and N (Aᵀy) are then skipped, not formed with a zero vector or an
+    # identity matrix (the same values, exactly)
+    x = None if x is None else jnp.asarray(x)
+    N = None if N is None else jnp.asarray(N)
     for task in tasks:
         J, b, g = task[:3]
         J = jnp.asarray(J)
@@ -207,8 +207,8 @@ def prioritized_levels(
         # optional 4th element: this level's own lam_rel (a task of weak authority, e.g.
         # the RAA through light arms, is damped more so that it never asks for huge motions)
         lam_sq = task_damping_sq(J, task[3] if len(task) > 3 else lam_rel, lam_abs)
-        r = b - _mm(J, x)
-        A = _mm(J, N)
+        r = b if x is None else b - _mm(J, x)
+        A = J if N is None else _mm(J, N)
         if gate_mode == "rows":
             A = g * A
             r = g * r
@@ -220,10 +220,16 @@ def prioritized_levels(
         # A⁺r and A⁺A share one factorisation of AAᵀ + λ²I (one solve for [r, A]).
         y = _refined_solve(A, lam_sq, jnp.concatenate([R, A], axis=1), refine, solver)
         # Left re-projection by N_{k−1} (a no-op in exact arithmetic, see module docstring).
-        dx = _mm(N, _mm(A.T, y[:, :k]))
-        x = x + w * (dx[:, 0] if r.ndim == 1 else dx)
-        N = N - w * _mm(N, _mm(A.T, y[:, k:]))
+        dx = _project(N, _mm(A.T, y[:, :k]))
+        dx = w * (dx[:, 0] if r.ndim == 1 else dx)
+        x = dx if x is None else x + dx
+        N = (jnp.eye(n, dtype=dtype) if N is None else N) - w * _project(N, _mm(A.T, y[:, k:]))
     return x, N
+
+
+def _project(N: Array | None, X: Array) -> Array:
+    """N X, with N = None standing for the identity (X itself, no product)."""
+    return X if N is None else _mm(N, X)
 
 
 def prioritized_solve(

@@ -2,8 +2,9 @@
 
 Both run the same model, contacts and solver settings in the same process, batch-vmapped
 inside a `lax.scan`; the bare step applies a joint PD (a few flops) so that it is a standing
-robot, not a free fall. Reports steps/s (= batch × steps / wall time, after compilation),
-compile times, the ratio closed-loop / bare, and peak device memory when the backend has it.
+robot, not a free fall. Reports steps/s (= batch × steps / wall time, after compilation; the
+bare and closed-loop calls timed in turn, best of `repeats` rounds each), compile times, the
+ratio closed-loop / bare, and peak device memory when the backend has it.
 The controller options (solver, priority, ...) are an argument and are recorded in the result.
 `outputs` (RolloutSpec.outputs, repeatable) times each closed loop beside the same bare step: one
 row per (batch, outputs), each with its ratio to that bare step.
@@ -73,28 +74,52 @@ def closed_loop_fn(eng: Engine, steps: int, opts: ControllerOptions = Controller
     return lambda p, sc: f(p, sc, FallCriteria())["survived"]
 
 
-def run_bench(batch_sizes=(64,), steps=200, repeats=2, log=print,
+def first_call_s(f, *args) -> float:
+    """Wall time of the first (compiling) call of a jitted f, blocked on."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*args))
+    return time.perf_counter() - t0
+
+
+def interleaved_best(calls: dict, repeats: int) -> dict:
+    """Best wall time of each compiled call over `repeats` rounds, the calls taken in turn in
+    every round (bare, closed, bare, closed, ...): a machine whose speed drifts (a shared CPU,
+    a GPU's clocks) slows every candidate of a round alike, so their ratio holds."""
+    best = dict.fromkeys(calls, np.inf)
+    for _ in range(repeats):
+        for name, (f, args) in calls.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
+
+
+def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
               opts: ControllerOptions = ControllerOptions(), outputs=("full",),
               joints: str = DEFAULT_RUN_JOINTS) -> dict:
+    """One row per (batch, outputs). Every call is compiled first; then the bare step and the
+    closed loops are timed in turn, `repeats` rounds, best of each (`interleaved_best`)."""
     eng = Engine.get(joints)  # the run default's joint structure unless asked otherwise
     rows = []
     for B in batch_sizes:
         qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (B, 1))
-        bare = bare_step_fn(eng, steps)
-        c_bare, t_bare = time_after_compile(bare, qpos, repeats=repeats)
         params = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), ControllerParams())
         scen = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), Scenario())
+        calls = {"bare": (bare_step_fn(eng, steps), (qpos,))}
+        calls |= {out: (closed_loop_fn(eng, steps, opts, out), (params, scen)) for out in outputs}
+        first = {name: first_call_s(f, *args) for name, (f, args) in calls.items()}
+        best = interleaved_best(calls, repeats)
+        compile_s = {name: first[name] - best[name] for name in calls}
         for out in outputs:
-            closed = closed_loop_fn(eng, steps, opts, out)
-            c_cl, t_cl = time_after_compile(closed, params, scen, repeats=repeats)
-            row = {"batch": B, "steps": steps, "outputs": out,
-                   "bare_steps_per_s": B * steps / t_bare, "closed_loop_steps_per_s": B * steps / t_cl,
-                   "ratio_closed_over_bare": t_bare / t_cl,
-                   "compile_bare_s": c_bare, "compile_closed_loop_s": c_cl,
+            row = {"batch": B, "steps": steps, "outputs": out, "repeats": repeats,
+                   "bare_steps_per_s": B * steps / best["bare"],
+                   "closed_loop_steps_per_s": B * steps / best[out],
+                   "ratio_closed_over_bare": best["bare"] / best[out],
+                   "compile_bare_s": compile_s["bare"], "compile_closed_loop_s": compile_s[out],
                    "peak_device_bytes": _peak_memory()}
             rows.append(row)
             log(f"batch {B:6d} {out:>8}: closed loop {row['closed_loop_steps_per_s']:12,.0f} steps/s   "
                 f"bare {row['bare_steps_per_s']:12,.0f} steps/s   ratio {row['ratio_closed_over_bare']:.2f}   "
                 f"compile {row['compile_closed_loop_s']:.1f}/{row['compile_bare_s']:.1f} s")
     return {"rows": rows, "options": plain(opts), "outputs": list(outputs), "joints": joints,
-            "nv": int(eng.mj_model.nv), "provenance": provenance()}
+            "repeats": repeats, "nv": int(eng.mj_model.nv), "provenance": provenance()}

@@ -4,11 +4,12 @@
 The compiled rollout is run under `jax.profiler.trace`; every device kernel (GPU) or thunk
 (CPU) in the trace names the HLO instruction it executes (`hlo_op`). The optimised HLO of the
 same executable gives each instruction its `op_name` metadata, which carries the JAX named
-scopes: the controller's `wbc_<stage>` scopes (controller.wbc) and MJX's own (fwd_position,
-fwd_velocity, fwd_actuation, fwd_acceleration, solve, euler). A kernel is charged to the
+scopes: the controller's `wbc_<stage>` scopes (controller.wbc), the rollout's bookkeeping
+`rollout_<stage>` (sim.rollout) and MJX's own (fwd_position, fwd_velocity, fwd_actuation,
+fwd_acceleration, euler; solve, as the rollout names mjx.solve). A kernel is charged to the
 innermost stage named in its op_name (a fusion: the most common stage of the instructions
-it fuses); ops outside every scope (detector, metrics, costs, the scan
-itself) are "other". Backward-pass ops (op_name with transpose(...)) get a "bwd:" prefix.
+it fuses); ops outside every scope (the full outputs' metrics and costs, the scan itself)
+are "other". Backward-pass ops (op_name with transpose(...)) get a "bwd:" prefix.
 
 Reported per stage: device time per step (summed kernel durations / (batch-steps) ), share
 of the device time, and kernels launched per step. The gap between the trace's wall time and
@@ -29,6 +30,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.plant.scenario import Scenario
 from hoap2_mjx.sim.engine import Engine, provenance
@@ -37,7 +39,7 @@ from hoap2_mjx.sim.rollout import RolloutSpec, rollout
 
 # innermost named scope wins; MJX's forward stages, then ours (order is irrelevant: the last
 # match in an op_name is the innermost)
-STAGE_RE = re.compile(r"\b(wbc_[a-z_]+|fwd_position|fwd_velocity|fwd_actuation|fwd_acceleration|"
+STAGE_RE = re.compile(r"\b(wbc_[a-z_]+|rollout_[a-z_]+|fwd_position|fwd_velocity|fwd_actuation|fwd_acceleration|"
                       r"solve|euler)\b")
 _INSTR_RE = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$")
 _COMP_RE = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s+\(.*\)\s*->.*\{\s*$")
@@ -183,20 +185,26 @@ def trace_compiled(fn, args, steps: int, label: str, log=print) -> dict:
 
 
 def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = ControllerOptions(),
-              grad_batch: int = 0, grad_steps: int = 50, log=print) -> dict:
+              grad_batch: int = 0, grad_steps: int = 50, outputs: str = "survival",
+              joints: str = DEFAULT_RUN_JOINTS, log=print) -> dict:
     """Trace the closed-loop rollout (batch × steps, the paper's schedule at a window state is
     not needed: every tick runs every stage under vmap) and, with grad_batch > 0, one reverse
-    pass of a schedule gradient through grad_steps steps (remat, as the tuner runs it)."""
-    eng = Engine.get()
-    spec = RolloutSpec(horizon=steps, opts=opts)
+    pass of a schedule gradient through grad_steps steps (remat, as the tuner runs it).
+    outputs: the forward rollout's `RolloutSpec.outputs` (the gradient needs "full": its costs);
+    joints: the joint structure (the run default unless asked)."""
+    eng = Engine.get(joints)
+    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=joints)
     prm = jax.tree.map(lambda x: jnp.full((batch,), x, jnp.float32), ControllerParams())
     sc = jax.tree.map(lambda x: jnp.full((batch,), x, jnp.float32), Scenario())
     fall = FallCriteria()
-    f = jax.jit(lambda p, s: eng.batched(spec)(p, s, fall)["survived"])
-    out = {"options": str(opts), "batch": batch, "provenance": provenance(),
+    # every metric out (as a sweep keeps them): returning one would let XLA drop the others'
+    # per-step work from the inlined rollout, and the trace would not be of what runs
+    f = jax.jit(lambda p, s: eng.batched(spec)(p, s, fall))
+    out = {"options": str(opts), "batch": batch, "outputs": outputs, "joints": joints,
+           "provenance": provenance(),
            "forward": trace_compiled(f, (prm, sc), steps * batch, "forward", log)}
     if grad_batch:
-        gspec = RolloutSpec(horizon=grad_steps, opts=opts, remat=True)
+        gspec = RolloutSpec(horizon=grad_steps, opts=opts, remat=True, joints=joints)
         gp = jax.tree.map(lambda x: jnp.full((grad_batch,), x, jnp.float32), ControllerParams())
         gs = jax.tree.map(lambda x: jnp.full((grad_batch,), x, jnp.float32), Scenario())
 

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from hoap2_mjx.fields import documented
-from hoap2_mjx.plant import bodies
+from hoap2_mjx.plant import bodies, physics
 from hoap2_mjx.plant.model import ModelIndex
 
 OBSTACLE_HALF_HEIGHT = 0.05  # m; the box is 0.1 m tall, only its top face matters
@@ -198,11 +198,12 @@ def controller_model(mx: mjx.Model, plant: mjx.Model, scenario: Scenario, idx: M
 
 
 def inertial_state(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """`d` with the stages that depend on the inertials redone on model `m`: kinematics (body
-    COM frames xipos / ximat come from body_ipos / body_iquat), subtree COMs and c-frame
-    inertias (com_pos), the joint-space inertia qM (crb, armature included), c-frame
-    velocities (com_vel), bias forces (rne): everything the controller reads."""
-    return mjx.rne(m, mjx.com_vel(m, mjx.crb(m, mjx.com_pos(m, mjx.kinematics(m, d)))))
+    """`d` (a state of a model with m's kinematic tree: another body model) with the stages that
+    depend on the inertials redone on model `m`: the body COM frames xipos / ximat
+    (physics.inertial_frames: the body frames are the same), subtree COMs and c-frame inertias
+    (com_pos), the joint-space inertia qM (crb, armature included), c-frame velocities
+    (com_vel), bias forces (rne): everything the controller reads."""
+    return mjx.rne(m, mjx.com_vel(m, mjx.crb(m, mjx.com_pos(m, physics.inertial_frames(m, d)))))
 
 
 def apply_scenario_mj(m, scenario: Scenario, idx: ModelIndex, landing_heel_x: float):

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from hoap2_mjx.plant import contacts, dynamics
+from hoap2_mjx.plant import contacts, dynamics, physics
 from hoap2_mjx.sim import diagnostics, metrics, support, touchdown
 from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.controller import schedule, wbc
@@ -153,19 +153,29 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
     return summarize(mx, idx, tables, final, fall, plan, params, scenario, spec.outputs), signals
 
 
-def nominal_state(mx: mjx.Model, idx: ModelIndex) -> mjx.Data:
-    """The `stand` keyframe at rest, t = 0, through the stages the plan and the start read:
-    kinematics, CoM positions and velocities (sites, xquat, centroidal; `summarize` does the
-    same). qvel = qacc_warmstart = 0, as `mjx.forward` leaves them; its collision, constraint
-    and solve stages are not traced."""
-    return kinematic_state(mx, jnp.asarray(idx.stand_qpos, mx.opt.timestep.dtype), None)
+def stand_kinematics(mx: mjx.Model, idx: ModelIndex) -> mjx.Data:
+    """`mjx.kinematics` of the `stand` keyframe at rest, t = 0: body frames, joint axes, sites.
+    The same on every body model (physics.inertial_frames) and independent of every traced
+    input: XLA folds it to a constant; `nominal_state` rebases it on each model."""
+    d = mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, mx.opt.timestep.dtype))
+    return mjx.kinematics(mx, d)
 
 
-def kinematic_state(mx: mjx.Model, qpos: Array, qvel: Array | None) -> mjx.Data:
-    """mjx.Data at (qpos, qvel) (qvel None: zero) through kinematics, com_pos and com_vel only:
-    everything `centroidal`, the sole sites and the plan read, no collision/constraint/solve."""
-    d = mjx.make_data(mx).replace(qpos=qpos)
-    d = d if qvel is None else d.replace(qvel=qvel)
+def nominal_state(m: mjx.Model, idx: ModelIndex, kin: mjx.Data | None = None) -> mjx.Data:
+    """The `stand` keyframe at rest, t = 0, on model m, through the stages the plan and the
+    start read: kinematics (`kin`, the stand kinematics of any body model of m's joint
+    structure; None: m's own), m's inertial frames and CoM stages (com_pos; sites, xquat,
+    centroidal). qvel = qacc_warmstart = 0, as `mjx.forward` leaves them, and so cvel =
+    cdof_dot = 0: `mjx.com_vel` would compute those zeros, make_data already holds them. Its
+    collision, constraint and solve stages are not traced."""
+    kin = stand_kinematics(m, idx) if kin is None else kin
+    return mjx.com_pos(m, physics.inertial_frames(m, kin))
+
+
+def kinematic_state(mx: mjx.Model, qpos: Array, qvel: Array) -> mjx.Data:
+    """mjx.Data at (qpos, qvel) through kinematics, com_pos and com_vel only: everything
+    `centroidal` and the sole sites read, no collision/constraint/solve (`summarize`)."""
+    d = mjx.make_data(mx).replace(qpos=qpos, qvel=qvel)
     return mjx.com_vel(mx, mjx.com_pos(mx, mjx.kinematics(mx, d)))
 
 
@@ -205,10 +215,11 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         mx = mx.replace(opt=mx.opt.replace(iterations=spec.iterations))
     # the obstacle sits at the nominal landing heel (kinematic: the same for every body model);
     # the plan is the controller's, computed on its model (the plant's body, or the nominal one)
-    heel = wbc.landing_heel_x(nominal_state(mx, idx), idx, params.step)
+    kin = stand_kinematics(mx, idx)  # one tree walk for the heel and the plan (a constant)
+    heel = wbc.landing_heel_x(kin, idx, params.step)
     plant = scen.apply_scenario(mx, scenario, idx, heel)
     ctrl = scen.controller_model(mx, plant, scenario, idx, heel, spec.opts.controller_model)
-    d_nom = nominal_state(ctrl, idx)
+    d_nom = nominal_state(ctrl, idx, kin)
     plan = wbc.make_plan(ctrl, d_nom, idx, params, tables)
     template = mjx.make_data(plant)
     torso_z0 = d_nom.xpos[idx.torso_body, 2]
@@ -236,24 +247,28 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         cmd = wbc.control(ctrl, d_ctrl, idx, tables, params, plan, det.touched, det.t_td, spec.opts,
                           touchdown.impact_speed(det))
         d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
-        d1 = mjx.fwd_acceleration(plant, d1)
-        d1 = mjx.solve(plant, d1)
+        d1 = physics.fwd_acceleration(plant, d1)  # mjx's stage less its xfrc_applied Jacobians (0)
+        with jax.named_scope("solve"):  # the name mjx.forward gives it (jobs/gpu_trace stages)
+            d1 = mjx.solve(plant, d1)
         d2 = mjx.euler(plant, d1)
-        cf = contacts.contact_forces(plant, d1, idx, cmd.feet.pos)
-        det_new = touchdown.update_detector(det, params, d2.time, dt, cf, idx, cmd.feet.twist[RIGHT, :3])
+        # named scopes "rollout_<stage>": the per-step bookkeeping, apart in jobs/gpu_trace
+        with jax.named_scope("rollout_detector"):
+            cf = contacts.contact_forces(plant, d1, idx, cmd.feet.pos)
+            det_new = touchdown.update_detector(det, params, d2.time, dt, cf, idx, cmd.feet.twist[RIGHT, :3])
 
-        # fall check on the state at the start of this step; divergence on the step's result
-        ok = jnp.all(jnp.isfinite(d2.qpos)) & jnp.all(jnp.isfinite(d2.qvel))
-        finite = ok & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-        site = d.site_xpos[idx.fall_site]
-        ground = scen.ground_height(scenario, plan.landing_heel_x, site[:, :2])
-        clear = site[:, 2] - ground - jnp.asarray(idx.fall_radius, dtype)
-        torso_z = d.xpos[idx.torso_body, 2]
-        cause = metrics.fall_cause(fall, torso_z, torso_z0, d.xmat[idx.torso_body, 2, 2], clear,
-                                   carry.acc.flight_time, finite)
-        acc = metrics.update_acc(
-            carry.acc, fall, t=d.time, dt=dt, cause_now=cause, touched=det.touched > 0.5,
-            foot_force=cf.foot_force, l_C_norm=jnp.linalg.norm(cmd.cent.l_C))
+        with jax.named_scope("rollout_fall"):
+            # fall check on the state at the start of this step; divergence on the step's result
+            ok = jnp.all(jnp.isfinite(d2.qpos)) & jnp.all(jnp.isfinite(d2.qvel))
+            finite = ok & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+            site = d.site_xpos[idx.fall_site]
+            ground = scen.ground_height(scenario, plan.landing_heel_x, site[:, :2])
+            clear = site[:, 2] - ground - jnp.asarray(idx.fall_radius, dtype)
+            torso_z = d.xpos[idx.torso_body, 2]
+            cause = metrics.fall_cause(fall, torso_z, torso_z0, d.xmat[idx.torso_body, 2, 2], clear,
+                                       carry.acc.flight_time, finite)
+            acc = metrics.update_acc(
+                carry.acc, fall, t=d.time, dt=dt, cause_now=cause, touched=det.touched > 0.5,
+                foot_force=cf.foot_force, l_C_norm=jnp.linalg.norm(cmd.cent.l_C))
 
         # The rollout ends at a fall (or divergence): from the step that detected it the state,
         # the detector and every cost integrand are frozen at their values there, so nothing
@@ -269,39 +284,40 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
             return new, None
 
         # outputs = "full": the CoP margin, the effort metrics, the diagnostics, the costs
-        loaded = cf.foot_force > fall.unloaded_force
-        cop = contacts.cop_on_plane(cf.force, cf.pos)
-        pts = support.support_points(cmd.feet.pos, cmd.feet.R, half, loaded)
-        margin = support.hull_margin(cop, pts)
-        theta = d.qpos[idx.joint_qadr]
-        facc = metrics.update_full_acc(
-            carry.full, fall, alive=~carry.acc.fallen, t=d.time, touched=det.touched > 0.5,
-            t_td=det.t_td, foot_force=cf.foot_force, cop_margin=margin,
-            sat_frac=jnp.mean(jnp.abs(cmd.tau_raw) > tau_lim),
-            joint_speed=jnp.max(jnp.abs(d.qvel[idx.joint_dadr])),
-            range_violation=jnp.any((theta < jr[:, 0]) | (theta > jr[:, 1])),
-            swing_slip=jnp.where((det.touched > 0.5) & loaded[RIGHT],
-                                 jnp.linalg.norm(cmd.feet.twist[RIGHT, :2]), 0.0))
-        # the schedule's damper window [t_td + δ, t_td + δ + Δ), also when the damper is off, so
-        # that a run without the damper is measured over the same interval
-        in_window = schedule.damper_window(params.schedule, d.time, det.t_td, 0.0) > 0.5
-        diag = diagnostics.update_diag(
-            carry.diag, alive=alive, touched=det.touched > 0.5, in_window=in_window, dt=dt, cmd=cmd,
-            dtheta=d.qvel[idx.joint_dadr], cf=cf, dom_masks=dom_masks, motor_masks=motor_masks)
-        terms = metrics.smooth_terms(
-            fall, torso_z=torso_z, torso_z0=torso_z0, torso_Rzz=d.xmat[idx.torso_body, 2, 2],
-            touched=det.touched, l_C=cmd.cent.l_C, dcm_err=cmd.r_X - cmd.r_X_des,
-            cop_margin=margin, loaded=jnp.any(loaded), tau_raw=cmd.tau_raw,
-            tau_lim=tau_lim,
-            arm_dev=(theta - plan.theta0)[idx.arm_joints])
-        integrate = finite & (~carry.acc.fallen | spec.after_fall)
-        cost = {k: carry.cost[k] + dt * jnp.where(integrate, v, 0.0) for k, v in terms.items()}
-        # one terminal penalty at the fall: (T − t*)/T, t* the interpolated crossing time
-        fall_m = metrics.fall_margins(fall, torso_z=torso_z, torso_z0=torso_z0,
-                                      torso_Rzz=d.xmat[idx.torso_body, 2, 2], site_clear=clear)
-        new_fall = acc.fallen & ~carry.acc.fallen & (not spec.after_fall)
-        t_star = metrics.fall_time(acc.cause, carry.margin, fall_m, d.time, dt)
-        cost["fall"] = carry.cost["fall"] + jnp.where(new_fall, metrics.fall_penalty(t_star, t_end), 0.0)
+        with jax.named_scope("rollout_full"):
+            loaded = cf.foot_force > fall.unloaded_force
+            cop = contacts.cop_on_plane(cf.force, cf.pos)
+            pts = support.support_points(cmd.feet.pos, cmd.feet.R, half, loaded)
+            margin = support.hull_margin(cop, pts)
+            theta = d.qpos[idx.joint_qadr]
+            facc = metrics.update_full_acc(
+                carry.full, fall, alive=~carry.acc.fallen, t=d.time, touched=det.touched > 0.5,
+                t_td=det.t_td, foot_force=cf.foot_force, cop_margin=margin,
+                sat_frac=jnp.mean(jnp.abs(cmd.tau_raw) > tau_lim),
+                joint_speed=jnp.max(jnp.abs(d.qvel[idx.joint_dadr])),
+                range_violation=jnp.any((theta < jr[:, 0]) | (theta > jr[:, 1])),
+                swing_slip=jnp.where((det.touched > 0.5) & loaded[RIGHT],
+                                     jnp.linalg.norm(cmd.feet.twist[RIGHT, :2]), 0.0))
+            # the schedule's damper window [t_td + δ, t_td + δ + Δ), also when the damper is off, so
+            # that a run without the damper is measured over the same interval
+            in_window = schedule.damper_window(params.schedule, d.time, det.t_td, 0.0) > 0.5
+            diag = diagnostics.update_diag(
+                carry.diag, alive=alive, touched=det.touched > 0.5, in_window=in_window, dt=dt, cmd=cmd,
+                dtheta=d.qvel[idx.joint_dadr], cf=cf, dom_masks=dom_masks, motor_masks=motor_masks)
+            terms = metrics.smooth_terms(
+                fall, torso_z=torso_z, torso_z0=torso_z0, torso_Rzz=d.xmat[idx.torso_body, 2, 2],
+                touched=det.touched, l_C=cmd.cent.l_C, dcm_err=cmd.r_X - cmd.r_X_des,
+                cop_margin=margin, loaded=jnp.any(loaded), tau_raw=cmd.tau_raw,
+                tau_lim=tau_lim,
+                arm_dev=(theta - plan.theta0)[idx.arm_joints])
+            integrate = finite & (~carry.acc.fallen | spec.after_fall)
+            cost = {k: carry.cost[k] + dt * jnp.where(integrate, v, 0.0) for k, v in terms.items()}
+            # one terminal penalty at the fall: (T − t*)/T, t* the interpolated crossing time
+            fall_m = metrics.fall_margins(fall, torso_z=torso_z, torso_z0=torso_z0,
+                                          torso_Rzz=d.xmat[idx.torso_body, 2, 2], site_clear=clear)
+            new_fall = acc.fallen & ~carry.acc.fallen & (not spec.after_fall)
+            t_star = metrics.fall_time(acc.cause, carry.margin, fall_m, d.time, dt)
+            cost["fall"] = carry.cost["fall"] + jnp.where(new_fall, metrics.fall_penalty(t_star, t_end), 0.0)
         new = dataclasses.replace(new, full=facc, diag=diag, margin=fall_m, cost=cost)
         sig = _signals(d, cmd, cf, det, cop) if spec.record_every else None
         return new, sig
