@@ -22,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from hoap2_mjx.plant import dynamics, mixed
+from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
+from hoap2_mjx.plant import dynamics, mixed, physics
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller import wbc
 from hoap2_mjx.jobs.bench import time_after_compile
@@ -30,7 +31,7 @@ from hoap2_mjx.sim.engine import Engine, provenance
 
 
 def run_profile(batch: int = 8192, repeats: int = 5, variants=None, log=print) -> dict:
-    eng = Engine.get()
+    eng = Engine.get(DEFAULT_RUN_JOINTS)  # the run default's joint structure, as bench and trace
     mx, idx, tables = eng.mx, eng.idx, eng.tables
     rng = np.random.default_rng(0)
     qpos = np.tile(idx.stand_qpos, (batch, 1)).astype(np.float32)
@@ -82,7 +83,7 @@ def _feet_mixed(mx, d, idx, tables):
 
 def _tick(mx, d, idx, tables, prm, plan, touched, t_td, opts):
     cmd = wbc.control(mx, d, idx, tables, prm, plan, touched, t_td, opts)
-    d1 = mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, d.replace(ctrl=cmd.tau)))
+    d1 = physics.fwd_acceleration(mx, mjx.fwd_actuation(mx, d.replace(ctrl=cmd.tau)))  # as the rollout
     return mjx.euler(mx, mjx.solve(mx, d1)).qpos[2]
 
 
