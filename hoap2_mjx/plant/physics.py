@@ -11,8 +11,9 @@ writes `xfrc_applied`), so it calls this stage instead:
     qacc_smooth = M⁻¹ qfrc_smooth          (the factor of `mjx.factor_m`)
 
 the same sum in the same order without the zero term: the same values as `mjx.fwd_acceleration`
-where xfrc_applied = 0 (tests/test_dynamics.py). On the CPU (batch 64, 25 joints) the skipped
-Jacobians were about 15 % of a closed-loop tick (docs/performance.md).
+where xfrc_applied = 0 (tests/test_dynamics.py). On a 2-core CPU (batch 64) the skipped
+Jacobians were 16 % of a closed-loop tick's busy time, and the closed loop runs 1.04–1.08×
+faster without them (docs/performance.md).
 
 `inertial_frames`: a body model (plant.bodies) and the torso scale change the inertials only
 (body_ipos, body_iquat, masses, inertias; not body_pos, body_quat or the joints), so the body
