@@ -231,3 +231,17 @@ def test_stand_state_rebased_on_each_body_model_is_its_own_forward(mx, idx, stan
         # not vacuous: the rebased CoM (body model, torso x 1.3) is not the unedited model's
         com_mx = np.asarray(R.nominal_state(mx, idx).subtree_com[1])
         assert np.abs(np.asarray(rebased.subtree_com[1]) - com_mx).max() > 1e-4, name
+
+
+def test_rebasing_a_state_of_another_joint_structure_is_refused(mx, idx):
+    """The stand kinematics of the 25-joint model cannot be rebased on the 20-joint one: a named
+    ValueError, not a shape error inside JAX."""
+    from hoap2_mjx.plant import physics
+    from hoap2_mjx.sim import rollout as R
+
+    welded = model.put(model.load("welded"))
+    kin = R.stand_kinematics(mx, idx)
+    with pytest.raises(ValueError, match="same joint structure"):
+        R.nominal_state(welded, idx, kin)
+    with pytest.raises(ValueError, match="bodies"):
+        physics.inertial_frames(welded, kin.replace(xpos=kin.xpos[:-1], xquat=kin.xquat[:-1]))

@@ -49,5 +49,8 @@ def fwd_acceleration(m: mjx.Model, d: mjx.Data) -> mjx.Data:
 def inertial_frames(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """`d` (after `mjx.kinematics` on a model of m's kinematic tree) with the inertial frames
     xipos, ximat of m's body_ipos, body_iquat: `mjx.kinematics(m, d)` without the tree walk."""
+    if d.xpos.shape[-2] != m.nbody:
+        raise ValueError(f"inertial_frames: the state has {d.xpos.shape[-2]} bodies, the model {m.nbody} "
+                         "(a state of another joint structure?)")
     xipos, ximat = jax.vmap(local_to_global)(d.xpos, d.xquat, m.body_ipos, m.body_iquat)
     return d.replace(xipos=xipos, ximat=ximat)

@@ -169,6 +169,9 @@ def nominal_state(m: mjx.Model, idx: ModelIndex, kin: mjx.Data | None = None) ->
     cdof_dot = 0: `mjx.com_vel` would compute those zeros, make_data already holds them. Its
     collision, constraint and solve stages are not traced."""
     kin = stand_kinematics(m, idx) if kin is None else kin
+    if kin.qpos.shape[-1] != m.nq:
+        raise ValueError(f"nominal_state: stand kinematics of nq={kin.qpos.shape[-1]}, model nq={m.nq}: "
+                         "use the kinematics of a model with the same joint structure")
     return mjx.com_pos(m, physics.inertial_frames(m, kin))
 
 
