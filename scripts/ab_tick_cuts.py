@@ -26,10 +26,8 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from hoap2_mjx.controller import tasks
-from hoap2_mjx.controller.params import ControllerParams
 from hoap2_mjx.jobs import bench
 from hoap2_mjx.plant import physics
-from hoap2_mjx.plant.scenario import Scenario
 from hoap2_mjx.sim import rollout
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.sim.metrics import FallCriteria
@@ -59,8 +57,7 @@ def main() -> None:
     eng = Engine.get("welded")
     spec = rollout.RolloutSpec(horizon=a.steps, outputs=a.outputs, joints="welded")
     B = a.batch
-    params = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), ControllerParams())
-    scen = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), Scenario())
+    params, scen = bench.default_batch(B)
     qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (B, 1))
     calls = {"bare": (bench.bare_step_fn(eng, a.steps), (qpos,))}
     first = {"bare": bench.first_call_s(calls["bare"][0], qpos)}
@@ -68,6 +65,7 @@ def main() -> None:
         saved = [(mod, attr, getattr(mod, attr)) for mod, attr, _ in (undo[k] for k in undone)]
         for mod, attr, new in (undo[k] for k in undone):
             setattr(mod, attr, new)
+        # a fresh jit (Engine.batched caches one per spec): it traces with this variant's swaps
         f = jax.jit(jax.vmap(lambda p, sc: rollout.rollout(eng.mx, eng.idx, eng.tables, p, sc,
                                                            FallCriteria(), spec)[0]))
         first[name] = bench.first_call_s(f, params, scen)  # traced now, with the swaps in place

@@ -32,6 +32,7 @@ import click
 from hoap2_mjx.outputs import render  # noqa: I001  (first: sets MUJOCO_GL)
 from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.cli.exits import EXIT_BAD_INPUT, EXIT_RENDER_UNAVAILABLE, config_error  # noqa: F401
+from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
 from hoap2_mjx.plant import model as model_lib
 
 _LABELS = {
@@ -262,10 +263,10 @@ def render_cmd(sweep_dir: Path, select, out_path, camera) -> None:
     click.echo(f"wrote {path}")
 
 
-# the benchmarks' joint structure: the run default (config.run.DEFAULT_RUN_JOINTS) unless asked
+# the benchmarks' joint structure: the run default unless asked
 _joints_option = click.option(
-    "--joints", type=click.Choice(["welded", "held"]), default="welded", show_default=True,
-    help="Joint structure (sim.joints): the authors' 20 joints or the MJCF's 25.")
+    "--joints", type=click.Choice(list(model_lib.JOINT_STRUCTURES)), default=DEFAULT_RUN_JOINTS,
+    show_default=True, help="Joint structure (sim.joints): the authors' 20 joints or the MJCF's 25.")
 
 
 @main.command("bench")

@@ -36,18 +36,11 @@ def _peak_memory():
         return None
 
 
-def time_after_compile(f, *args, repeats: int = 2) -> tuple[float, float]:
-    """(compile s, best run s) of a jitted f: the first call minus a run, then the best of
-    `repeats` calls (host-side timer; every call is blocked on)."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(*args))
-    first = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t0)
-    return first - best, best
+def default_batch(batch: int) -> tuple[ControllerParams, Scenario]:
+    """The default controller parameters and scenario, each leaf repeated `batch` times (float32):
+    the inputs of a batched rollout whose every row is the paper's obstacle step."""
+    rows = lambda tree: jax.tree.map(lambda x: jnp.full((batch,), x, jnp.float32), tree)
+    return rows(ControllerParams()), rows(Scenario())
 
 
 def bare_step_fn(eng: Engine, steps: int):
@@ -94,6 +87,13 @@ def interleaved_best(calls: dict, repeats: int) -> dict:
     return best
 
 
+def time_after_compile(f, *args, repeats: int = 2) -> tuple[float, float]:
+    """(compile s, best run s) of a jitted f: the first call minus the best of `repeats` calls."""
+    first = first_call_s(f, *args)
+    best = interleaved_best({"f": (f, args)}, repeats)["f"]
+    return first - best, best
+
+
 def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
               opts: ControllerOptions = ControllerOptions(), outputs=("full",),
               joints: str = DEFAULT_RUN_JOINTS) -> dict:
@@ -103,8 +103,7 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
     rows = []
     for B in batch_sizes:
         qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (B, 1))
-        params = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), ControllerParams())
-        scen = jax.tree.map(lambda x: jnp.full((B,), x, jnp.float32), Scenario())
+        params, scen = default_batch(B)
         calls = {"bare": (bare_step_fn(eng, steps), (qpos,))}
         calls |= {out: (closed_loop_fn(eng, steps, opts, out), (params, scen)) for out in outputs}
         first = {name: first_call_s(f, *args) for name, (f, args) in calls.items()}

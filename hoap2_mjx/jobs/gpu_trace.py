@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
-from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
-from hoap2_mjx.plant.scenario import Scenario
+from hoap2_mjx.controller.params import ControllerOptions
+from hoap2_mjx.jobs.bench import default_batch
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.sim.rollout import RolloutSpec, rollout
@@ -194,8 +194,7 @@ def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = Cont
     joints: the joint structure (the run default unless asked)."""
     eng = Engine.get(joints)
     spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=joints)
-    prm = jax.tree.map(lambda x: jnp.full((batch,), x, jnp.float32), ControllerParams())
-    sc = jax.tree.map(lambda x: jnp.full((batch,), x, jnp.float32), Scenario())
+    prm, sc = default_batch(batch)
     fall = FallCriteria()
     # every metric out (as a sweep keeps them): returning one would let XLA drop the others'
     # per-step work from the inlined rollout, and the trace would not be of what runs
@@ -205,8 +204,7 @@ def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = Cont
            "forward": trace_compiled(f, (prm, sc), steps * batch, "forward", log)}
     if grad_batch:
         gspec = RolloutSpec(horizon=grad_steps, opts=opts, remat=True, joints=joints)
-        gp = jax.tree.map(lambda x: jnp.full((grad_batch,), x, jnp.float32), ControllerParams())
-        gs = jax.tree.map(lambda x: jnp.full((grad_batch,), x, jnp.float32), Scenario())
+        gp, gs = default_batch(grad_batch)
 
         def loss(p, s):
             m = rollout(eng.mx, eng.idx, eng.tables, p, s, fall, gspec)[0]
