@@ -225,3 +225,67 @@ def test_fwd_acceleration_without_xfrc_matches_mjx_and_mujoco_c(mj_model, mx, id
         mujoco.mj_forward(mj_model, dc)
         err = np.linalg.norm(np.asarray(ours.qacc_smooth[k]) - dc.qacc_smooth)
         assert err <= QACC_C_RTOL * np.linalg.norm(dc.qacc_smooth), (k, err)
+
+
+# physics.solve is mjx.solve with its Newton iterations in MJX's scan-based loop: the same
+# operations in the same order, so its forward values equal mjx.solve's (seen: bitwise) at every
+# iteration count. Its reverse-mode derivative is checked against central differences of the same
+# float32 function: h = 1e-2 m/s on a contact acceleration of O(10-100) m/s² whose curvature in the
+# sole speed is small at this state (seen: rel. error 1.3e-3), so 2 % bounds rounding and curvature.
+SOLVE_SAME_ATOL = 1e-5  # relative to max |qacc| (seen: 0)
+SOLVE_FD_STEP = 1e-2
+SOLVE_FD_RTOL = 2e-2
+
+
+def _contact_states(mx, idx, n=6, seed=0):
+    """Stand poses pushed 0-5 mm into the floor, random joint offsets and velocities, the base
+    falling at 1 m/s: every sole sphere in contact, the solver far from its warm start."""
+    rng = np.random.default_rng(seed)
+    q = np.tile(idx.stand_qpos, (n, 1))
+    q[:, 2] -= 0.001 * np.arange(n)
+    q[:, 7:] += rng.normal(0, 0.05, (n, mx.nq - 7))
+    v = rng.normal(0, 1.0, (n, mx.nv))
+    v[:, 2] = -1.0
+    return jnp.asarray(q, jnp.float32), jnp.asarray(v, jnp.float32)
+
+
+def _pre_solve(mx, q, v):
+    from hoap2_mjx.plant import physics
+
+    d = mjx.make_data(mx).replace(qpos=q, qvel=v)
+    return physics.fwd_acceleration(mx, mjx.fwd_actuation(mx, mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))))
+
+
+def test_solve_equals_mjx_solve_and_converges(mx, idx):
+    from hoap2_mjx.plant import physics
+
+    q, v = _contact_states(mx, idx)
+    d = jax.jit(jax.vmap(lambda q, v: _pre_solve(mx, q, v)))(q, v)
+    acc = {}
+    for it in (1, 4, 10):
+        m = mx.replace(opt=mx.opt.replace(iterations=it))
+        ours = jax.jit(jax.vmap(lambda d: physics.solve(m, d)))(d)
+        theirs = jax.jit(jax.vmap(lambda d: mjx.solve(m, d)))(d)
+        for field in ("qacc", "qfrc_constraint"):
+            a, b = np.asarray(getattr(ours, field)), np.asarray(getattr(theirs, field))
+            np.testing.assert_allclose(a, b, rtol=0, atol=SOLVE_SAME_ATOL * np.abs(b).max(), err_msg=(it, field))
+        acc[it] = np.asarray(ours.qacc)
+    rel = lambda a: np.linalg.norm(a - acc[10], axis=1) / np.linalg.norm(acc[10], axis=1)
+    # the one-iteration solve is far from converged on some of these states, 4 iterations is not
+    assert rel(acc[1]).max() > 1e-2 and rel(acc[4]).max() < 1e-2, (rel(acc[1]), rel(acc[4]))
+
+
+def test_solve_reverse_mode_matches_finite_differences(mx, idx):
+    from hoap2_mjx.plant import physics
+
+    q, v = _contact_states(mx, idx, n=1)
+    m = mx.replace(opt=mx.opt.replace(iterations=4))
+    f = lambda vz: physics.solve(m, _pre_solve(mx, q[0], v[0].at[2].set(vz))).qacc[2]
+    g = float(jax.jit(jax.grad(f))(-1.0))
+    fj = jax.jit(f)
+    fd = (float(fj(-1.0 + SOLVE_FD_STEP)) - float(fj(-1.0 - SOLVE_FD_STEP))) / (2 * SOLVE_FD_STEP)
+    assert abs(g - fd) <= SOLVE_FD_RTOL * abs(fd), (g, fd)
+    # the reason physics.solve exists: MJX 3.17's own loop (lax.while_loop) has no reverse mode.
+    # If this stops raising, MJX differentiates its solve and physics.solve can go.
+    with pytest.raises(ValueError, match="while_loop"):
+        jax.grad(lambda vz: mjx.solve(m, _pre_solve(mx, q[0], v[0].at[2].set(vz))).qacc[2])(-1.0)

@@ -84,7 +84,7 @@ def _feet_mixed(mx, d, idx, tables):
 def _tick(mx, d, idx, tables, prm, plan, touched, t_td, opts):
     cmd = wbc.control(mx, d, idx, tables, prm, plan, touched, t_td, opts)
     d1 = physics.fwd_acceleration(mx, mjx.fwd_actuation(mx, d.replace(ctrl=cmd.tau)))  # as the rollout
-    return mjx.euler(mx, mjx.solve(mx, d1)).qpos[2]
+    return mjx.euler(mx, physics.solve(mx, d1)).qpos[2]
 
 
 if __name__ == "__main__":  # python -m hoap2_mjx.jobs.stage_profile [batch]  (or: hoap2-mjx profile)

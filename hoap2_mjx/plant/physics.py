@@ -1,5 +1,6 @@
 """MJX forward stages in the forms the closed loop runs them: `fwd_acceleration` without the
-zero Cartesian forces, and `inertial_frames`, the part of `mjx.kinematics` a body model changes.
+zero Cartesian forces, `solve`, the constraint solve with a loop that reverse mode can
+differentiate, and `inertial_frames`, the part of `mjx.kinematics` a body model changes.
 
 `fwd_acceleration`: MJX's stage of the same name adds the Cartesian forces `d.xfrc_applied` to
 `qfrc_applied` through one point Jacobian per body (`mjx.xfrc_accumulate`: nbody Jacobians, a
@@ -26,15 +27,41 @@ structure, and only the inertial frames xipos, ximat follow the model:
 traces the tree walk of `mjx.kinematics` once for the stand state and rebases its inertial
 frames on each model (sim.rollout.nominal_state, plant.scenario.inertial_state).
 
+`solve`: MJX's `mjx.solve` (Newton or CG on the convex constraint cost of MuJoCo, Todorov 2014)
+
+    qacc* = argmin_a  ½ (a − qacc_smooth)ᵀ M (a − qacc_smooth) + s(J a − aref)
+
+from the warm start, with the same line search, the same updates and the same stopping rule
+(at most `opt.iterations` iterations; stop when the rescaled cost improvement or gradient falls
+under `opt.tolerance`), but for `opt.iterations > 1` the iterations run in MJX's own scan-based
+loop (`_while_loop_scan`: a fixed-length `lax.scan` whose finished iterations are no-ops under
+`lax.cond`) instead of `lax.while_loop`, which reverse mode cannot differentiate
+(google-deepmind/mujoco#2259). Forward values are those of `mjx.solve` (tests/test_dynamics.py);
+reverse mode then differentiates the converged iterates, whose derivative converges to the
+implicit derivative of qacc* as the iterates converge. With `opt.iterations == 1` it is
+`mjx.solve` itself (one Newton step, no stopping test). Cost: the scan always makes
+`opt.iterations` passes; under vmap so does `lax.while_loop` (it runs until the slowest element
+of the batch is done, and float32 rarely meets the 1e-8 tolerance early), so a batched forward
+rollout pays the same.
+
 `solve_m` and `local_to_global` are MJX's private helpers (`solve_m`: dense Cholesky solve or
 sparse back-substitution, as the model's `opt.jacobian` decides); mujoco-mjx is pinned, and
-tests/test_dynamics.py and tests/test_bodies.py fail if they move.
+tests/test_dynamics.py and tests/test_bodies.py fail if they move. `solve` imports the private
+pieces of `mujoco.mjx._src.solver` (its `Context`, `_linesearch`, `_update_constraint`,
+`_update_gradient`, `_rescale`, `_while_loop_scan`) and repeats the ~30 lines of `solver.solve`
+that join them; tests/test_dynamics.py compares it with `mjx.solve` at several iteration counts
+and fails if MJX's solve changes under the pin.
 """
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
+import mujoco
 from mujoco import mjx
+from mujoco.mjx._src import math as mjx_math  # private: see the module docstring
+from mujoco.mjx._src import solver as mjx_solver  # private: see the module docstring
+from mujoco.mjx._src.types import DisableBit, SolverType
 from mujoco.mjx._src.smooth import solve_m  # private: see the module docstring
 from mujoco.mjx._src.support import local_to_global  # private: see the module docstring
 
@@ -54,3 +81,42 @@ def inertial_frames(m: mjx.Model, d: mjx.Data) -> mjx.Data:
                          "(a state of another joint structure?)")
     xipos, ximat = jax.vmap(local_to_global)(d.xpos, d.xquat, m.body_ipos, m.body_iquat)
     return d.replace(xipos=xipos, ximat=ximat)
+
+
+def solve(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """`mjx.solve` with a reverse-differentiable iteration loop (module docstring): qacc,
+    qfrc_constraint and efc_force of the constraint solve, at most m.opt.iterations iterations."""
+    if m.opt.iterations == 1:
+        return mjx.solve(m, d)
+    S = mjx_solver
+
+    def cond(ctx: S.Context) -> jax.Array:
+        improvement = S._rescale(m, d, ctx.prev_cost - ctx.cost)
+        gradient = S._rescale(m, d, mjx_math.norm(ctx.grad))
+        done = ctx.solver_niter >= m.opt.iterations
+        done |= improvement < m.opt.tolerance
+        done |= gradient < m.opt.tolerance
+        return ~done
+
+    def body(ctx: S.Context) -> S.Context:
+        ctx = S._linesearch(m, d, ctx)
+        prev_grad, prev_Mgrad = ctx.grad, ctx.Mgrad
+        ctx = S._update_constraint(m, d, ctx)
+        ctx = S._update_gradient(m, d, ctx)
+        if m.opt.solver == SolverType.NEWTON:
+            search = -ctx.Mgrad
+        else:  # conjugate gradient, Polak-Ribiere
+            beta = jnp.dot(ctx.grad, ctx.Mgrad - prev_Mgrad)
+            beta = jnp.maximum(0, beta / jnp.maximum(mujoco.mjMINVAL, jnp.dot(prev_grad, prev_Mgrad)))
+            search = -ctx.Mgrad + beta * ctx.search
+        return ctx.replace(search=search, solver_niter=ctx.solver_niter + 1)
+
+    qacc = d.qacc_smooth  # warm start: the better of qacc_warmstart and qacc_smooth
+    if not m.opt.disableflags & DisableBit.WARMSTART:
+        warm = S.Context.create(m, d.replace(qacc=d.qacc_warmstart), grad=False)
+        smth = S.Context.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
+        qacc = jnp.where(warm.cost < smth.cost, d.qacc_warmstart, d.qacc_smooth)
+    d = d.replace(qacc=qacc)
+    ctx = S._while_loop_scan(cond, body, S.Context.create(m, d), m.opt.iterations)
+    return d.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc,
+                           "_impl.efc_force": ctx.efc_force})

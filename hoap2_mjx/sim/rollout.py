@@ -60,6 +60,12 @@ class RolloutSpec:
     them from the metrics raises `metrics.MetricAbsent`. Its metrics equal the full rollout's
     bitwise (tests/test_rollout_outputs.py). Signals (record_every > 0) need "full".
 
+    cost_cuts: times c_k after the latched touchdown [s] at which the surrogate is also read
+    truncated (`tune diagnose`; outputs = "full"): the metric `cost_cut_<term>` is (K,), each
+    entry the term's time integral over t < H_k = t_td + c_k, and for the fall term the penalty
+    (H_k − t*)/H_k of a fall at t* < H_k: the loss of a rollout whose horizon were H_k, read from
+    one rollout (before touchdown t_td is schedule.NO_TOUCHDOWN, so every cut is open).
+
     safe_after_fall: once a rollout has fallen, the step is fed a safe state (the stand keyframe
     at rest) instead of the held fallen one and its result is discarded (the double-where
     pattern): the held state of a fall can step to NaN or inf, and a discarded NaN still reaches
@@ -80,6 +86,7 @@ class RolloutSpec:
     after_fall: bool = False
     outputs: str = "full"
     safe_after_fall: bool = True
+    cost_cuts: tuple = ()
 
     def __post_init__(self):
         check_joints(self.joints)
@@ -95,6 +102,8 @@ class RolloutSpec:
             raise ValueError(f"grad_from={self.grad_from} must be in [0, horizon={self.horizon})")
         if self.window < 0:
             raise ValueError(f"window={self.window} must be >= 0 (0 = no truncation)")
+        if self.cost_cuts and (self.outputs != "full" or any(c < 0 for c in self.cost_cuts)):
+            raise ValueError(f"cost_cuts={self.cost_cuts} must be times >= 0 after touchdown, with outputs='full'")
         if self.record_every and (self.grad_from or self.window):
             raise ValueError("grad_from / window apply to metrics-only rollouts (record_every = 0)")
 
@@ -113,6 +122,7 @@ class Carry:
     diag: DamperDiag | None
     margin: Array | None  # (3,) metrics.fall_margins of the last step's state (the fall-time crossing)
     cost: dict | None  # surrogate terms (metrics.COST_TERMS): time integrals held at a fall + fall penalty
+    cost_cut: dict | None = None  # the same, (K,) per term, truncated at t_td + spec.cost_cuts
 
 
 def _signals(d, cmd: wbc.Command, cf: contacts.ContactForces, det: Detector, cop: Array) -> dict:
@@ -205,8 +215,9 @@ def step_input(fallen: Array, state: tuple, safe: tuple) -> tuple:
 
 
 def _cut(carry: Carry) -> Carry:
-    """The carry with its state behind stop_gradient and the cost integrals unchanged."""
-    return dataclasses.replace(jax.lax.stop_gradient(carry), cost=carry.cost)
+    """The carry with its state behind stop_gradient and the cost integrals (also the truncated
+    ones) unchanged."""
+    return dataclasses.replace(jax.lax.stop_gradient(carry), cost=carry.cost, cost_cut=carry.cost_cut)
 
 
 def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start: Carry | None,
@@ -252,7 +263,7 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
         d1 = physics.fwd_acceleration(plant, d1)  # mjx's stage less its xfrc_applied Jacobians (0)
         with jax.named_scope("solve"):  # the name mjx.forward gives it (jobs/gpu_trace stages)
-            d1 = mjx.solve(plant, d1)
+            d1 = physics.solve(plant, d1)  # mjx.solve, its iterations in a loop reverse mode differentiates
         d2 = mjx.euler(plant, d1)
         # named scopes "rollout_<stage>": the per-step bookkeeping, apart in jobs/gpu_trace
         with jax.named_scope("rollout_detector"):
@@ -321,19 +332,29 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
             new_fall = acc.fallen & ~carry.acc.fallen & (not spec.after_fall)
             t_star = metrics.fall_time(acc.cause, carry.margin, fall_m, d.time, dt)
             cost["fall"] = carry.cost["fall"] + jnp.where(new_fall, metrics.fall_penalty(t_star, t_end), 0.0)
-        new = dataclasses.replace(new, full=facc, diag=diag, margin=fall_m, cost=cost)
+            cost_cut = None
+            if cuts is not None:  # the same integrals and penalty at the horizons H_k = t_td + c_k
+                h_k = det.t_td + cuts
+                open_k = d.time < h_k
+                cost_cut = {k: carry.cost_cut[k] + dt * jnp.where(integrate & open_k, v, 0.0)
+                            for k, v in terms.items()}
+                pen_k = jnp.where(t_star < h_k, metrics.fall_penalty(t_star, h_k), 0.0)
+                cost_cut["fall"] = carry.cost_cut["fall"] + jnp.where(new_fall, pen_k, 0.0)
+        new = dataclasses.replace(new, full=facc, diag=diag, margin=fall_m, cost=cost, cost_cut=cost_cut)
         sig = _signals(d, cmd, cf, det, cop) if spec.record_every else None
         return new, sig
 
     body = jax.checkpoint(step) if spec.remat else step
     t_end = spec.horizon * dt  # the rollout ends at T (it starts at t = 0)
+    cuts = jnp.asarray(spec.cost_cuts, dtype) if spec.cost_cuts else None
     carry0 = start if start is not None else Carry(
         qpos=d_nom.qpos, qvel=d_nom.qvel, qacc_warmstart=d_nom.qacc_warmstart,
         time=d_nom.time, det=touchdown.init_detector(dtype), acc=metrics.init_acc(dtype),
         full=metrics.init_full_acc(dtype) if full else None,
         diag=diagnostics.init_diag(dtype) if full else None,
         margin=jnp.ones(3, dtype) if full else None,
-        cost={k: jnp.zeros((), dtype) for k in metrics.COST_TERMS} if full else None)
+        cost={k: jnp.zeros((), dtype) for k in metrics.COST_TERMS} if full else None,
+        cost_cut={k: jnp.zeros(len(spec.cost_cuts), dtype) for k in metrics.COST_TERMS} if spec.cost_cuts else None)
     carry0 = _batched_like(carry0, (params, scenario))
     if spec.record_every:
         def outer(carry, _):
@@ -392,4 +413,6 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
             max_joint_speed=fa.max_joint_speed, range_violation_time=fa.range_violation_steps * mx.opt.timestep,
             max_swing_slip=fa.max_swing_slip, peak_impact_force=fa.peak_force,
             **{f"cost_{k}": v for k, v in final.cost.items()}, **diagnostics.diag_metrics(final.diag))
+        if final.cost_cut is not None:
+            out |= {f"cost_cut_{k}": v for k, v in final.cost_cut.items()}
     return metrics.Metrics(out, outputs)

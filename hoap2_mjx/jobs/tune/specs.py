@@ -1,6 +1,8 @@
 """Which rollouts tuning runs: the `RolloutSpec`s of the training, forward, validation and test
 (held-out) rollouts, built from a parsed `TuneConfig` (the config layer only parses and
-validates; what the tune job simulates with it is decided here)."""
+validates; what the tune job simulates with it is decided here). Every spec carries the base
+run config's static simulation settings (sim.iterations, sim.joints, [options]): training,
+validation and test simulate the same plant and solver."""
 
 from __future__ import annotations
 
@@ -13,7 +15,8 @@ def train_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
     """Reverse mode over the training horizon: remat on, no recorded signals, the untaped prefix
     (objective.grad_from) and truncation windows (objective.window)."""
     return RolloutSpec(horizon=cfg.horizon(dt), record_every=0, remat=True, opts=cfg.run.options,
-                       joints=cfg.run.joints, grad_from=cfg.grad_from_steps(dt), window=cfg.window_steps(dt))
+                       iterations=cfg.run.iterations, joints=cfg.run.joints,
+                       grad_from=cfg.grad_from_steps(dt), window=cfg.window_steps(dt))
 
 
 def forward_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
@@ -32,4 +35,5 @@ def validation_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
 
 
 def _forward(cfg: TuneConfig, horizon: int) -> RolloutSpec:
-    return RolloutSpec(horizon=horizon, record_every=0, remat=False, opts=cfg.run.options, joints=cfg.run.joints)
+    return RolloutSpec(horizon=horizon, record_every=0, remat=False, opts=cfg.run.options,
+                       iterations=cfg.run.iterations, joints=cfg.run.joints)
