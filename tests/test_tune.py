@@ -641,3 +641,17 @@ def test_race_warm_up_calls_each_compiled_function_once(cfg, monkeypatch):
     assert [c[0] for c in calls] == ["value_and_grad", "population", "evaluate", "evaluate"]
     assert calls[1][1] == (cfg.baseline.popsize, len(cfg.params.names))
     assert out["validation_base_survival"] == 0.5 and out["test_base_survival"] == 0.5
+
+
+def test_every_tuning_rollout_runs_the_base_configs_solver_iterations(cfg_path, tmp_path):
+    """sim.iterations of the base run config (here through [base_override.sim]) reaches the
+    training, forward, validation and test specs: tuning simulates the solver it was given."""
+    text = cfg_path.read_text().replace('[base_override.sim]\njoints = "held"',
+                                        '[base_override.sim]\njoints = "held"\niterations = 7')
+    assert "iterations = 7" in text
+    p = tmp_path / "iters.toml"
+    p.write_text(text)
+    cfg = T.load_tune_config(p)
+    assert cfg.run.iterations == 7
+    for build in (specs.train_spec, specs.forward_spec, specs.validation_spec, specs.heldout_spec):
+        assert build(cfg).iterations == 7, build.__name__
