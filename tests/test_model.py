@@ -8,6 +8,10 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from hoap2_mjx.config.run import RunConfig
+from hoap2_mjx.plant import physics
+from hoap2_mjx.sim.rollout import RolloutSpec
+
 MASS_KG = 7.16  # shared/hoap2: sum of the 28 Webots masses = 7.1599 kg
 MASS_TOL = 0.05
 MAX_PENETRATION = 1e-3  # m, after settling (issue 2)
@@ -30,7 +34,9 @@ def test_model_facts(mj_model, idx):
     # each actuator drives one hinge, torque-limited
     assert set(mj_model.actuator_trnid[:, 0]) == set(hinges)
     assert np.all(mj_model.actuator_ctrllimited) and np.all(idx.torque_limit > 0)
-    assert mj_model.opt.iterations == 1 and mj_model.opt.timestep <= 0.002
+    # one solver default: the MJCF's iterations are the rollout's and the run config's
+    assert mj_model.opt.iterations == physics.SOLVER_ITERATIONS == RolloutSpec().iterations == RunConfig().iterations
+    assert mj_model.opt.timestep <= 0.002
     assert mj_model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
 
 

@@ -18,8 +18,9 @@
     soft" contact; friction 1.0 as in the lab's Choreonoid runs.
   * Time step 1 ms (the lab's Choreonoid dt): a 1 m/s impact moves the sole 1 mm per step, one
     fifth of the contact time constant.
-  * Solver: Newton, 1 iteration (reverse-mode gradients through mjx.step need iterations = 1 in
-    MJX 3.17), 4 line-search iterations, eulerdamp off (no joint damping to integrate).
+  * Solver: Newton, 4 iterations (converged: the paper's runs have the same impact forces at 4
+    and 10, docs/solver_iterations.md; plant.physics.SOLVER_ITERATIONS, whose loop reverse mode
+    differentiates), 4 line-search iterations, eulerdamp off (no joint damping to integrate).
   * Armature 5e-4 kg m^2 on every hinge: the data has no rotor inertia and the hand/head links
     are ~6e-6 kg m^2 about their axes; geared servos reflect inertia of this order, and it
     keeps stiff joint-level loops stable at 1 ms (DESIGN.md 2). Low end of the 5e-4..1e-3
@@ -32,7 +33,7 @@
 <mujoco model="hoap2">
   <compiler angle="radian" inertiafromgeom="false" autolimits="false"/>
   <option timestep="0.001" gravity="0 0 -9.81" integrator="Euler" solver="Newton"
-          iterations="1" ls_iterations="4" cone="pyramidal" jacobian="dense">
+          iterations="4" ls_iterations="4" cone="pyramidal" jacobian="dense">
     <flag eulerdamp="disable"/>
   </option>
   <size njmax="64" nconmax="16"/>

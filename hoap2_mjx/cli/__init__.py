@@ -284,16 +284,18 @@ _joints_option = click.option(
               help="Rollout outputs to time (repeatable), each beside the same bare step: "
                    "--outputs full --outputs survival.")
 @_joints_option
+@click.option("--iterations", type=click.IntRange(min=1), default=None,
+              help="Newton iterations of the constraint solve, bare and closed loop alike (default: the rollouts').")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
-def bench_cmd(batches, steps, repeats, solver, priority, outputs, joints, out_dir) -> None:
+def bench_cmd(batches, steps, repeats, solver, priority, outputs, joints, iterations, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
 
     res = bench.run_bench(batches, steps, repeats, log=click.echo,
                           opts=ControllerOptions(solver=solver, priority=priority), outputs=outputs,
-                          joints=joints)
+                          joints=joints, **({"iterations": iterations} if iterations else {}))
     _save_result(res, out_dir / "bench.json")
 
 

@@ -110,6 +110,29 @@ def tune_rank_cmd(config: str, out_dir: Path, schedules: int, scenarios: int, ch
     click.echo(f"wrote {out_dir / 'rank.json'}")
 
 
+@tune_group.command("diagnose")
+@click.argument("config", default="tune_default")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/tune_diagnose"), show_default=True)
+@click.option("--points", type=click.IntRange(min=0), default=5, show_default=True,
+              help="Random schedules of the tuning box (besides the start).")
+@click.option("--no-start", is_flag=True, help="Leave out the config's start schedule.")
+@click.option("--cases", type=click.IntRange(min=1), default=None, help="The first N training scenarios (default: all).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--blend", is_flag=True, help="Also the first/zeroth-order estimates and the blend weight (one more compile).")
+def tune_diagnose_cmd(config: str, out_dir: Path, points: int, no_start: bool, cases: int | None,
+                      seed: int, blend: bool) -> None:
+    """Where the gradient goes wrong: per case, the derivative along the gradient of the loss
+    truncated at growing horizons (impact, +20/50/100/200 ms, the fall, the end) beside the
+    least-squares slope over ±0.3 in u; diagnose.json and diagnose.png."""
+    from hoap2_mjx.jobs import tune
+
+    res = _tune_jobs(lambda: tune.diagnose(config, out_dir, points=points, seed=seed, start=not no_start,
+                                           cases=cases, blend=blend, log=lambda m: click.echo(m, err=True)))
+    click.echo(f"consistent with the slope: {res['consistent_end']} of {len(res['points'])} points "
+               f"(same sign: {res['same_sign_end']}); wrote {out_dir / 'diagnose.json'}")
+
+
 @tune_group.command("bench-grad")
 @click.argument("config", default="tune_default")
 @click.option("--batch", type=int, default=None, help="Scenarios per step (default: train.batch).")

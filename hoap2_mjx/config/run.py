@@ -48,6 +48,7 @@ from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.plant import bodies
+from hoap2_mjx.plant.physics import SOLVER_ITERATIONS
 from hoap2_mjx.plant.model import JOINT_STRUCTURES
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario, plant
 from hoap2_mjx.sim.rollout import RolloutSpec
@@ -75,8 +76,9 @@ DEFAULT_RUN_JOINTS = "welded"
 SIM_FIELDS = (
     ("duration", float, 2.5, "s", "simulated time (the horizon is rounded up to a multiple of record_every)"),
     ("record_every", int, 10, "steps", "keep the recorded signals every k steps"),
-    ("iterations", int, 1, "-", "Newton iterations of MuJoCo's constraint solver per step (the MJCF's 1; "
-     "static: another value recompiles)"),
+    ("iterations", int, SOLVER_ITERATIONS, "-", "Newton iterations of MuJoCo's constraint solver per step "
+     f"(default {SOLVER_ITERATIONS}: converged, docs/solver_iterations.md; 1 was the only count MJX's own "
+     "solve could be reverse-differentiated at; static: another value recompiles)"),
     ("joints", Literal[JOINT_STRUCTURES], DEFAULT_RUN_JOINTS, "-",
      '"welded" (default: the authors\' 20 joints, the MJCF\'s waist, wrists and neck welded at the '
      'stand pose, nv 26) or "held" (the MJCF\'s 25 hinges, those five PD-held by the controller, '
@@ -146,7 +148,7 @@ class RunConfig:
     description: str = ""
     duration: float = 2.5  # s
     record_every: int = 10  # steps
-    iterations: int = 1  # Newton iterations per step (static)
+    iterations: int = SOLVER_ITERATIONS  # Newton iterations per step (static)
     joints: str = DEFAULT_RUN_JOINTS  # joint structure, model.JOINT_STRUCTURES (static)
     scenario: Scenario = dataclasses.field(default_factory=Scenario)
     params: ControllerParams = dataclasses.field(default_factory=ControllerParams)

@@ -21,6 +21,7 @@ from mujoco import mjx
 
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
+from hoap2_mjx.plant.physics import SOLVER_ITERATIONS
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.sim.rollout import RolloutSpec
@@ -43,8 +44,10 @@ def default_batch(batch: int) -> tuple[ControllerParams, Scenario]:
     return rows(ControllerParams()), rows(Scenario())
 
 
-def bare_step_fn(eng: Engine, steps: int):
+def bare_step_fn(eng: Engine, steps: int, iterations: int = SOLVER_ITERATIONS):
+    """Bare mjx.step under a joint PD hold, `iterations` Newton iterations (the closed loop's)."""
     idx, mx = eng.idx, eng.mx
+    mx = mx.replace(opt=mx.opt.replace(iterations=iterations))
     q0 = jnp.asarray(idx.stand_qpos[idx.joint_qadr], jnp.float32)
 
     def one(qpos):
@@ -61,8 +64,8 @@ def bare_step_fn(eng: Engine, steps: int):
 
 
 def closed_loop_fn(eng: Engine, steps: int, opts: ControllerOptions = ControllerOptions(),
-                   outputs: str = "full"):
-    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=eng.idx.joints)
+                   outputs: str = "full", iterations: int = SOLVER_ITERATIONS):
+    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=eng.idx.joints, iterations=iterations)
     f = eng.batched(spec)
     return lambda p, sc: f(p, sc, FallCriteria())["survived"]
 
@@ -96,21 +99,22 @@ def time_after_compile(f, *args, repeats: int = 2) -> tuple[float, float]:
 
 def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
               opts: ControllerOptions = ControllerOptions(), outputs=("full",),
-              joints: str = DEFAULT_RUN_JOINTS) -> dict:
+              joints: str = DEFAULT_RUN_JOINTS, iterations: int = SOLVER_ITERATIONS) -> dict:
     """One row per (batch, outputs). Every call is compiled first; then the bare step and the
-    closed loops are timed in turn, `repeats` rounds, best of each (`interleaved_best`)."""
+    closed loops are timed in turn, `repeats` rounds, best of each (`interleaved_best`). Both
+    run `iterations` Newton iterations of the constraint solve (default: the rollouts')."""
     eng = Engine.get(joints)  # the run default's joint structure unless asked otherwise
     rows = []
     for B in batch_sizes:
         qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (B, 1))
         params, scen = default_batch(B)
-        calls = {"bare": (bare_step_fn(eng, steps), (qpos,))}
-        calls |= {out: (closed_loop_fn(eng, steps, opts, out), (params, scen)) for out in outputs}
+        calls = {"bare": (bare_step_fn(eng, steps, iterations), (qpos,))}
+        calls |= {out: (closed_loop_fn(eng, steps, opts, out, iterations), (params, scen)) for out in outputs}
         first = {name: first_call_s(f, *args) for name, (f, args) in calls.items()}
         best = interleaved_best(calls, repeats)
         compile_s = {name: first[name] - best[name] for name in calls}
         for out in outputs:
-            row = {"batch": B, "steps": steps, "outputs": out, "repeats": repeats,
+            row = {"batch": B, "steps": steps, "outputs": out, "repeats": repeats, "iterations": iterations,
                    "bare_steps_per_s": B * steps / best["bare"],
                    "closed_loop_steps_per_s": B * steps / best[out],
                    "ratio_closed_over_bare": best["bare"] / best[out],
@@ -121,4 +125,5 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
                 f"bare {row['bare_steps_per_s']:12,.0f} steps/s   ratio {row['ratio_closed_over_bare']:.2f}   "
                 f"compile {row['compile_closed_loop_s']:.1f}/{row['compile_bare_s']:.1f} s")
     return {"rows": rows, "options": plain(opts), "outputs": list(outputs), "joints": joints,
+            "iterations": iterations,
             "repeats": repeats, "nv": int(eng.mj_model.nv), "provenance": provenance()}

@@ -66,6 +66,16 @@ from mujoco.mjx._src.smooth import solve_m  # private: see the module docstring
 from mujoco.mjx._src.support import local_to_global  # private: see the module docstring
 
 
+# Newton iterations of the constraint solve in every rollout by default (the MJCF's, the run
+# config's sim.iterations and RolloutSpec.iterations; tests/test_model.py checks they agree).
+# Measured (docs/solver_iterations.md, scripts/solver_iterations.py): the paper's three runs
+# have the same touchdown, impact speed and first-10 ms peak impact force (211 / 530 / 514 N) at
+# 3, 4, 6 and 10 iterations, against 584 / 7,236 / 1,170 N at 1; the default map differs from
+# 10 iterations in 1 of 64 cells at 4 (3 at 1 and at 3, 0 at 6), a boundary cell, fewer than the
+# 2-4 a change of chunk size flips. The derivative through the loop is that of a converged solve.
+SOLVER_ITERATIONS = 4
+
+
 def fwd_acceleration(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """`mjx.fwd_acceleration` for a state with no applied Cartesian forces (d.xfrc_applied = 0)."""
     with jax.named_scope("fwd_acceleration"):

@@ -39,8 +39,9 @@ class RolloutSpec:
 
     horizon: steps; record_every: keep signals every k steps (0 = none, metrics only);
     remat: jax.checkpoint around each step (reverse mode through long horizons);
-    iterations: Newton iterations of the constraint solver (mjx.Model.opt is static; the MJCF
-    has 1, the setting reverse mode through mjx.step needs in MJX 3.17); joints: the joint
+    iterations: Newton iterations of the constraint solver (mjx.Model.opt is static; default
+    physics.SOLVER_ITERATIONS, converged; physics.solve runs them in a loop reverse mode
+    differentiates); joints: the joint
     structure of the model it runs on (model.JOINT_STRUCTURES: "held" 25 hinges, "welded" 20;
     static: nv changes), checked against the ModelIndex.
 
@@ -79,7 +80,7 @@ class RolloutSpec:
     record_every: int = 0
     remat: bool = False
     opts: ControllerOptions = ControllerOptions()
-    iterations: int = 1
+    iterations: int = physics.SOLVER_ITERATIONS
     joints: str = DEFAULT_JOINTS
     grad_from: int = 0
     window: int = 0

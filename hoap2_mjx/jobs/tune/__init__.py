@@ -29,8 +29,8 @@ al. ICLR 2022, AHAC: Georgiev et al. ICML 2024, Onoda et al. 2026):
   - `rank` (`tune rank`): Spearman agreement of the surrogate with binary survival.
 
 The package exports its commands and what they take and return (`__all__`): `train` (`tune`),
-`compare` (= `race`, `tune compare`), `rank_agreement` (`tune rank`), `bench_grad_step` (`bench
-grad`), `gradient_check`; the config they take (`TuneConfig`, `parse_tune_config`,
+`compare` (= `race`, `tune compare`), `rank_agreement` (`tune rank`), `diagnose` (`tune
+diagnose`), `bench_grad_step` (`bench grad`), `gradient_check`; the config they take (`TuneConfig`, `parse_tune_config`,
 `load_tune_config`) and the names of the files they write (`CHECKPOINT`, `TUNED`). Everything else
 is imported from its module (``from hoap2_mjx.jobs.tune.objective import make_context``):
 
@@ -49,6 +49,8 @@ is imported from its module (``from hoap2_mjx.jobs.tune.objective import make_co
     estimators directions, zeroth_order, blend, estimate (first / zeroth order / blend)
     race       race (= compare: equal device seconds), wilson
     rank       rank_agreement, spearman
+    diagnose   diagnose (`tune diagnose`): the derivative along the gradient against the slope of
+               the loss, per case, at growing horizons; ls_slope, consistent, random_points
     checks     gradient_check (finite differences), bench_grad_step (timing with the forward
                split, rollout-cost factor, card)
 (The config itself: `hoap2_mjx.config.tune`. The function `train` shadows its submodule as a
@@ -122,8 +124,9 @@ from hoap2_mjx.jobs.tune.train import CHECKPOINT, TUNED, train
 from hoap2_mjx.jobs.tune.checks import bench_grad_step, gradient_check
 from hoap2_mjx.jobs.tune.race import race
 from hoap2_mjx.jobs.tune.rank import rank_agreement
+from hoap2_mjx.jobs.tune.diagnose import diagnose
 
 compare = race  # `tune compare`: the equal-device-seconds race
 
 __all__ = ["TuneConfig", "load_tune_config", "parse_tune_config", "train", "compare", "race",
-           "rank_agreement", "bench_grad_step", "gradient_check", "CHECKPOINT", "TUNED"]
+           "rank_agreement", "diagnose", "bench_grad_step", "gradient_check", "CHECKPOINT", "TUNED"]
