@@ -52,7 +52,7 @@ def _skip_if_unavailable(code, output):
 def test_model_command_cli_runner(tmp_path):
     out = tmp_path / "model"
     res = CliRunner().invoke(cli.main, ["model", "--out", str(out), "--width", str(W),
-                                        "--height", str(H)])
+                                        "--height", str(H), "--joints", "held"])
     assert res.exception is None or isinstance(res.exception, SystemExit), res.output
     s = _check_summary(out / "summary.json")
     assert "31" in res.output and "contact pairs" in res.output
@@ -65,7 +65,7 @@ def test_model_command_cli_runner(tmp_path):
 def test_model_command_python_m(tmp_path):
     out = tmp_path / "m"
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # gl_backend() chooses
-    p = subprocess.run([sys.executable, "-m", "hoap2_mjx", "model", "--out", str(out)],
+    p = subprocess.run([sys.executable, "-m", "hoap2_mjx", "model", "--out", str(out), "--joints", "held"],
                        capture_output=True, text=True, env=env, timeout=300)
     _check_summary(out / "summary.json")
     assert "Failed to import warp" not in p.stdout
@@ -81,7 +81,7 @@ def test_model_command_render_unavailable(tmp_path, monkeypatch):
 
     monkeypatch.setattr(render, "snapshot", unavailable)
     out = tmp_path / "model"
-    res = CliRunner().invoke(cli.main, ["model", "--out", str(out)])
+    res = CliRunner().invoke(cli.main, ["model", "--out", str(out), "--joints", "held"])
     assert res.exit_code == cli.EXIT_RENDER_UNAVAILABLE
     assert "rendering unavailable" in res.output and "Traceback" not in res.output
     _check_summary(out / "summary.json")

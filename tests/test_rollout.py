@@ -36,7 +36,7 @@ BATCH_RTOL = {"survived": 0.0, "t_td": 1e-4, "impact_speed": 1e-4, "peak_lC": 1e
 @pytest.fixture(scope="module")
 def runs(paper_batch):
     """The shared batch under the default spec (every metric)."""
-    return paper_batch(R.RolloutSpec(horizon=HORIZON))
+    return paper_batch(R.RolloutSpec(horizon=HORIZON, joints="held"))
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +70,7 @@ def test_metrics_are_finite_and_consistent(paper_runs):
 
 def test_batch_equals_single(mx, idx, tables, runs):
     """Batching changes nothing: the vmapped cell equals the single rollout."""
-    spec = R.RolloutSpec(horizon=HORIZON)
+    spec = R.RolloutSpec(horizon=HORIZON, joints="held")
     single = jax.jit(lambda p, sc: R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0])(
         P.ControllerParams(schedule=Sch.paper_obstacle_nodamping()), S.Scenario(obstacle_height=0.02))
     for k in ("survived", "t_td", "impact_speed", "peak_lC", "t_fall"):

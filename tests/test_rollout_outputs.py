@@ -20,9 +20,10 @@ from hoap2_mjx.sim import rollout as R
 
 @pytest.fixture(scope="module")
 def both(paper_batch):
-    specs = {o: R.RolloutSpec(horizon=HORIZON, outputs=o) for o in Mt.OUTPUTS}
+    specs = {o: R.RolloutSpec(horizon=HORIZON, outputs=o, joints="held") for o in Mt.OUTPUTS}
     # the fallen state itself stepped (and discarded) instead of the safe one
-    specs["survival_held"] = R.RolloutSpec(horizon=HORIZON, outputs="survival", safe_after_fall=False)
+    specs["survival_held"] = R.RolloutSpec(horizon=HORIZON, outputs="survival", safe_after_fall=False,
+                                            joints="held")
     return {name: paper_batch(spec) for name, spec in specs.items()}
 
 

@@ -208,6 +208,22 @@ def test_sim_joints_is_a_validated_static_option():
         model.load(joints="bogus")
 
 
+def test_one_default_joint_structure():
+    """One default (model.DEFAULT_JOINTS) read by the run config, the rollout spec, the engine
+    and the commands; only the MJCF file as written (load() with no structure) has 25 hinges."""
+    import inspect
+
+    from hoap2_mjx import cli
+    from hoap2_mjx.sim.engine import Engine
+    from hoap2_mjx.sim.rollout import RolloutSpec
+
+    d = model.DEFAULT_JOINTS
+    assert d == "welded" == config.default_config().joints == RolloutSpec().joints
+    assert inspect.signature(Engine.get).parameters["joints"].default == d
+    assert next(p.default for p in cli.model_cmd.params if p.name == "joints") == d
+    assert model.joints_of(model.load()) == model.MJCF_JOINTS == "held"
+
+
 def test_fidelity_joints_held_variant_groups_apart():
     study = fidelity.load_study("fidelity")
     v = {x.name: x for x in study.variants}

@@ -48,7 +48,7 @@ from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.plant import bodies
-from hoap2_mjx.plant.model import JOINT_STRUCTURES
+from hoap2_mjx.plant.model import DEFAULT_JOINTS, JOINT_STRUCTURES
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario, plant
 from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.config.schema import ConfigError, fail, field_specs
@@ -68,8 +68,9 @@ PRESETS: dict[str, typing.Callable[[], GainSchedule]] = {
 DEFAULT_PRESET = "paper_obstacle"
 
 # The run default replicates the paper's robot: the authors' 20 joints (the MJCF's waist, wrists
-# and neck welded). The MJCF itself, `model.load()` and the test fixtures keep all 25 hinges.
-DEFAULT_RUN_JOINTS = "welded"
+# and neck welded): model.DEFAULT_JOINTS, the one default (this name is the same object). The
+# MJCF itself, `model.load()` and the test fixtures keep all 25 hinges (model.MJCF_JOINTS).
+DEFAULT_RUN_JOINTS = DEFAULT_JOINTS
 
 # Sections other than the dataclasses': (key, type, default, unit, meaning).
 SIM_FIELDS = (

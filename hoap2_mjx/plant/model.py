@@ -36,7 +36,11 @@ HELD_JOINTS = ("body_joint_1", "larm_joint_5", "rarm_joint_5", "head_joint_1", "
 # PD-held by the controller; "welded": those five and their motors deleted, their bodies rigidly
 # attached to the parent at the `stand` keyframe's angle (0 for all five, checked in `spec`).
 JOINT_STRUCTURES = ("held", "welded")
-DEFAULT_JOINTS = "held"
+# The one default joint structure of every run, engine, rollout spec and command: the authors'
+# 20 joints, as the paper's robot. The MJCF file itself has all 25 hinges (MJCF_JOINTS): that
+# is what `spec`, `load` and `put` read when no structure is named (the file as written).
+DEFAULT_JOINTS = "welded"
+MJCF_JOINTS = "held"
 FALL_SITES = (
     "fall_torso_fl_lo", "fall_torso_fr_lo", "fall_torso_fl_hi", "fall_torso_fr_hi",
     "fall_torso_bl_lo", "fall_torso_br_lo", "fall_torso_bl_hi", "fall_torso_br_hi",
@@ -57,7 +61,7 @@ def check_joints(joints: str) -> str:
     return joints
 
 
-def spec(joints: str = DEFAULT_JOINTS) -> mujoco.MjSpec:
+def spec(joints: str = MJCF_JOINTS) -> mujoco.MjSpec:
     """A fresh `mujoco.MjSpec` of the scene (to edit and compile) with the joint structure
     `joints` (JOINT_STRUCTURES). "welded" deletes the HELD_JOINTS and their motors: each of their
     bodies stays, attached rigidly to its parent where the joint's zero angle put it (the joint's
@@ -92,7 +96,7 @@ def spec(joints: str = DEFAULT_JOINTS) -> mujoco.MjSpec:
     return s
 
 
-def load(joints: str = DEFAULT_JOINTS) -> mujoco.MjModel:
+def load(joints: str = MJCF_JOINTS) -> mujoco.MjModel:
     """The `mujoco.MjModel` of the scene (HOAP-2 + floor + obstacle) with the joint structure
     `joints` ("held": the MJCF as written; "welded": see `spec`)."""
     if check_joints(joints) == "held":
@@ -112,7 +116,8 @@ def joints_of(m: mujoco.MjModel) -> str:
 
 
 def put(mj_model: mujoco.MjModel | None = None) -> mjx.Model:
-    """The MJX model with the JAX implementation (differentiable)."""
+    """The MJX model with the JAX implementation (differentiable); None: `load()`, the MJCF as
+    written (MJCF_JOINTS)."""
     return mjx.put_model(load() if mj_model is None else mj_model, impl="jax")
 
 

@@ -12,8 +12,15 @@ Varied fields:
   geom_size[obstacle]   half length along x (`obstacle_length` / 2); also geom_rbound
   pair_friction         tangential friction of every sole pair
   pair_solref           contact time constant and damping ratio of every sole pair
-  body_mass, body_inertia  the torso scaled by `torso_mass_scale` after the body model (the
-                        compiler-derived fields, e.g. body_invweight0, stay the body model's)
+  body_mass, body_inertia  the torso scaled by `torso_mass_scale` after the body model. The
+                        compiler-derived fields (body_invweight0, dof_invweight0, dof_M0,
+                        body_subtreemass, actuator_acc0, stat.*) stay the body model's, by
+                        decision: MuJoCo derives them in C (mj_setConst at qpos0), not
+                        traceable, and the step reads only the constraint regularisation
+                        from them. Measured with mj_setConst (authors_as_run, welded): at
+                        scale 0.8 / 1.2 the soles' body_invweight0 (the only bodies in
+                        contact pairs) moves by 0.24 % / 0.22 %, the torso's by 10 % / 8 %
+                        (no contact pair), stat.meaninertia by 0 (to float32).
   actuator_ctrlrange    ±(motor torque limit) per joint: min(torque_limit, its group's limit)
   dof_armature          every hinge's rotor inertia `armature`
   dof_damping           every hinge's viscous damping `joint_damping`
@@ -86,7 +93,10 @@ class Scenario:
         " Webots masses, 7.16 kg): every body's mass, COM and inertia (plant/bodies.py)")
     torso_mass_scale: float = documented(1.0, '-',
         'plant torso mass and inertia multiplier, after the body model (the controller '
-        'follows it unless options.controller_model = "nominal")')
+        'follows it unless options.controller_model = "nominal"). The fields MuJoCo\'s '
+        'compiler derives (body_invweight0, dof_invweight0, ...) stay the body model\'s: '
+        'they set only the contact regularisation, and the soles\' (the bodies in contact) '
+        'move by < 0.25 % at scale 0.8-1.2 (mj_setConst)')
     torque_limit: float = documented(math.inf, 'N m',
         'motor torque limit of every joint; "none" = no limit (the authors\' Choreonoid '
         'plant)')
