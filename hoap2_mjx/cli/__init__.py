@@ -175,7 +175,8 @@ def sweep_cmd(sweep_file: str, out_dir: Path | None, resume: bool, no_plot: bool
     from hoap2_mjx.jobs import sweep
     sw = _load_or_exit(sweep.load_sweep, sweep_file)
     out_dir = out_dir or Path("out/sweep") / sw.name
-    click.echo(f"sweep {sw.name}: {sw.n_cells} rollouts ({' x '.join(map(str, sw.shape))}) in "
+    reps = f" x {sw.replicas} replicas" if sw.replicas > 1 else ""
+    click.echo(f"sweep {sw.name}: {sw.n_rollouts} rollouts ({' x '.join(map(str, sw.shape))} cells{reps}) in "
                f"{sw.n_chunks} chunks of {sw.chunk_size} -> {out_dir}")
     try:
         path = sweep.run_sweep(sw, out_dir, resume=resume, log=lambda m: click.echo(m, err=True),

@@ -12,6 +12,9 @@
     paper      = { preset = "paper_obstacle" }
     tuned      = { file = "runs/tune/tuned_schedule.toml", D_omega = 50.0 }   # + overrides
                  # (a relative file is looked up next to the sweep file, then in the working folder)
+    [perturb]                      # optional: R rollouts per cell (sim/replicas.py), e.g.
+    replicas = 8                   # every size has a default (`replicas.Perturb`); 0 = not perturbed
+    joint_angle = 0.001            # no [perturb]: one unperturbed rollout per cell
 
 Axis keys are case keys: any float leaf of the controller parameters or the scenario (a key
 that would need a recompile, options.* / fall.* / sim.*, is refused with the reason). Axis
@@ -31,7 +34,7 @@ import numpy as np
 from pydantic import StrictStr
 
 from hoap2_mjx.plant import bodies
-from hoap2_mjx.sim import cases
+from hoap2_mjx.sim import cases, replicas
 from hoap2_mjx.config import constraints, schema
 from hoap2_mjx.config.run import DEFAULT_DT, DEFAULT_PRESET, PRESETS, RunConfig, check_constraints, load_config, parse_config
 from hoap2_mjx.controller.params import ControllerParams
@@ -51,6 +54,7 @@ class SweepFile:
     duration: float | None = None
     axes: dict[str, Any] = dataclasses.field(default_factory=dict)
     schedules: dict[str, Any] = dataclasses.field(default_factory=dict)
+    perturb: dict[str, Any] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +78,7 @@ def _schedule_schema() -> schema.Schema:
 
 
 FILE_SCHEMA = schema.Schema.of(SweepFile)
+PERTURB_SCHEMA = schema.Schema.of(replicas.Perturb)
 AXIS_SCHEMA = schema.Schema.of(AxisTable)
 @dataclasses.dataclass(frozen=True)
 class LimitAxisTable(AxisTable):
@@ -101,6 +106,7 @@ class SweepSpec:
     schedules: tuple[tuple[str, GainSchedule], ...]
     chunk_size: int
     text: str  # the sweep file, kept with the results
+    perturb: replicas.Perturb = replicas.NONE  # R rollouts per cell and their perturbations
 
     def __post_init__(self):
         names = cases.dim_names([a.key for a in self.axes])
@@ -115,8 +121,17 @@ class SweepSpec:
         return int(np.prod(self.shape))
 
     @property
+    def replicas(self) -> int:
+        return self.perturb.replicas
+
+    @property
+    def n_rollouts(self) -> int:
+        """cells × replicas: the rollouts the chunks run (rollout i·R + r = replica r of cell i)."""
+        return self.n_cells * self.replicas
+
+    @property
     def n_chunks(self) -> int:
-        return -(-self.n_cells // self.chunk_size)
+        return -(-self.n_rollouts // self.chunk_size)
 
     def digest(self) -> str:
         return hashlib.sha256(self.text.encode()).hexdigest()[:16]
@@ -186,6 +201,15 @@ def _schedule(name: str, raw: Any, base: RunConfig, src: str, dt: float) -> Gain
     return sched
 
 
+def _perturb(raw: Any, src: str) -> replicas.Perturb:
+    """The [perturb] table: types and unknown keys, then the sizes' own checks (one line each)."""
+    values = PERTURB_SCHEMA.validate(raw, src, ("perturb",)).model_dump()
+    try:
+        return schema.build(replicas.Perturb, values)
+    except ValueError as e:  # "<field>=<value> must ..."
+        fail(src, f"'perturb.{str(e).split('=', 1)[0]}': {e}")
+
+
 def parse_sweep(data: dict, src: str = "<dict>", text: str | None = None, *, dt: float = DEFAULT_DT) -> SweepSpec:
     """Validate a sweep-file dict into a `SweepSpec` (raises a one-line `ConfigError`)."""
     top = schema.build(SweepFile, FILE_SCHEMA.validate(data, src).model_dump())
@@ -207,9 +231,10 @@ def parse_sweep(data: dict, src: str = "<dict>", text: str | None = None, *, dt:
         seen[ax.key] = key
     scheds = top.schedules or {"base": {}}
     schedules = tuple((n, _schedule(n, s, base, src, dt)) for n, s in scheds.items())
+    perturb = replicas.NONE if top.perturb is None else _perturb(top.perturb, src)
     return SweepSpec(name=top.name if top.name is not None else Path(src).stem, base=base, axes=tuple(axes),
                      schedules=schedules, chunk_size=top.chunk_size,
-                     text=text if text is not None else json.dumps(data, sort_keys=True))
+                     text=text if text is not None else json.dumps(data, sort_keys=True), perturb=perturb)
 
 
 def load_sweep(path, *, dt: float = DEFAULT_DT) -> SweepSpec:

@@ -18,7 +18,14 @@ from hoap2_mjx.config import RunConfig
 
 
 def cell_configs(sweep_dir, select: dict) -> list[tuple[str, RunConfig]]:
+    """The run configs of the selected cells (every schedule unless `select` fixes one). In a
+    sweep with replicas, `select["replica"]` = r picks replica r's perturbed rollout (default:
+    the unperturbed cell)."""
     sw = sweep.load_sweep(Path(sweep_dir) / "sweep.toml")
+    select = dict(select)
+    replica = select.pop("replica", None)
+    if replica is not None and not (float(replica).is_integer() and 0 <= int(replica) < sw.replicas):
+        raise ValueError(f"--select replica={replica}: the sweep has replicas 0..{sw.replicas - 1}")
     missing = [a.name for a in sw.axes if a.name not in select]
     if missing:
         raise ValueError(f"--select must fix every sweep axis; missing: {', '.join(missing)}")
@@ -36,12 +43,14 @@ def cell_configs(sweep_dir, select: dict) -> list[tuple[str, RunConfig]]:
         for ax in sw.axes:
             ids.append(int(np.argmin(np.abs(np.asarray(ax.values) - float(select[ax.name])))))
         flat = np.ravel_multi_index(tuple(ids), sw.shape)
-        params, scen = sweep.cell_inputs(sw, np.array([flat]))
+        params, scen = (sweep.cell_inputs(sw, np.array([flat])) if replica is None else
+                        sweep.rollout_inputs(sw, np.array([flat * sw.replicas + int(replica)])))
         take = lambda tree: type(tree)(**{f.name: (take(getattr(tree, f.name))
                                                     if dataclasses.is_dataclass(getattr(tree, f.name))
                                                     else float(getattr(tree, f.name)[0]))
                                            for f in dataclasses.fields(tree)})
         label = name + ", " + ", ".join(f"{ax.name}={ax.values[i]:.4g}" for ax, i in zip(sw.axes, ids[1:]))
+        label += "" if replica is None else f", replica {int(replica)}"
         out.append((label, dataclasses.replace(sw.base, name=label, params=take(params), scenario=take(scen))))
     return out
 

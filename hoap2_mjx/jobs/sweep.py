@@ -26,7 +26,7 @@ import numpy as np
 import xarray as xr
 
 from hoap2_mjx.plant.bodies import BODY_MODELS
-from hoap2_mjx.sim import batch, cases
+from hoap2_mjx.sim import batch, cases, replicas
 from hoap2_mjx.config import schema
 from hoap2_mjx.config import ConfigError
 from hoap2_mjx.config.reference import FIELD_DOCS
@@ -34,8 +34,9 @@ from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.config.sweep import Axis, SweepSpec, load_sweep, parse_sweep
 
-__all__ = ["MAP_OUTPUTS", "Axis", "Engine", "SweepSpec", "assemble", "cell_inputs", "chunk_function",
-           "chunk_spec", "load_sweep", "open_results", "parse_sweep", "run_sweep"]
+__all__ = ["MAP_OUTPUTS", "Axis", "Engine", "SweepSpec", "assemble", "cell_cases", "cell_inputs",
+           "chunk_function", "chunk_spec", "load_sweep", "open_results", "parse_sweep", "rollout_cases",
+           "rollout_inputs", "run_sweep"]
 
 # what a map needs (outputs.maps: survived, t_fall, peak_lC, impact_speed): the survival rollout
 MAP_OUTPUTS = "survival"
@@ -44,18 +45,41 @@ MAP_OUTPUTS = "survival"
 # --------------------------------------------------------------------------- cells
 
 
-def cell_inputs(sw: SweepSpec, flat_ids: np.ndarray):
-    """(params, scenario) pytrees of (len(flat_ids),) float32 for the given flat cell ids.
-
-    The cells are cases: the schedule axis sets every schedule leaf from its table, each sweep
-    axis its own leaf, on the base config broadcast over the cells (`cases.apply`).
-    """
+def cell_cases(sw: SweepSpec, flat_ids: np.ndarray) -> cases.Cases:
+    """The cases of the given flat cell ids: the schedule axis sets every schedule leaf from its
+    table, each sweep axis its own leaf (on the base config: `Cases.inputs`)."""
     multi = np.unravel_index(np.asarray(flat_ids), sw.shape)
     sched_keys = [f"controller.schedule.{f.name}" for f in dataclasses.fields(sw.schedules[0][1])]
     table = [(k, [getattr(s, k.rsplit(".", 1)[1]) for _, s in sw.schedules]) for k in sched_keys]
     values = cases.grid_values(table, [multi[0]] * len(table))
     values.update(cases.grid_values([(a.key, a.values) for a in sw.axes], multi[1:]))
-    return cases.Cases(values).inputs(sw.base.params, sw.base.scenario)
+    return cases.Cases(values)
+
+
+def cell_inputs(sw: SweepSpec, flat_ids: np.ndarray):
+    """(params, scenario) pytrees of (len(flat_ids),) float32 for the given flat cell ids (the
+    unperturbed cells: `rollout_inputs` adds the replicas)."""
+    return cell_cases(sw, flat_ids).inputs(sw.base.params, sw.base.scenario)
+
+
+def draw_key(sw: SweepSpec, flat_ids: np.ndarray) -> np.ndarray:
+    """The replica draw key of each cell: its index over the sweep axes, without the schedule,
+    so that every schedule meets the same perturbations in a grid cell (paired comparison)."""
+    return np.asarray(flat_ids) % (sw.n_cells // len(sw.schedules))
+
+
+def rollout_cases(sw: SweepSpec, rollout_ids: np.ndarray) -> cases.Cases:
+    """The cases of the given rollout ids: rollout i·R + r is replica r of cell i, its
+    perturbations (`replicas.perturb_cases`) drawn from (perturb.seed, the cell's draw key, r)."""
+    ids = np.asarray(rollout_ids)
+    cell, rep = ids // sw.replicas, ids % sw.replicas
+    return replicas.perturb_cases(cell_cases(sw, cell), sw.base.params, sw.base.scenario, sw.perturb,
+                                  draw_key(sw, cell), rep)
+
+
+def rollout_inputs(sw: SweepSpec, rollout_ids: np.ndarray):
+    """(params, scenario) pytrees of (len(rollout_ids),) float32: what a chunk runs."""
+    return rollout_cases(sw, rollout_ids).inputs(sw.base.params, sw.base.scenario)
 
 
 def chunk_spec(sw: SweepSpec, eng: Engine, outputs: str = MAP_OUTPUTS):
@@ -93,7 +117,7 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
     if sw.chunk_size % ndev:
         raise ConfigError(f"chunk_size={sw.chunk_size} must be a multiple of the {ndev} local devices")
     meta = {"name": sw.name, "digest": sw.digest(), "shape": sw.shape, "chunk_size": sw.chunk_size,
-            "n_cells": sw.n_cells, "outputs": outputs}
+            "n_cells": sw.n_cells, "replicas": sw.replicas, "outputs": outputs}
     if meta_path.exists():
         old = json.loads(meta_path.read_text())
         if old.get("digest") != sw.digest():
@@ -114,7 +138,7 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
                desc=f"sweep {sw.name}")
     done = 0
     try:
-        for k, ids, met in batch.map_chunks(run, lambda ids: cell_inputs(sw, ids), sw.n_cells,
+        for k, ids, met in batch.map_chunks(run, lambda ids: rollout_inputs(sw, ids), sw.n_rollouts,
                                             sw.chunk_size, todo):
             tmp = _chunk_path(out, k).with_suffix(".tmp.npz")
             np.savez(tmp, ids=ids, **met)
@@ -134,9 +158,12 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
 
 
 def assemble(sw: SweepSpec, out: Path, outputs: str = MAP_OUTPUTS) -> Path:
-    """Collect every chunk into results.nc: dims (schedule, *axes), one variable per metric
-    that the rollouts' `outputs` compute."""
-    values, seen = {}, np.zeros(sw.n_cells, int)
+    """Collect every chunk into results.nc: dims (schedule, *axes), and "replica" last when the
+    sweep has R > 1 replicas per cell; one variable per metric that the rollouts' `outputs`
+    compute, the perturbations drawn (perturb_<leaf>, with replicas), and per cell the survival
+    probability over its replicas with its Wilson interval (survival_p, survival_lo,
+    survival_hi; R = 1: 0 or 1 and the interval of one rollout)."""
+    values, seen = {}, np.zeros(sw.n_rollouts, int)
     for k in range(sw.n_chunks):
         with np.load(_chunk_path(out, k)) as z:
             ids = z["ids"]
@@ -144,27 +171,40 @@ def assemble(sw: SweepSpec, out: Path, outputs: str = MAP_OUTPUTS) -> Path:
             for m in z.files:
                 if m == "ids" or m in {a.name for a in sw.axes}:
                     continue
-                arr = values.setdefault(m, np.full(sw.n_cells, np.nan if z[m].dtype.kind == "f" else 0,
+                arr = values.setdefault(m, np.full(sw.n_rollouts, np.nan if z[m].dtype.kind == "f" else 0,
                                                    z[m].dtype))
                 arr[ids] = z[m]
     if not np.all(seen == 1):
-        raise RuntimeError(f"cells computed {seen.min()}..{seen.max()} times; expected exactly once")
+        raise RuntimeError(f"rollouts computed {seen.min()}..{seen.max()} times; expected exactly once")
     dims = ("schedule",) + tuple(a.name for a in sw.axes)
     coords = {"schedule": [n for n, _ in sw.schedules]} | {a.name: list(a.values) for a in sw.axes}
+    shape = sw.shape
+    if sw.replicas > 1:
+        dims, shape = dims + ("replica",), shape + (sw.replicas,)
+        coords["replica"] = list(range(sw.replicas))
+        drawn = rollout_cases(sw, np.arange(sw.n_rollouts)).values
+        for key in replicas.DRAW_KEYS:
+            if key in drawn:
+                values[f"perturb_{key.rsplit('.', 1)[1]}"] = np.asarray(drawn[key])
     data = {}
     for m, v in values.items():
-        v = v.reshape(sw.shape)
+        v = v.reshape(shape)
         if v.dtype == bool:
             v = v.astype(np.int8)
         elif v.dtype.kind == "i":
             v = v.astype(np.int32)
         data[m] = (dims, v)
+    surv = np.asarray(values["survived"], float).reshape(sw.shape + (sw.replicas,))
+    p, lo, hi = replicas.wilson(surv.sum(-1), sw.replicas)
+    cell_dims = dims[:len(sw.shape)]
+    data |= {"survival_p": (cell_dims, p), "survival_lo": (cell_dims, lo), "survival_hi": (cell_dims, hi)}
     ds = xr.Dataset(data, coords=coords)
     for a in sw.axes:  # the unit of each axis, from the one table of units (the config reference)
         ds[a.name].attrs["units"] = FIELD_DOCS[a.key][0] if a.key in FIELD_DOCS else "-"
         if a.key == "scenario.body_model":  # codes on the axis; their names beside them
             ds[a.name].attrs["labels"] = ", ".join(f"{int(v)} = {BODY_MODELS[int(v)]}" for v in a.values)
     ds.attrs.update({"sweep_name": sw.name, "sweep_file": sw.text, "outputs": outputs,
+                     "replicas": sw.replicas, "perturb": json.dumps(dataclasses.asdict(sw.perturb)),
                      "axis_keys": json.dumps({a.name: a.key for a in sw.axes}),
                      "schedules": json.dumps({n: schema.plain(s) for n, s in sw.schedules}),
                      "base_config": json.dumps(sw.base.to_dict()),

@@ -76,6 +76,10 @@ class Scenario:
                        a joint's limit is min(torque_limit, its group's limit).
     armature:          rotor inertia of every hinge (kg·m²; the MJCF's 5e-4, see its comment).
     joint_damping:     viscous damping of every hinge (N·m·s/rad; the MJCF has none).
+    init_seed, init_joint_angle, init_joint_speed, touchdown_force_offset, touchdown_latency:
+                       a replica's perturbations (sim/replicas.py): start-state noise (seeded,
+                       σ per joint), the touchdown sensor's force offset and extra step of
+                       latency. All 0: the unperturbed rollout, bitwise.
     """
 
     obstacle_height: float = documented(0.02, 'm', 'top of the obstacle above the floor; 0 = flat ground')
@@ -111,6 +115,17 @@ class Scenario:
         "rotor inertia of every hinge (the MJCF's value; plant and controller model)")
     joint_damping: float = documented(0.0, 'N m s/rad',
         'viscous damping of every hinge (plant and controller model)')
+    # replica perturbations (sim/replicas.py writes them; 0 = none, the unperturbed rollout)
+    init_seed: float = documented(0.0, '-',
+        'seed (an integer) of the start-state noise of init_joint_angle / init_joint_speed')
+    init_joint_angle: float = documented(0.0, 'rad',
+        'σ of the noise on every joint angle of the start state (encoder level)')
+    init_joint_speed: float = documented(0.0, 'rad/s',
+        'σ of the noise on every joint speed of the start state')
+    touchdown_force_offset: float = documented(0.0, 'N',
+        'offset of the touchdown sensor\'s swing-sole force reading')
+    touchdown_latency: float = documented(0.0, 'steps',
+        'extra latency of the touchdown sensor: 0 or 1 step (reads the solve before the last)')
 
 
 # Named plants: the scenario fields a preset sets ([scenario] plant = "..."; other keys override).
@@ -145,8 +160,12 @@ def joint_torque_limits(scenario: Scenario, idx: ModelIndex) -> jax.Array:
 
 def obstacle_top(scenario: Scenario) -> jax.Array:
     """World z of the obstacle's top face: h, or -FLAT_SINK for flat ground."""
-    h = jnp.asarray(scenario.obstacle_height)
-    return jnp.where(h > FLAT_THRESHOLD, h, -FLAT_SINK)
+    return jnp.where(has_obstacle(scenario), jnp.asarray(scenario.obstacle_height), -FLAT_SINK)
+
+
+def has_obstacle(scenario: Scenario) -> jax.Array:
+    """An obstacle above the floor (bool): height > FLAT_THRESHOLD (else flat ground)."""
+    return jnp.asarray(scenario.obstacle_height) > FLAT_THRESHOLD
 
 
 def obstacle_box(scenario: Scenario, landing_heel_x: float) -> tuple[jax.Array, jax.Array]:

@@ -29,6 +29,30 @@ class Cause(enum.IntEnum):
     FLIGHT = 4  # both soles unloaded for longer than max_flight after touchdown
     DIVERGED = 5  # NaN/Inf in the state
     NOT_SETTLED = 6  # no fall, but not at rest with the DCM inside the support at the end
+    BLOWUP = 7  # a magnitude no physical HOAP-2 reaches (`FallCriteria.blowup_*`): non-physical
+
+
+class FallMode(enum.IntEnum):
+    """What happened to a rollout, from its events (`fall_mode`; the criterion is `Cause`).
+
+    Every rollout gets one: NONE (survived), BLOWUP (numerical: NaN/Inf or a `blowup_*` magnitude,
+    the state is non-physical from that step on), TOE_TRIP (the swing sole's first contact was on
+    a side face of the obstacle), STEPPED_OFF (an obstacle is there and the swing sole's first
+    contact was beside it, or the sole was no longer over its top when the robot fell), SWING_FALL
+    (fell before any swing-sole contact), LANDING_FALL (fell after landing on the top face, or on
+    the flat floor), NOT_SETTLED (no fall, but not at rest with the DCM inside the support at the
+    end)."""
+
+    NONE = 0
+    BLOWUP = 1
+    TOE_TRIP = 2
+    STEPPED_OFF = 3
+    SWING_FALL = 4
+    LANDING_FALL = 5
+    NOT_SETTLED = 6
+
+
+FALL_MODE_NAMES = tuple(m.name.lower() for m in FallMode)
 
 
 @jax.tree_util.register_dataclass
@@ -46,6 +70,15 @@ class FallCriteria:
     max_flight: float = documented(0.05, 's', 'fall if both soles stay unloaded this long after touchdown')
     unloaded_force: float = documented(2.0, 'N', 'normal force below which a sole counts as unloaded')
     final_speed: float = documented(0.05, 'm/s', 'CoM speed bound at the end (settled)')
+    # the numerical blow-up check (Cause.BLOWUP): magnitudes no physical HOAP-2 reaches; a state
+    # past one is marked non-physical (like a NaN), never counted as a fall of the robot
+    blowup_joint_speed: float = documented(100.0, 'rad/s',
+        'blow-up (non-physical) if a joint turns faster than this (the servos: about 6 rad/s)')
+    blowup_torque: float = documented(1000.0, 'N m',
+        'blow-up (non-physical) if a joint torque exceeds this in magnitude (the robot\'s '
+        'weight times its height: about 15 N m)')
+    blowup_torso_z: float = documented(0.0, 'm',
+        'blow-up (non-physical) if the torso origin is below this height (the floor)')
 
     @property
     def cos_max_tilt(self):
@@ -68,6 +101,8 @@ class MetricsAcc:
     flight_time: Array
     peak_lC: Array  # max |l_C| after touchdown
     peak_lC_pre: Array  # max |l_C| before touchdown
+    contact_at_fall: Array  # bool: the swing sole had touched something when the fall fired
+    off_obstacle_at_fall: Array  # bool: an obstacle is there and the swing sole was not over its top
 
 
 @jax.tree_util.register_dataclass
@@ -86,8 +121,10 @@ class FullAcc:
 
 def init_acc(dtype=jnp.float32) -> MetricsAcc:
     z = jnp.zeros((), dtype)
-    return MetricsAcc(fallen=jnp.zeros((), bool), t_fall=jnp.full((), jnp.inf, dtype),
-                      cause=jnp.zeros((), jnp.int32), flight_time=z, peak_lC=z, peak_lC_pre=z)
+    f = jnp.zeros((), bool)
+    return MetricsAcc(fallen=f, t_fall=jnp.full((), jnp.inf, dtype),
+                      cause=jnp.zeros((), jnp.int32), flight_time=z, peak_lC=z, peak_lC_pre=z,
+                      contact_at_fall=f, off_obstacle_at_fall=f)
 
 
 def init_full_acc(dtype=jnp.float32) -> FullAcc:
@@ -96,15 +133,25 @@ def init_full_acc(dtype=jnp.float32) -> FullAcc:
                    max_joint_speed=z, range_violation_steps=z, max_swing_slip=z, peak_force=z)
 
 
+def blown_up(fc: FallCriteria, *, joint_speed: Array, torque: Array, torso_z: Array) -> Array:
+    """The magnitude check of a numerical blow-up (bool): max_i |θ̇_i| > blowup_joint_speed, or
+    max_i |τ_i| > blowup_torque, or torso z < blowup_torso_z. NaN compares False here: a
+    NaN is `finite`'s (Cause.DIVERGED)."""
+    return ((jnp.max(jnp.abs(joint_speed)) > fc.blowup_joint_speed)
+            | (jnp.max(jnp.abs(torque)) > fc.blowup_torque) | (torso_z < fc.blowup_torso_z))
+
+
 def fall_cause(fc: FallCriteria, torso_z: Array, torso_z0: Array, torso_Rzz: Array,
-               site_clear: Array, flight_time: Array, finite: Array) -> Array:
-    """Cause code of a fall at this step (Cause.NONE if none), first criterion wins; the margin
-    criteria are `fall_margins` < 0."""
+               site_clear: Array, flight_time: Array, finite: Array,
+               blowup: Array | bool = False) -> Array:
+    """Cause code of a fall at this step (Cause.NONE if none), first criterion wins (NaN/Inf,
+    then the blow-up magnitudes `blown_up`, then the margins); the margin criteria are
+    `fall_margins` < 0."""
     margin = fall_margins(fc, torso_z=torso_z, torso_z0=torso_z0, torso_Rzz=torso_Rzz,
                           site_clear=site_clear)
-    conds = [~finite, *(margin[i] < 0 for i in range(len(MARGIN_CAUSES))),
+    conds = [~finite, jnp.asarray(blowup), *(margin[i] < 0 for i in range(len(MARGIN_CAUSES))),
              flight_time > fc.max_flight]
-    codes = [Cause.DIVERGED, *MARGIN_CAUSES, Cause.FLIGHT]
+    codes = [Cause.DIVERGED, Cause.BLOWUP, *MARGIN_CAUSES, Cause.FLIGHT]
     cause = jnp.int32(Cause.NONE)
     for cond, code in zip(reversed(conds), reversed(codes)):
         cause = jnp.where(cond, jnp.int32(code), cause)
@@ -112,8 +159,10 @@ def fall_cause(fc: FallCriteria, torso_z: Array, torso_z0: Array, torso_Rzz: Arr
 
 
 def update_acc(acc: MetricsAcc, fc: FallCriteria, *, t, dt, cause_now, touched, foot_force,
-               l_C_norm) -> MetricsAcc:
-    """Accumulate one step (after a fall the accumulator freezes)."""
+               l_C_norm, contact=False, off_obstacle=False) -> MetricsAcc:
+    """Accumulate one step (after a fall the accumulator freezes). contact / off_obstacle: the
+    swing sole's first contact has happened / an obstacle is there and the swing sole is not over
+    its top, at this step (latched at the fall, for `fall_mode`)."""
     alive = ~acc.fallen
     new_fall = alive & (cause_now != Cause.NONE)
     both_unloaded = jnp.all(foot_force < fc.unloaded_force)
@@ -127,7 +176,25 @@ def update_acc(acc: MetricsAcc, fc: FallCriteria, *, t, dt, cause_now, touched, 
         peak_lC=upd(jnp.where(touched, jnp.maximum(acc.peak_lC, l_C_norm), acc.peak_lC), acc.peak_lC),
         peak_lC_pre=upd(jnp.where(touched, acc.peak_lC_pre, jnp.maximum(acc.peak_lC_pre, l_C_norm)),
                         acc.peak_lC_pre),
+        contact_at_fall=jnp.where(new_fall, contact, acc.contact_at_fall),
+        off_obstacle_at_fall=jnp.where(new_fall, off_obstacle, acc.off_obstacle_at_fall),
     )
+
+
+def fall_mode(*, cause, fallen, contact_at_fall, off_obstacle_at_fall, impact_side,
+              impact_on_obstacle, obstacle) -> Array:
+    """`FallMode` code of a rollout from its final cause and impact record (first rule wins):
+    NaN/Inf or blow-up → BLOWUP; no fall → NONE or NOT_SETTLED (by `cause`); a fall after a
+    first contact on the obstacle's side → TOE_TRIP; with an obstacle, a first contact beside it
+    or the sole off its top at the fall → STEPPED_OFF; before any swing-sole contact →
+    SWING_FALL; otherwise LANDING_FALL. `obstacle`: an obstacle above the floor (height > 0)."""
+    blow = (cause == Cause.DIVERGED) | (cause == Cause.BLOWUP)
+    stepped_off = obstacle & contact_at_fall & (~impact_on_obstacle | off_obstacle_at_fall)
+    fell = jnp.where(contact_at_fall & impact_side, FallMode.TOE_TRIP,
+                     jnp.where(stepped_off, FallMode.STEPPED_OFF,
+                               jnp.where(contact_at_fall, FallMode.LANDING_FALL, FallMode.SWING_FALL)))
+    alive = jnp.where(cause == Cause.NOT_SETTLED, FallMode.NOT_SETTLED, FallMode.NONE)
+    return jnp.where(blow, FallMode.BLOWUP, jnp.where(fallen, fell, alive)).astype(jnp.int32)
 
 
 def update_full_acc(fa: FullAcc, fc: FallCriteria, *, alive, t, touched, t_td, foot_force, cop_margin,
@@ -156,7 +223,7 @@ def update_full_acc(fa: FullAcc, fc: FallCriteria, *, alive, t, touched, t_td, f
 OUTPUTS = ("full", "survival")
 # the metrics of outputs = "survival" (a full rollout returns these and more): survival and its
 # end-of-run settle check, the fall, the touchdown detector, the impact, the |l_C| peaks
-SURVIVAL_METRICS = ("survived", "fallen", "diverged", "cause", "t_fall", "t_td", "touched",
+SURVIVAL_METRICS = ("survived", "fallen", "diverged", "blowup", "cause", "fall_mode", "t_fall", "t_td", "touched",
                     "timed_switch", "impact_speed", "impact_vz", "impact_on_obstacle", "impact_side",
                     "peak_lC", "peak_lC_pre", "final_dcm_margin", "final_com_speed")
 

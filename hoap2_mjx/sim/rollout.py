@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from hoap2_mjx.plant import contacts, dynamics, physics
-from hoap2_mjx.sim import diagnostics, metrics, support, touchdown
+from hoap2_mjx.sim import diagnostics, metrics, replicas, support, touchdown
 from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.controller import schedule, wbc
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
@@ -257,7 +257,8 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         # named scopes "rollout_<stage>": the per-step bookkeeping, apart in jobs/gpu_trace
         with jax.named_scope("rollout_detector"):
             cf = contacts.contact_forces(plant, d1, idx, cmd.feet.pos)
-            det_new = touchdown.update_detector(det, params, d2.time, dt, cf, idx, cmd.feet.twist[RIGHT, :3])
+            det_new = touchdown.update_detector(det, params, d2.time, dt, cf, idx, cmd.feet.twist[RIGHT, :3],
+                                                scenario.touchdown_force_offset, scenario.touchdown_latency)
 
         with jax.named_scope("rollout_fall"):
             # fall check on the state at the start of this step; divergence on the step's result
@@ -267,11 +268,18 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
             ground = scen.ground_height(scenario, plan.landing_heel_x, site[:, :2])
             clear = site[:, 2] - ground - jnp.asarray(idx.fall_radius, dtype)
             torso_z = d.xpos[idx.torso_body, 2]
+            # a magnitude no physical robot reaches marks the state non-physical (Cause.BLOWUP)
+            blowup = metrics.blown_up(fall, joint_speed=d.qvel[idx.joint_dadr], torque=cmd.tau,
+                                      torso_z=torso_z)
             cause = metrics.fall_cause(fall, torso_z, torso_z0, d.xmat[idx.torso_body, 2, 2], clear,
-                                       carry.acc.flight_time, finite)
+                                       carry.acc.flight_time, finite, blowup)
+            swing_xy = d.site_xpos[idx.sole_site[RIGHT], :2]
             acc = metrics.update_acc(
                 carry.acc, fall, t=d.time, dt=dt, cause_now=cause, touched=det.touched > 0.5,
-                foot_force=cf.foot_force, l_C_norm=jnp.linalg.norm(cmd.cent.l_C))
+                foot_force=cf.foot_force, l_C_norm=jnp.linalg.norm(cmd.cent.l_C),
+                contact=det.first_contact,
+                off_obstacle=scen.has_obstacle(scenario)
+                & (scen.ground_height(scenario, plan.landing_heel_x, swing_xy) <= 0.0))
 
         # The rollout ends at a fall (or divergence): from the step that detected it the state,
         # the detector and every cost integrand are frozen at their values there, so nothing
@@ -327,8 +335,12 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
 
     body = jax.checkpoint(step) if spec.remat else step
     t_end = spec.horizon * dt  # the rollout ends at T (it starts at t = 0)
+    # a replica's start: encoder-level noise on the joint angles and speeds (0: the keyframe)
+    dq, dv = replicas.initial_noise(scenario, len(idx.joint_qadr), len(idx.joint_dadr), dtype)
+    q0 = replicas.add_noise(d_nom.qpos, jnp.asarray(idx.joint_qadr), dq, scenario.init_joint_angle)
+    v0 = replicas.add_noise(d_nom.qvel, jnp.asarray(idx.joint_dadr), dv, scenario.init_joint_speed)
     carry0 = start if start is not None else Carry(
-        qpos=d_nom.qpos, qvel=d_nom.qvel, qacc_warmstart=d_nom.qacc_warmstart,
+        qpos=q0, qvel=v0, qacc_warmstart=d_nom.qacc_warmstart,
         time=d_nom.time, det=touchdown.init_detector(dtype), acc=metrics.init_acc(dtype),
         full=metrics.init_full_acc(dtype) if full else None,
         diag=diagnostics.init_diag(dtype) if full else None,
@@ -379,9 +391,14 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
     end = lambda x: jnp.where(acc.fallen, jnp.nan, x)
     cause = jnp.where(acc.fallen, acc.cause,
                       jnp.where(settled, metrics.Cause.NONE, metrics.Cause.NOT_SETTLED))
+    det = touchdown.detector_metrics(final.det)
+    mode = metrics.fall_mode(cause=cause, fallen=acc.fallen, contact_at_fall=acc.contact_at_fall,
+                             off_obstacle_at_fall=acc.off_obstacle_at_fall,
+                             impact_side=det["impact_side"], impact_on_obstacle=det["impact_on_obstacle"],
+                             obstacle=scen.has_obstacle(scenario))
     out = dict(
         survived=survived, fallen=acc.fallen, diverged=acc.cause == metrics.Cause.DIVERGED,
-        cause=cause, t_fall=acc.t_fall, **touchdown.detector_metrics(final.det),
+        blowup=acc.cause == metrics.Cause.BLOWUP, cause=cause, fall_mode=mode, t_fall=acc.t_fall, **det,
         peak_lC=acc.peak_lC, peak_lC_pre=acc.peak_lC_pre,
         final_dcm_margin=end(dcm_margin), final_com_speed=end(speed))
     if outputs == "full":

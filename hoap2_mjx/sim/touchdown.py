@@ -45,17 +45,29 @@ def init_detector(dtype) -> Detector:
                     impact_on_obstacle=f, impact_side=f, force_prev=z)
 
 
+def sensed_force(f: Array, f_prev: Array, offset=0.0, latency=0.0) -> Array:
+    """The touchdown sensor's reading of the swing sole's normal force f: the solve before the
+    last (f_prev) when latency > 0.5 (one more step), plus `offset` [N]. offset = latency = 0:
+    f itself, bitwise."""
+    return jnp.where(jnp.asarray(latency) > 0.5, f_prev, f) + offset
+
+
 def update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Array,
-                    cf: contacts.ContactForces, idx: ModelIndex, v_sole: Array) -> Detector:
+                    cf: contacts.ContactForces, idx: ModelIndex, v_sole: Array,
+                    force_offset=0.0, latency=0.0) -> Detector:
+    """One detector step. The arming and the latch read the sensor (`sensed_force`: the
+    scenario's offset and latency); the impact record (first contact, its speed and face) reads
+    the true contact, as a measurement of the run."""
     td, st = p.touchdown, p.step
-    f = cf.foot_force[RIGHT]
+    f_true = cf.foot_force[RIGHT]
+    f = sensed_force(f_true, det.force_prev, force_offset, latency)
     lifted = t_next > st.t_start
     unloaded = jnp.where(lifted & (f < td.threshold), det.unloaded_time + dt, 0.0)
     armed = det.armed | (unloaded >= td.arm_time)
     obst = jnp.asarray(idx.pair_obstacle)
     on_obst = jnp.any(obst & (cf.normal > 0))
     side = jnp.any(obst & (cf.normal > 0) & (cf.normal_dir[:, 2] < 0.7))
-    first = armed & ~det.first_contact & (f > 0)
+    first = armed & ~det.first_contact & (f_true > 0)
     hit = armed & (det.touched < 0.5) & (f > td.threshold)
     timeout = (det.touched < 0.5) & (t_next > st.t_start + st.duration + td.fallback)
     latch = hit | timeout
@@ -68,7 +80,7 @@ def update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Array
         impact_vel=jnp.where(first, v_sole, det.impact_vel),
         impact_on_obstacle=jnp.where(first, on_obst, det.impact_on_obstacle),
         impact_side=jnp.where(first, side, det.impact_side),
-        force_prev=f)
+        force_prev=f_true)
 
 
 def impact_speed(det: Detector) -> Array:
