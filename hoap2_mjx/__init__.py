@@ -14,9 +14,13 @@ Packages, bottom layer first (each imports only those listed before it; tests/te
   cli          the `hoap2-mjx` command line
 docs/design.md has the module-by-module map and each paper equation's code.
 """
-import contextlib as _contextlib
-import io as _io
-import sys as _sys
+from hoap2_mjx import xla_flags as _xla_flags
+
+_xla_flags.apply()  # before JAX starts a backend: batch-invariant CPU results (xla_flags.py)
+
+import contextlib as _contextlib  # noqa: E402
+import io as _io  # noqa: E402
+import sys as _sys  # noqa: E402
 
 # mujoco.mjx print()s "Failed to import warp" / "Failed to import mujoco_warp" to stdout on
 # import when the optional warp-lang backend is absent (a normal install: this package runs

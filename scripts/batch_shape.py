@@ -1,6 +1,6 @@
 """Does a sweep cell's result depend on the compiled batch shape? (the chunk size)
 
-    python scripts/batch_shape.py [SWEEP] --chunks 16 32 64 [--single N] [--out FILE.json]
+    python scripts/batch_shape.py [SWEEP] --chunks 16 32 64 [--single N] [--pads 8 16] [--out FILE.json]
 
 Runs every cell of SWEEP (default: the README's default sweep) through the sweep's chunk
 evaluator at each chunk size (one compile per size), and the first N cells alone through
@@ -27,6 +27,8 @@ def main():
     ap.add_argument("sweep", nargs="?", default="default")
     ap.add_argument("--chunks", type=int, nargs="+", default=[16, 32, 64])
     ap.add_argument("--single", type=int, default=0)
+    ap.add_argument("--pads", type=int, nargs="*", default=[],
+                    help="also the --single cells alone, each in a chunk of this size (padded copies)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     sw = sweep.load_sweep(a.sweep)
@@ -50,9 +52,22 @@ def main():
             rows.append(jax.tree.map(np.asarray, f(p, s, sw.base.fall)[0]))
         res["single"] = {k: np.array([r[k] for r in rows]) for k in KEYS}
         timing["single"] = time.perf_counter() - t0
+    for pad in a.pads:
+        run = sweep.chunk_function(sw, eng)
+        t0 = time.perf_counter()
+        rows = []
+        for i in range(a.single):
+            m = batch.evaluate(run, lambda ids, i=i: sweep.cell_inputs(sw, np.full(len(ids), i)), 1, pad)
+            rows.append({k: m[k][0] for k in KEYS})
+        res[f"alone_in_{pad}"] = {k: np.array([r[k] for r in rows]) for k in KEYS}
+        timing[f"alone_in_{pad}"] = time.perf_counter() - t0
+    import os
+    report_flags = os.environ.get("XLA_FLAGS", "")
+    print("XLA_FLAGS:", report_flags, flush=True)
     names = list(res)
     ref = res[names[0]]
-    report = {"sweep": sw.name, "n_cells": sw.n_cells, "timing_s": timing, "pairs": {}}
+    report = {"sweep": sw.name, "n_cells": sw.n_cells, "timing_s": timing, "pairs": {},
+              "xla_flags": report_flags}
     for n in names[1:]:
         o = res[n]
         k_n = len(o["survived"])

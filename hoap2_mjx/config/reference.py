@@ -25,6 +25,7 @@ from hoap2_mjx.plant.bodies import DEFAULT_BODY_MODEL
 from hoap2_mjx.plant.scenario import DEFAULT_PLANT, PLANTS, Scenario
 from hoap2_mjx.config.schema import field_specs
 from hoap2_mjx.fields import unit_and_doc
+from hoap2_mjx.sim import replicas
 
 def _field_docs() -> dict[str, tuple[str, str]]:
     """(unit, meaning) of every run-config section field, keyed "section.key", read from the
@@ -55,6 +56,8 @@ SWEEP_DOCS: dict[str, tuple[str, str]] = {
              'a motor limit axis may hold "none"'),
     "schedules": ("-", "name = { preset = ... } or { file = tuned_schedule.toml } plus controller.schedule "
                   "overrides; a \"schedule\" dimension (absent: the base schedule)"),
+    "perturb": ("-", "replicas: R rollouts per cell under the perturbations below (sim/replicas.py; each "
+                "key has the default listed; 0 = not perturbed); absent: one unperturbed rollout per cell"),
 }
 # Fidelity study files (jobs.fidelity.StudyFile).
 STUDY_DOCS: dict[str, tuple[str, str]] = {
@@ -205,6 +208,9 @@ def config_reference_markdown() -> str:
         d = "{}" if isinstance(default, dict) else _fmt(default)
         lines.append(f"| `{name}` | `{cell(d)}` "
                      f"| {cell(unit)} | {cell(doc)} |")
+    for f in dataclasses.fields(replicas.Perturb):
+        unit, doc = unit_and_doc(f)
+        lines.append(f"| `perturb.{f.name}` | `{cell(_fmt(f.default))}` | {cell(unit)} | {cell(doc)} |")
     lines += ["", "## Tune files", "",
               "A tune file (`configs/tune_*.toml`, packaged: "
               + ", ".join(sweep_config.schema.packaged("configs", with_table="scenarios"))

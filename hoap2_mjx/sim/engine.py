@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hoap2_mjx import xla_flags
 from hoap2_mjx.plant import dynamics, model
 from hoap2_mjx.sim import rollout
 
@@ -119,4 +120,5 @@ def provenance() -> dict:
     return {"hoap2_mjx": __version__, "git_revision": rev, "jax": jax.__version__,
             "mujoco": mujoco.__version__, "optax": optax.__version__, "numpy": np.__version__,
             "python": platform.python_version(), "device": f"{dev.platform}:{dev.device_kind}",
-            "device_count": jax.device_count(), "process_count": jax.process_count()}
+            "device_count": jax.device_count(), "process_count": jax.process_count(),
+            "xla_flags": xla_flags.in_force()}

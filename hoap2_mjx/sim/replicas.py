@@ -34,7 +34,7 @@ import numpy as np
 
 from hoap2_mjx.fields import documented
 from hoap2_mjx.plant.scenario import FLAT_THRESHOLD
-from hoap2_mjx.sim import cases as C
+from hoap2_mjx.sim.cases import Cases, base_value
 
 WILSON_Z = 1.959964  # the normal quantile of a two-sided 95 % interval
 SEED_RANGE = 2**24  # init_seed values: integers exact in float32
@@ -101,8 +101,8 @@ def draws(perturb: Perturb, cell_keys, replica_ids) -> dict[str, np.ndarray]:
     return out
 
 
-def perturb_cases(cases: C.Cases, params, scenario, perturb: Perturb, cell_keys,
-                  replica_ids) -> C.Cases:
+def perturb_cases(cases: Cases, params, scenario, perturb: Perturb, cell_keys,
+                  replica_ids) -> Cases:
     """`cases` (one row per rollout) with the replica perturbations of each row written in:
     cell_keys[i], replica_ids[i] seed row i's draws (`draws`). A size 0 writes nothing (the
     leaf keeps the case's value, bitwise)."""
@@ -116,7 +116,7 @@ def perturb_cases(cases: C.Cases, params, scenario, perturb: Perturb, cell_keys,
     def value(key):  # the rows' value of a leaf: the case's, or the base's
         if key in vals:
             return np.asarray(vals[key], np.float64)
-        return np.full(n, float(C.base_value(params, scenario, key)))
+        return np.full(n, float(base_value(params, scenario, key)))
 
     f32 = lambda x: np.asarray(x, np.float32)
     p = perturb
@@ -139,11 +139,11 @@ def perturb_cases(cases: C.Cases, params, scenario, perturb: Perturb, cell_keys,
         vals["scenario.obstacle_offset"] = f32(value("scenario.obstacle_offset") + p.obstacle_offset * d["offset"])
     if p.friction:
         vals["scenario.friction"] = f32(value("scenario.friction") * (1 + p.friction * d["friction"]))
-    return C.Cases(vals)
+    return Cases(vals)
 
 
-def expand(cases: C.Cases, params, scenario, perturb: Perturb, replicas: int | None = None,
-           seed: int | None = None, cell_keys=None) -> tuple[C.Cases, np.ndarray, np.ndarray]:
+def expand(cases: Cases, params, scenario, perturb: Perturb, replicas: int | None = None,
+           seed: int | None = None, cell_keys=None) -> tuple[Cases, np.ndarray, np.ndarray]:
     """N cases -> N·R rollouts (case-major: row i·R + r is replica r of case i) with the
     perturbations written in; returns (cases, case index (N·R,), replica index (N·R,)).
     replicas / seed override `perturb`'s; cell_keys (N,): the draw key of each case (default its
@@ -154,9 +154,9 @@ def expand(cases: C.Cases, params, scenario, perturb: Perturb, replicas: int | N
     case_id = np.repeat(np.arange(n), r)
     rep = np.tile(np.arange(r), n)
     keys = np.arange(n) if cell_keys is None else np.asarray(cell_keys)
-    rows = cases.take(case_id) if cases.values else C.Cases({})
+    rows = cases.take(case_id) if cases.values else Cases({})
     if not rows.values:  # no case keys: the base, N·R times (a Cases needs a leaf for its length)
-        rows = C.Cases({"scenario.obstacle_height": np.full(n * r, scenario.obstacle_height, np.float32)})
+        rows = Cases({"scenario.obstacle_height": np.full(n * r, scenario.obstacle_height, np.float32)})
     return perturb_cases(rows, params, scenario, perturb, keys[case_id], rep), case_id, rep
 
 

@@ -1,0 +1,41 @@
+"""XLA flags this package sets before JAX starts its backends (host side, process-wide).
+
+Batch-invariant CPU results. XLA's CPU compiler hands some fused multiply-reduce loops to
+YNNPACK ("__ynn_fusion") once the fused array is large enough, and keeps the others as its own
+loop fusions; the two sum in different orders. Whether a loop crosses that size depends on the
+batch axis, so the same rollout rounded differently in a chunk of 64 than in one of 16 or alone:
+one vmapped 3-element dot (`mjx math.rotate`, the body COM frames xipos of `mjx.kinematics`)
+measured bitwise equal at batch 1-32 and 1.8e-7 apart at 64 (27 bodies x 64 rows crosses the
+cut). Those last-bit differences are amplified by contact into flipped survival cells.
+`--xla_cpu_experimental_ynn_fusion_type=` (empty: no YNNPACK fusion) keeps every such loop in
+XLA's own emitter, whose order does not depend on the batch size.
+
+`apply()` adds that flag to $XLA_FLAGS unless the flag is already there (a user's own value
+wins) and before any backend exists (it cannot act after). `hoap2_mjx/__init__` calls it; the
+flags in force are recorded with every result (`engine.provenance`). No JAX import here.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+BATCH_INVARIANT_CPU = "--xla_cpu_experimental_ynn_fusion_type="
+
+
+def apply() -> bool:
+    """Add BATCH_INVARIANT_CPU to $XLA_FLAGS (True) unless present or a JAX backend already
+    runs (False: then the process keeps the flags it started with)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_experimental_ynn_fusion_type" in flags:
+        return False
+    xb = sys.modules.get("jax._src.xla_bridge")
+    if xb is not None and getattr(xb, "_backends", None):
+        return False
+    os.environ["XLA_FLAGS"] = (flags + " " + BATCH_INVARIANT_CPU).strip()
+    return True
+
+
+def in_force() -> str:
+    """$XLA_FLAGS as the process has it (what results record)."""
+    return os.environ.get("XLA_FLAGS", "")
