@@ -11,7 +11,8 @@ cut). Those last-bit differences are amplified by contact into flipped survival 
 XLA's own emitter, whose order does not depend on the batch size.
 
 `apply()` adds that flag to $XLA_FLAGS unless the flag is already there (a user's own value
-wins) and before any backend exists (it cannot act after). `hoap2_mjx/__init__` calls it; the
+wins), $HOAP2_MJX_BATCH_INVARIANT is "0" (XLA's defaults, for timing the flag) or a backend
+already exists (it cannot act after). `hoap2_mjx/__init__` calls it; the
 flags in force are recorded with every result (`engine.provenance`). No JAX import here.
 """
 
@@ -21,13 +22,14 @@ import os
 import sys
 
 BATCH_INVARIANT_CPU = "--xla_cpu_experimental_ynn_fusion_type="
+OPT_OUT = "HOAP2_MJX_BATCH_INVARIANT"  # "0": leave XLA's defaults (the A/B timing of the flag)
 
 
 def apply() -> bool:
     """Add BATCH_INVARIANT_CPU to $XLA_FLAGS (True) unless present or a JAX backend already
     runs (False: then the process keeps the flags it started with)."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_experimental_ynn_fusion_type" in flags:
+    if "xla_cpu_experimental_ynn_fusion_type" in flags or os.environ.get(OPT_OUT, "") == "0":
         return False
     xb = sys.modules.get("jax._src.xla_bridge")
     if xb is not None and getattr(xb, "_backends", None):

@@ -22,7 +22,7 @@ def _cause(finite=True, **blow):
 
 
 @pytest.mark.parametrize("blow", [
-    {"joint_speed": jnp.zeros(20).at[3].set(-150.0)},  # a joint at 150 rad/s (servo: ~6)
+    {"joint_speed": jnp.zeros(20).at[3].set(-1500.0)},  # 1.5 rad per 1 ms step (servo: ~6 rad/s)
     {"torque": jnp.zeros(20).at[7].set(5e8)},  # the 5e8 N·m of an undamped fall's last steps
     {"torso_z": jnp.float32(-0.02)},  # torso through the floor
 ])
@@ -33,7 +33,10 @@ def test_a_non_physical_magnitude_is_a_blowup_never_a_fall(blow):
 
 
 def test_physical_states_are_not_blowups_and_nan_stays_diverged():
-    assert _cause(joint_speed=jnp.full(20, 6.0), torque=jnp.full(20, 15.0)) == Mt.Cause.NONE
+    # the servos' speed and the robot's weight x height; a chaotic arm swing of 100 rad/s and an
+    # impact's 100 N m (measured on the unlimited plant) are motions, not blow-ups
+    for speed, tau in ((6.0, 15.0), (100.0, 100.0)):
+        assert _cause(joint_speed=jnp.full(20, speed), torque=jnp.full(20, tau)) == Mt.Cause.NONE
     assert _cause(finite=False, torque=jnp.zeros(20).at[0].set(1e9)) == Mt.Cause.DIVERGED
     assert not bool(Mt.blown_up(FC, joint_speed=jnp.full(20, jnp.nan), torque=jnp.zeros(20),
                                 torso_z=jnp.float32(0.28)))  # NaN is `finite`'s

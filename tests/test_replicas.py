@@ -100,6 +100,9 @@ def test_a_perturbation_of_size_zero_is_todays_rollout_bitwise(run_tiny):
     assert sw0.n_rollouts == 4 and sw.n_rollouts == 12
     for k in Mt.SURVIVAL_METRICS:
         np.testing.assert_array_equal(zero[k], np.repeat(today[k], 3), err_msg=k)
+    # replicas are rows of the batch: one compiled chunk function served both
+    eng = sweep.Engine.get(sw.base.joints)
+    assert eng.batched(sweep.chunk_spec(sw, eng))._cache_size() == 1
 
 
 def test_replicas_are_reproducible_and_perturbed(run_tiny):

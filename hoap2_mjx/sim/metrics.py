@@ -72,11 +72,13 @@ class FallCriteria:
     final_speed: float = documented(0.05, 'm/s', 'CoM speed bound at the end (settled)')
     # the numerical blow-up check (Cause.BLOWUP): magnitudes no physical HOAP-2 reaches; a state
     # past one is marked non-physical (like a NaN), never counted as a fall of the robot
-    blowup_joint_speed: float = documented(100.0, 'rad/s',
-        'blow-up (non-physical) if a joint turns faster than this (the servos: about 6 rad/s)')
-    blowup_torque: float = documented(1000.0, 'N m',
+    blowup_joint_speed: float = documented(1000.0, 'rad/s',
+        'blow-up (non-physical) if a joint turns faster than this: 1 rad per 1 ms step, motion '
+        'the integrator no longer resolves (the servos: about 6 rad/s; a chaotic but finite '
+        'arm swing of the unlimited plant reaches about 100)')
+    blowup_torque: float = documented(1.0e4, 'N m',
         'blow-up (non-physical) if a joint torque exceeds this in magnitude (the robot\'s '
-        'weight times its height: about 15 N m)')
+        'weight times its height: about 15 N m; impacts peak below 100 N m)')
     blowup_torso_z: float = documented(0.0, 'm',
         'blow-up (non-physical) if the torso origin is below this height (the floor)')
 
