@@ -31,3 +31,35 @@ def test_a_vmapped_body_rotation_is_bitwise_the_same_in_any_batch():
            for b in (16, 32, 64, 128)}
     for b in (32, 64, 128):
         np.testing.assert_array_equal(row[b], row[16], err_msg=f"batch {b}")
+
+
+# A cell alone (simulate: the unbatched full rollout with signals) and in a sweep chunk run the
+# same equations in programs XLA compiles differently; with the YNNPACK fusions off they agree to
+# float32 rounding before the impact and to the first contact's step after it (measured on the
+# default sweep's cells: impact speed 1.3e-6 m/s apart, peak |l_C| 2e-5 kg m²/s, the same t_td,
+# cause and survival). Rounding grows after contact; a knife-edge cell (see replicas) can still
+# end differently, which is why a map's cells are survival probabilities over replicas.
+CELL_VS_SIMULATE_RTOL = {"impact_speed": 1e-4, "peak_lC_pre": 1e-4, "peak_lC": 1e-2}
+CELL = {"name": "cell", "base": "paper_obstacle", "chunk_size": 2, "duration": 1.0,
+        "axes": {"scenario.obstacle_height": [0.0, 0.02], "controller.step.descent": [0.09]},
+        "schedules": {"paper": {"preset": "paper_obstacle"}}}
+
+
+def test_sweep_cell_equals_simulate_through_the_impact():
+    import dataclasses
+
+    from hoap2_mjx.jobs import simulate, sweep
+    from hoap2_mjx.sim import batch
+
+    sw = sweep.parse_sweep(CELL, "cell.toml")
+    eng = sweep.Engine.get(sw.base.joints)
+    cells = batch.evaluate(sweep.chunk_function(sw, eng), lambda ids: sweep.cell_inputs(sw, ids),
+                           sw.n_cells, sw.chunk_size)
+    for i, h in enumerate(sw.axes[0].values):
+        cfg = dataclasses.replace(sw.base, scenario=dataclasses.replace(sw.base.scenario, obstacle_height=h))
+        met, _ = simulate.run(cfg, eng)
+        assert float(met["t_td"]) == float(cells["t_td"][i]) and bool(met["touched"]), h
+        for k in ("survived", "fallen", "cause", "fall_mode", "impact_on_obstacle", "impact_side"):
+            assert int(met[k]) == int(cells[k][i]), (h, k)
+        for k, rtol in CELL_VS_SIMULATE_RTOL.items():
+            np.testing.assert_allclose(float(met[k]), float(cells[k][i]), rtol=rtol, err_msg=f"{h} {k}")

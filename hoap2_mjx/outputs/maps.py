@@ -233,7 +233,7 @@ def survival_maps(ds: xr.Dataset, out_dir, x: str | None = None, y: str | None =
     def pick(da, s):
         return da.sel(schedule=s) if "schedule" in da.dims else da
 
-    def figure(fields, title, cmap, vmin, vmax, label, name, diff=False, marks=None):
+    def figure(fields, title, cmap, vmin, vmax, label, name, diff=False, marks=None, ticks=None):
         sel = scheds[1:] if diff else scheds
         if not sel:
             return
@@ -244,7 +244,9 @@ def survival_maps(ds: xr.Dataset, out_dir, x: str | None = None, y: str | None =
             im = _panel(ax, da, x, y, vmin, vmax, cmap, f"{s}" + (f" − {scheds[0]}" if diff else ""), speed)
             for mask, marker, color, lab in (marks(s) if marks else ()):
                 _marks(ax, da, x, y, mask, marker, color, lab)
-        fig.colorbar(im, ax=axs[0].tolist(), label=label)
+        cb = fig.colorbar(im, ax=axs[0].tolist(), label=label)
+        if ticks is not None:
+            cb.set_ticks(range(len(ticks)), labels=ticks)
         fig.suptitle(title + note, fontsize=10)
         for ext in fmt:
             path = out / f"{name}{'_diff' if diff else ''}_{x}_{y}.{ext}"
@@ -281,9 +283,9 @@ def survival_maps(ds: xr.Dataset, out_dir, x: str | None = None, y: str | None =
                            "mode")
         mode = counts.argmax("mode").astype(float)
         cmap = matplotlib.colors.ListedColormap(MODE_COLORS)
-        figure(mode, "Most frequent fall mode per cell (× = a numerical blow-up)", cmap, -0.5,
-               len(FALL_MODE_NAMES) - 0.5, " / ".join(f"{i} {n}" for i, n in enumerate(FALL_MODE_NAMES)),
-               "fall_mode", marks=lambda s: [(pick(blow, s), "x", "m", "blow-up")] if blow is not None else [])
+        figure(mode, "Most frequent fall mode per cell (× = a numerical blow-up in the cell)", cmap, -0.5,
+               len(FALL_MODE_NAMES) - 0.5, "fall mode", "fall_mode", ticks=[n.replace("_", " ") for n in FALL_MODE_NAMES],
+               marks=lambda s: [(pick(blow, s), "x", "m", "blow-up")] if blow is not None else [])
     src = d
     tf = src["t_fall"].where(np.isfinite(src["t_fall"]))
     if "blowup" in src:  # a blow-up's fall time and peaks are not the robot's
