@@ -65,6 +65,13 @@ def test_expand_writes_the_perturbations_and_size_zero_writes_nothing():
     np.testing.assert_array_equal(zero.values["scenario.obstacle_height"], np.repeat(np.float32([0.0, 0.02]), 3))
 
 
+def test_case_probability_counts_each_cases_replicas():
+    k, p, lo, hi = replicas.case_probability([1, 0, 1, 1, 1, 1, 0, 0], np.repeat([0, 1], 4), 2)
+    np.testing.assert_array_equal(k, [3, 2])
+    np.testing.assert_array_equal(p, [0.75, 0.5])
+    np.testing.assert_array_equal((lo, hi), replicas.wilson(np.array([3, 2]), 4)[1:])
+
+
 @pytest.mark.parametrize("patch, needle", [
     ({"replicas": 0}, "'perturb.replicas'"),
     ({"frction": 0.1}, "unknown key 'perturb.frction'"),
@@ -95,11 +102,17 @@ def run_tiny():
 
 
 def test_a_perturbation_of_size_zero_is_todays_rollout_bitwise(run_tiny):
-    sw0, today = run_tiny()
+    """Every replica of size 0 is the unperturbed cell, bitwise. The unperturbed cells are laid
+    out as the replicas are (cell i at the rows of its replicas): a row's last bits may depend on
+    its position in a small chunk (measured at chunk 2, 6.6e-6 relative in peak |l_C|)."""
+    sw0, _ = run_tiny()
     sw, zero = run_tiny({"replicas": 3, **ZERO})
     assert sw0.n_rollouts == 4 and sw.n_rollouts == 12
+    eng = sweep.Engine.get(sw.base.joints)
+    today = batch.evaluate(sweep.chunk_function(sw0, eng), lambda ids: sweep.cell_inputs(sw0, ids // 3),
+                           sw.n_rollouts, sw.chunk_size)
     for k in Mt.SURVIVAL_METRICS:
-        np.testing.assert_array_equal(zero[k], np.repeat(today[k], 3), err_msg=k)
+        np.testing.assert_array_equal(zero[k], today[k], err_msg=k)
     # replicas are rows of the batch: one compiled chunk function served both
     eng = sweep.Engine.get(sw.base.joints)
     assert eng.batched(sweep.chunk_spec(sw, eng))._cache_size() == 1

@@ -194,6 +194,15 @@ def wilson(k, n, z: float = WILSON_Z):
     return p, np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)
 
 
+def case_probability(survived, case_id, n_cases: int):
+    """Per case of `expand`'s rows: (k survivors, p, lo, hi) of its replicas (Wilson, 95 %)."""
+    surv = np.asarray(survived, float)
+    ids = np.asarray(case_id)
+    k = np.bincount(ids, weights=surv, minlength=n_cases)
+    n = np.bincount(ids, minlength=n_cases)
+    return (k, *wilson(k, n))
+
+
 def separated(lo_a, hi_a, lo_b, hi_b) -> tuple[np.ndarray, np.ndarray]:
     """(a above b, a below b): where the intervals do not overlap."""
     return np.asarray(lo_a) > np.asarray(hi_b), np.asarray(hi_a) < np.asarray(lo_b)
