@@ -36,9 +36,10 @@ def test_a_vmapped_body_rotation_is_bitwise_the_same_in_any_batch():
 # A cell alone (simulate: the unbatched full rollout with signals) and in a sweep chunk run the
 # same equations in programs XLA compiles differently; with the YNNPACK fusions off they agree to
 # float32 rounding before the impact and to the first contact's step after it (measured on the
-# default sweep's cells: impact speed 1.3e-6 m/s apart, peak |l_C| 2e-5 kg m²/s, the same t_td,
-# cause and survival). Rounding grows after contact; a knife-edge cell (see replicas) can still
-# end differently, which is why a map's cells are survival probabilities over replicas.
+# default sweep's first 4 cells: impact speed 1.3e-6 m/s apart, the same t_td, cause and
+# survival; peak |l_C| of a falling cell up to 0.8 kg m²/s apart). Rounding grows after contact;
+# a knife-edge cell (see replicas) can still end differently, which is why a map's cells are
+# survival probabilities over replicas. The paper's cells here are far from an edge at 1.0 s.
 CELL_VS_SIMULATE_RTOL = {"impact_speed": 1e-4, "peak_lC_pre": 1e-4, "peak_lC": 1e-2}
 CELL = {"name": "cell", "base": "paper_obstacle", "chunk_size": 2, "duration": 1.0,
         "axes": {"scenario.obstacle_height": [0.0, 0.02], "controller.step.descent": [0.09]},
