@@ -12,8 +12,15 @@ Varied fields:
   geom_size[obstacle]   half length along x (`obstacle_length` / 2); also geom_rbound
   pair_friction         tangential friction of every sole pair
   pair_solref           contact time constant and damping ratio of every sole pair
-  body_mass, body_inertia  the torso scaled by `torso_mass_scale` after the body model (the
-                        compiler-derived fields, e.g. body_invweight0, stay the body model's)
+  body_mass, body_inertia  the torso scaled by `torso_mass_scale` after the body model. The
+                        compiler-derived fields (body_invweight0, dof_invweight0, dof_M0,
+                        body_subtreemass, actuator_acc0, stat.*) stay the body model's, by
+                        decision: MuJoCo derives them in C (mj_setConst at qpos0), not
+                        traceable, and the step reads only the constraint regularisation
+                        from them. Measured with mj_setConst (authors_as_run, welded): at
+                        scale 0.8 / 1.2 the soles' body_invweight0 (the only bodies in
+                        contact pairs) moves by 0.24 % / 0.22 %, the torso's by 10 % / 8 %
+                        (no contact pair), stat.meaninertia by 0 (to float32).
   actuator_ctrlrange    ±(motor torque limit) per joint: min(torque_limit, its group's limit)
   dof_armature          every hinge's rotor inertia `armature`
   dof_damping           every hinge's viscous damping `joint_damping`
@@ -69,6 +76,10 @@ class Scenario:
                        a joint's limit is min(torque_limit, its group's limit).
     armature:          rotor inertia of every hinge (kg·m²; the MJCF's 5e-4, see its comment).
     joint_damping:     viscous damping of every hinge (N·m·s/rad; the MJCF has none).
+    init_seed, init_joint_angle, init_joint_speed, touchdown_force_offset, touchdown_latency:
+                       a replica's perturbations (sim/replicas.py): start-state noise (seeded,
+                       σ per joint), the touchdown sensor's force offset and extra step of
+                       latency. All 0: the unperturbed rollout, bitwise.
     """
 
     obstacle_height: float = documented(0.02, 'm', 'top of the obstacle above the floor; 0 = flat ground')
@@ -86,7 +97,10 @@ class Scenario:
         " Webots masses, 7.16 kg): every body's mass, COM and inertia (plant/bodies.py)")
     torso_mass_scale: float = documented(1.0, '-',
         'plant torso mass and inertia multiplier, after the body model (the controller '
-        'follows it unless options.controller_model = "nominal")')
+        'follows it unless options.controller_model = "nominal"). The fields MuJoCo\'s '
+        'compiler derives (body_invweight0, dof_invweight0, ...) stay the body model\'s: '
+        'they set only the contact regularisation, and the soles\' (the bodies in contact) '
+        'move by < 0.25 % at scale 0.8-1.2 (mj_setConst)')
     torque_limit: float = documented(math.inf, 'N m',
         'motor torque limit of every joint; "none" = no limit (the authors\' Choreonoid '
         'plant)')
@@ -101,6 +115,17 @@ class Scenario:
         "rotor inertia of every hinge (the MJCF's value; plant and controller model)")
     joint_damping: float = documented(0.0, 'N m s/rad',
         'viscous damping of every hinge (plant and controller model)')
+    # replica perturbations (sim/replicas.py writes them; 0 = none, the unperturbed rollout)
+    init_seed: float = documented(0.0, '-',
+        'seed (an integer) of the start-state noise of init_joint_angle / init_joint_speed')
+    init_joint_angle: float = documented(0.0, 'rad',
+        'σ of the noise on every joint angle of the start state (encoder level)')
+    init_joint_speed: float = documented(0.0, 'rad/s',
+        'σ of the noise on every joint speed of the start state')
+    touchdown_force_offset: float = documented(0.0, 'N',
+        'offset of the touchdown sensor\'s swing-sole force reading')
+    touchdown_latency: float = documented(0.0, 'steps',
+        'extra latency of the touchdown sensor: 0 or 1 step (reads the solve before the last)')
 
 
 # Named plants: the scenario fields a preset sets ([scenario] plant = "..."; other keys override).
@@ -135,8 +160,12 @@ def joint_torque_limits(scenario: Scenario, idx: ModelIndex) -> jax.Array:
 
 def obstacle_top(scenario: Scenario) -> jax.Array:
     """World z of the obstacle's top face: h, or -FLAT_SINK for flat ground."""
-    h = jnp.asarray(scenario.obstacle_height)
-    return jnp.where(h > FLAT_THRESHOLD, h, -FLAT_SINK)
+    return jnp.where(has_obstacle(scenario), jnp.asarray(scenario.obstacle_height), -FLAT_SINK)
+
+
+def has_obstacle(scenario: Scenario) -> jax.Array:
+    """An obstacle above the floor (bool): height > FLAT_THRESHOLD (else flat ground)."""
+    return jnp.asarray(scenario.obstacle_height) > FLAT_THRESHOLD
 
 
 def obstacle_box(scenario: Scenario, landing_heel_x: float) -> tuple[jax.Array, jax.Array]:
