@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Callable
@@ -224,25 +225,31 @@ def diagnose(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, points: 
     us = ([init_params(cfg.run.params.schedule, cfg.params)] if start else []) + random_points(cfg, points, seed)
     if not us:
         raise ValueError("nothing to diagnose: points = 0 and no start")
-    recs = []
-    for k, u in enumerate(us):
-        r = diagnose_point(cfg, u, batch, blend=blend, seed=seed + k)
-        r["label"] = "start" if start and k == 0 else f"random {k - int(start)}"
-        b = r["batch"]["end"]
-        log(f"{r['label']}: dL/ds AD {b['ad']:.4g} (reverse {r['ad_reverse']:.4g}) vs slope "
-            f"{b['slope']:.4g} ± {b['se']:.2g}: {'consistent' if b['consistent'] else 'NOT consistent'}")
-        recs.append(r)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = {"config": cfg.name, "horizons": list(HORIZONS), "cuts_s": list(CUTS), "scan": list(SCAN),
                "slope_rtol": SLOPE_RTOL, "slope_se": SLOPE_SE, "iterations": specs.train_spec(cfg).iterations,
-               "device": jax.devices()[0].device_kind, "points": recs,
-               "consistent_end": sum(r["batch"]["end"]["consistent"] for r in recs),
-               "same_sign_end": sum(bool(np.sign(r["batch"]["end"]["ad"]) == np.sign(r["batch"]["end"]["slope"]))
-                                    for r in recs)}
-    write_json(out / "diagnose.json", summary)
+               "device": jax.devices()[0].device_kind, "points": []}
+    for k, u in enumerate(us):
+        t0 = time.perf_counter()
+        r = diagnose_point(cfg, u, batch, blend=blend, seed=seed + k)
+        r["label"] = "start" if start and k == 0 else f"random {k - int(start)}"
+        r["wall_s"] = time.perf_counter() - t0
+        b = r["batch"]["end"]
+        log(f"{r['label']} ({r['wall_s']:.0f} s): dL/ds AD {b['ad']:.4g} (reverse {r['ad_reverse']:.4g}) vs "
+            f"slope {b['slope']:.4g} ± {b['se']:.2g}: {'consistent' if b['consistent'] else 'NOT consistent'}")
+        summary["points"].append(r)
+        _tally(summary)
+        write_json(out / "diagnose.json", summary)  # after every point: a stopped run keeps what it measured
     summary["figure"] = str(_figure(summary, out / "diagnose.png"))
     return summary
+
+
+def _tally(summary: dict) -> None:
+    recs = summary["points"]
+    end = [r["batch"]["end"] for r in recs]
+    summary["consistent_end"] = sum(b["consistent"] for b in end)
+    summary["same_sign_end"] = sum(bool(np.sign(b["ad"]) == np.sign(b["slope"])) for b in end)
 
 
 def _figure(summary: dict, path: Path) -> Path:
