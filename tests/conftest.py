@@ -80,7 +80,7 @@ def paper_batch(mx, idx, tables):
 # cache, 2026-12-17, before the units were shared): tune ~680 s, rollout ~330 s + its outputs
 # ~240 s, notebook 03 ~350 s, sweep ~290 s + sharding ~130 s, controller ~150 s, welded ~100 s.
 # `pytest -n 0` (or `-p no:xdist`) runs everything in this process, in file order.
-LONGEST_FIRST = ("test_rollout", "test_tune", "test_sweep", "test_controller",
+LONGEST_FIRST = ("test_rollout", "test_tune", "test_diagnose", "test_sweep", "test_controller",
                  "test_controller_math", "test_dynamics", "nb:02_survival_maps", "nb:01_reproduce_paper",
                  "test_bodies")
 

@@ -15,12 +15,20 @@ import math
 import numpy as np
 import pytest
 
+import importlib
+
 from hoap2_mjx.jobs import tune as T
-from hoap2_mjx.jobs.tune import diagnose as D
+
+D = importlib.import_module("hoap2_mjx.jobs.tune.diagnose")  # the module (the package exports the function)
 
 # Reverse and forward mode evaluate one derivative of one float32 function in two orders of
 # accumulation (seen: equal to 5 digits on tune_smoke and on a 0.9 s two-case config).
 MODES_RTOL = 1e-2
+# The 13 scan points are rows of one vmapped batch, and a row's last bits depend on its position
+# in a small batch (docs/findings.md, "How far a map's cell can be trusted"): a loss that the
+# schedule cannot move still scatters by float32 rounding over the scan (seen: slope 6.5e-8 on a
+# loss of ~0.1, i.e. 1e-7 x L / 0.3 per row).
+ROUNDING_SLOPE_ATOL = 1e-6
 
 
 @pytest.fixture(scope="module")
@@ -41,11 +49,11 @@ def test_writes_the_record_and_the_figure(result):
 
 def test_nothing_the_schedule_tunes_acts_before_touchdown(result):
     """The tuned fields enter through the latched touchdown: the loss truncated at the impact
-    does not depend on them, so its derivative and its slope are exactly 0."""
+    does not depend on them: its derivative is exactly 0, its slope 0 to float32 rounding."""
     rec = result[0]["points"][0]
     for c in rec["cases"]:
         h = c["horizons"]["impact"]
-        assert h["ad"] == 0.0 and h["slope"] == 0.0, h
+        assert h["ad"] == 0.0 and abs(h["slope"]) <= ROUNDING_SLOPE_ATOL and h["consistent"], h
 
 
 def test_reverse_and_forward_mode_give_one_derivative(result):
@@ -76,3 +84,4 @@ def test_least_squares_slope_and_its_standard_error():
     assert D.ls_slope(s, y)[0] == pytest.approx(np.polyfit(np.delete(s, 3), np.delete(y, 3), 1)[0], rel=1e-12)
     assert D.consistent(1.1, 1.0, 0.01) and not D.consistent(-1.0, 1.0, 0.01)
     assert D.consistent(0.5, 1.0, 0.2) and not D.consistent(0.5, 1.0, 0.1)
+    assert D.consistent(0.0, 6e-8, 2e-8)  # both zero to the loss's float32 resolution

@@ -29,8 +29,10 @@ V_IMPACT_PAPER, V_IMPACT_TOL = 1.045, 0.05
 T_FLAT_TD = 0.8  # flat floor: the trajectory ends at 0.8 s; detection comes slightly before
 
 # batched vs single programs round differently in float32; through the impact the difference grows
-# (peak |l_C| after touchdown: 1.8e-4 relative measured on the default body at the paper's point)
-BATCH_RTOL = {"survived": 0.0, "t_td": 1e-4, "impact_speed": 1e-4, "peak_lC": 1e-3, "t_fall": 1e-4}
+# (peak |l_C| after touchdown: 1.8e-4 relative measured on the default body at the paper's point
+# with the one-iteration solve; 2.3e-3 with the converged solve on the held joints, where this
+# undamped run falls and its peak is reached while it pitches over)
+BATCH_RTOL = {"survived": 0.0, "t_td": 1e-4, "impact_speed": 1e-4, "peak_lC": 5e-3, "t_fall": 1e-4}
 
 
 @pytest.fixture(scope="module")

@@ -57,6 +57,9 @@ HORIZONS = ("impact", "+20 ms", "+50 ms", "+100 ms", "+200 ms", "fall", "end")
 SCAN = tuple(float(s) for s in np.linspace(-0.3, 0.3, 13))  # steps in u along d
 SLOPE_RTOL = 0.3  # a derivative within 30 % of the slope ...
 SLOPE_SE = 3.0  # ... or within 3 standard errors of it (and of the same sign) is consistent
+# Below this both are zero to the float32 resolution of a loss of O(0.1-1) over the scan's
+# ±0.3 (its points are rows of one batch and round by row position: seen 6.5e-8)
+ZERO_ATOL = 1e-6
 BOX_MARGIN = 0.05  # random schedules: each field uniform in the inner 90 % of its bounds
 OUTCOMES = ("survives", "falls", "blow-up")
 
@@ -72,7 +75,7 @@ def _phi(x, transform: str):
 
 def horizon_losses(u: Mapping, batch: Cases, ctx: Context) -> dict:
     """Per case the loss truncated at each of HORIZONS -> {"loss": (N, H), "survived", "fallen",
-    "diverged", "t_td", "t_fall": (N,)} (pure; ctx.spec has cost_cuts = CUTS)."""
+    "cause", "t_td", "t_fall": (N,)} (pure; ctx.spec has cost_cuts = CUTS)."""
     def one(case):
         m = scenario_metrics(apply(u, ctx.base.schedule, ctx.bounds), case, ctx)
         w = ctx.weights
@@ -80,7 +83,7 @@ def horizon_losses(u: Mapping, batch: Cases, ctx: Context) -> dict:
         at_fall = sum(w[k] * m[f"cost_{k}"] for k in metrics.SMOOTH_TERMS)
         end = at_fall + w["fall"] * m["cost_fall"]
         loss = _phi(jnp.concatenate([cut, jnp.stack([at_fall, end])]), ctx.transform)
-        return {"loss": loss, "survived": m["survived"], "fallen": m["fallen"], "diverged": m["diverged"],
+        return {"loss": loss, "survived": m["survived"], "fallen": m["fallen"], "cause": m["cause"],
                 "t_td": m["t_td"], "t_fall": m["t_fall"]}
 
     return jax.vmap(one)(batch)
@@ -120,9 +123,11 @@ def ls_slope(s: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 
 def consistent(ad: float, slope: float, se: float) -> bool:
     """The derivative agrees with the slope at the scan's scale: within SLOPE_RTOL of it or
-    SLOPE_SE standard errors of it, and of the same sign."""
+    SLOPE_SE standard errors of it, and of the same sign; or both zero (under ZERO_ATOL)."""
     if not (math.isfinite(ad) and math.isfinite(slope) and math.isfinite(se)):
         return False
+    if max(abs(ad), abs(slope)) <= ZERO_ATOL:
+        return True
     close = abs(ad - slope) <= max(SLOPE_RTOL * abs(slope), SLOPE_SE * se)
     return bool(close and np.sign(ad) == np.sign(slope))
 
@@ -142,7 +147,11 @@ def random_points(cfg: TuneConfig, n: int, seed: int) -> list[dict]:
 
 
 def _outcome(r: dict, i: int) -> str:
-    return "blow-up" if r["diverged"][i] else ("falls" if r["fallen"][i] else "survives")
+    """survives (no fall within the training horizon), blow-up (NaN or a blowup_* magnitude:
+    metrics.Cause.DIVERGED / BLOWUP) or falls (every other fall cause)."""
+    if int(r["cause"][i]) in (metrics.Cause.DIVERGED, metrics.Cause.BLOWUP):
+        return "blow-up"
+    return "falls" if r["fallen"][i] else "survives"
 
 
 def diagnose_point(cfg: TuneConfig, u: Mapping, batch: Cases, *, blend: bool = False,
@@ -171,7 +180,8 @@ def diagnose_point(cfg: TuneConfig, u: Mapping, batch: Cases, *, blend: bool = F
         for h, name in enumerate(HORIZONS):
             b, se = ls_slope(s, scan[:, i, h])
             rows[name] = {"ad": float(tan[i, h]), "slope": b, "se": se, "consistent": consistent(float(tan[i, h]), b, se)}
-        per_case.append({"case": i, "outcome": _outcome(prim, i), "t_td": float(prim["t_td"][i]),
+        per_case.append({"case": i, "outcome": _outcome(prim, i), "cause": metrics.Cause(int(prim["cause"][i])).name,
+                         "t_td": float(prim["t_td"][i]),
                          "t_fall": float(prim["t_fall"][i]), "ad_reverse_end": float(G[i] @ dvec),
                          "grad_norm": float(np.linalg.norm(G[i])), "horizons": rows,
                          "scan_end": [float(x) for x in scan[:, i, -1]]})
