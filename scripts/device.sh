@@ -7,7 +7,8 @@
 #                          "tune train tune_gpu --out out/tune_gpu --resume" \
 #                          "tune compare tune_gpu --out out/tune_gpu --factor-from out/tune_gpu/bench_grad.json"
 #
-# Each argument is one `hoap2-mjx` command line, run in order; every one is timed and logged to
+# Each argument is one `hoap2-mjx` command line (or, starting with scripts/, a script of this
+# repository with its arguments), run in order; every one is timed and logged to
 # $OUT/log.txt. Needs the wheels in .whl (bash ../shared/gpu/wheels.sh pydantic pydantic-core
 # annotated-types typing-inspection typing-extensions click tqdm xarray pandas cma packaging
 # python-dateutil pytz tzdata six, then python3 scripts/slim_wheels.py to fit the 64 MiB carry)
@@ -28,7 +29,8 @@ for cmd in "$@"; do
   echo "=== hoap2-mjx $cmd (limit ${t}s, $(date +%T))" | tee -a "$OUT/log.txt"
   start=$(date +%s)
   # shellcheck disable=SC2086  # the command line is split into its words on purpose
-  timeout -k 10 -s INT "$t" python3 -m hoap2_mjx $cmd 2>&1 | tr '\r' '\n' | grep -v '^ *$' | tail -40 | tee -a "$OUT/log.txt"
+  if [[ $cmd == scripts/* ]]; then run=(python3); else run=(python3 -m hoap2_mjx); fi
+  timeout -k 10 -s INT "$t" "${run[@]}" $cmd 2>&1 | tr '\r' '\n' | grep -v '^ *$' | tail -40 | tee -a "$OUT/log.txt"
   echo "wall (incl. compile): $(( $(date +%s) - start )) s" | tee -a "$OUT/log.txt"
 done
 tar czf "$OUT/jaxcache.tgz" -C /tmp/jaxcache .

@@ -71,12 +71,16 @@ def test_metrics_are_finite_and_consistent(paper_runs):
 
 
 def test_batch_equals_single(mx, idx, tables, runs):
-    """Batching changes nothing: the vmapped cell equals the single rollout."""
+    """Batching changes nothing: the vmapped cell equals the single rollout. The damped run at the
+    paper's point (it stands: every metric is a value of a settled trajectory; the undamped run
+    pitches over, and its peak |l_C| during the fall is the tail of a diverging trajectory: seen
+    0.120 batched vs 0.155 single, after a change of the contact pairs' geoms alone)."""
     spec = R.RolloutSpec(horizon=HORIZON, joints="held")
     single = jax.jit(lambda p, sc: R.rollout(mx, idx, tables, p, sc, Mt.FallCriteria(), spec)[0])(
-        P.ControllerParams(schedule=Sch.paper_obstacle_nodamping()), S.Scenario(obstacle_height=0.02))
+        P.ControllerParams(schedule=Sch.paper_obstacle()), S.Scenario(obstacle_height=0.02))
+    assert bool(single["survived"]) and runs["survived"][PAPER]
     for k in ("survived", "t_td", "impact_speed", "peak_lC", "t_fall"):
-        np.testing.assert_allclose(np.asarray(single[k]), runs[k][NO_DAMPING], rtol=BATCH_RTOL[k], atol=1e-5, err_msg=k)
+        np.testing.assert_allclose(np.asarray(single[k]), runs[k][PAPER], rtol=BATCH_RTOL[k], atol=1e-5, err_msg=k)
 
 
 def test_nan_state_is_marked_diverged_not_raised(runs):

@@ -655,3 +655,64 @@ def test_every_tuning_rollout_runs_the_base_configs_solver_iterations(cfg_path, 
     assert cfg.run.iterations == 7
     for build in (specs.train_spec, specs.forward_spec, specs.validation_spec, specs.heldout_spec):
         assert build(cfg).iterations == 7, build.__name__
+
+
+def test_rank_reads_the_training_loss_of_each_schedule(cfg, ctx, tmp_path):
+    """`tune rank`: its host-side loss of the base schedule (the first of S) is the compiled
+    objective's loss at the start u (the same forward rollouts, weights and transform), every
+    term is saved per schedule and case, and ρ is a rank correlation (or NaN when constant)."""
+    from hoap2_mjx.jobs.tune.params import init_params
+    from hoap2_mjx.jobs.tune.train import forward_context
+    from hoap2_mjx.jobs.tune.rank import rank_agreement
+
+    res = rank_agreement(cfg, tmp_path, schedules=3, scenarios=1, chunk=1, fall_weights=(0.0,), log=print)
+    assert res["schedules"] == 3 and res["scenarios"] == 1
+    fctx = forward_context(cfg, ctx)
+    u0 = init_params(cfg.run.params.schedule, cfg.params)
+    U = {n: jnp.full((1, 1), u0[n], jnp.float32) for n in cfg.params.names}
+    want = float(case_losses_fn(fctx.spec)(U, training_set(cfg), fctx)["loss"][0, 0])
+    got = res["per_schedule"][f"loss_after_fall{float(cfg.weights['fall']):g}"][0]
+    assert got == pytest.approx(want, rel=1e-5)
+    saved = np.load(tmp_path / "rank_costs.npz")
+    assert saved["survived"].shape == (3, 1) and saved["after_tilt"].shape == (3, 1)
+    for r in res["spearman"].values():
+        assert math.isnan(r["rho"]) or -1.0 <= r["rho"] <= 1.0
+
+
+def test_validation_and_test_splits_run_replicas_and_report_probabilities(cfg_path, monkeypatch):
+    """With [perturb] a split's scenario runs R perturbed rollouts (the sweep's replicas, keyed
+    by the scenario's index: every schedule meets the same ones); a scenario's value is k/R and
+    the split's rate the mean of those. The rollouts are stood in for (no compile): rollout j
+    survives iff j % 3 != 0."""
+    import importlib
+
+    from hoap2_mjx.sim import cases as sim_cases, replicas
+
+    train_module = importlib.import_module("hoap2_mjx.jobs.tune.train")
+    text = cfg_path.read_text() + "\n[perturb]\nreplicas = 3\nobstacle_height = 0.001\n"
+    p = cfg_path.parent / "tune_replicas.toml"
+    p.write_text(text)
+    c = T.load_tune_config(p)
+    assert c.perturb.replicas == 3 and c.perturb.obstacle_height == 0.001
+    seen = {}
+
+    def fake_chunks(run, inputs, n, chunk):
+        params, scenario = inputs(np.arange(n))
+        seen["h"] = np.asarray(scenario.obstacle_height)
+        j = np.arange(n)
+        return {"survived": j % 3 != 0, "cause": np.zeros(n, int), "t_fall": np.full(n, np.inf),
+                "peak_lC": np.zeros(n), "impact_speed": np.ones(n)}
+
+    monkeypatch.setattr(train_module.chunked, "evaluate", fake_chunks)
+    monkeypatch.setattr(train_module.chunked, "evaluator", lambda *a, **k: None)
+    cases = sim_cases.sample(c.scenarios, 2, 7)
+    ev = train_module.evaluate(c, {"s": c.run.params.schedule}, cases)["s"]
+    assert len(ev["survived"]) == 6 and ev["replicas"] == 3
+    assert ev["probability"] == pytest.approx([2 / 3, 2 / 3]) and ev["survival"] == pytest.approx(2 / 3)
+    rows, _, _ = replicas.expand(cases, c.run.params, c.run.scenario, c.perturb)
+    np.testing.assert_array_equal(seen["h"], np.asarray(rows.values["scenario.obstacle_height"]))
+    assert np.all(np.abs(seen["h"] - np.repeat(cases.values["scenario.obstacle_height"], 3)) <= 0.001 + 1e-7)
+    # a bad [perturb] key is a one-line config error
+    p.write_text(cfg_path.read_text() + "\n[perturb]\nreplica = 3\n")
+    with pytest.raises(ConfigError, match="perturb"):
+        T.load_tune_config(p)

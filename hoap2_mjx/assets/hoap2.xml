@@ -76,6 +76,11 @@
          1 cm below the floor). This default is the paper's 0.02 m obstacle. -->
     <geom name="obstacle" type="box" size="0.1 0.05 0.05" pos="0.2042 -0.05 -0.03"
           material="obstacle" group="0"/>
+    <!-- The floor the swing (right) sole lands on: the floor itself (z = 0) unless the scenario
+         is a step down (obstacle height < 0), where apply_scenario lowers it to the step's depth
+         and makes the obstacle box the upper level the right foot starts on. Only the right
+         sole's floor pairs use it; hidden (group 3): at z = 0 it coincides with the floor. -->
+    <geom name="landing_floor" type="plane" size="0 0 0.05" material="grid" group="3"/>
     <camera name="side" pos="0.07 -1.15 0.36" xyaxes="1 0 0 0 0.104 0.995" fovy="35"/>
     <camera name="front" pos="1.05 -0.45 0.42" xyaxes="0.387 0.922 0 -0.183 0.077 0.98" fovy="40"/>
 
@@ -320,10 +325,10 @@
     <pair geom1="floor" geom2="l_sole_hr" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
     <pair geom1="floor" geom2="l_sole_tl" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
     <pair geom1="floor" geom2="l_sole_tr" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
-    <pair geom1="floor" geom2="r_sole_hl" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
-    <pair geom1="floor" geom2="r_sole_hr" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
-    <pair geom1="floor" geom2="r_sole_tl" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
-    <pair geom1="floor" geom2="r_sole_tr" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
+    <pair geom1="landing_floor" geom2="r_sole_hl" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
+    <pair geom1="landing_floor" geom2="r_sole_hr" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
+    <pair geom1="landing_floor" geom2="r_sole_tl" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
+    <pair geom1="landing_floor" geom2="r_sole_tr" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
     <pair geom1="obstacle" geom2="r_sole_hl" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
     <pair geom1="obstacle" geom2="r_sole_hr" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>
     <pair geom1="obstacle" geom2="r_sole_tl" condim="3" friction="1 1 0.005 0.0001 0.0001" solref="0.005 1"/>

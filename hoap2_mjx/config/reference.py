@@ -74,6 +74,10 @@ STUDY_DOCS: dict[str, tuple[str, str]] = {
 }
 # Tune files (tune.config.TuneFile and its section dataclasses), "section.key".
 TUNE_DOCS: dict[str, tuple[str, str]] = {
+    "perturb": ("-", "replicas of the validation and test splits (and of `tune rank`'s survival): R "
+                "rollouts per scenario under the perturbations of a sweep's [perturb] (same keys and "
+                "defaults); a split's rate is the mean of its scenarios' probabilities, its interval "
+                "over scenarios; absent: one unperturbed rollout per scenario"),
     "name": ("-", "name of the study (default: the file's stem)"),
     "description": ("-", "free-text description"),
     "base": ("-", "run config the schedule starts from (packaged name or path, relative to this file)"),
@@ -107,12 +111,22 @@ TUNE_DOCS: dict[str, tuple[str, str]] = {
     "weights.arm": ("-", "weight of the arm excursion (regulariser)"),
     "weights.fall": ("-", "weight of the terminal fall penalty (T - t*)/T, t* the interpolated fall time "
                      "(once per fall; the integrals stop at the fall)"),
+    "weights.capture": ("-", "terminal viability: the DCM outside the loaded soles' support polygon at the "
+                        "loss's horizon, x/(1+x) with x = (distance / 1 cm)²; 1 after a fall"),
+    "weights.lC_end": ("-", "terminal viability: x/(1+x), x = (|l_C| / 0.1 kg m²/s)² at the loss's horizon"),
+    "weights.tilt_end": ("-", "terminal viability: x/(1+x), x = ((1 - R_zz)/(1 - cos max_tilt) / 0.25)² at "
+                         "the loss's horizon"),
+    "weights.tilt_rate_end": ("-", "terminal viability: x/(1+x), x = (|ω_torso,xy| / 1 rad/s)² at the "
+                              "loss's horizon"),
     "objective.transform": ("-", '"none" or "log1p" of each case\'s weighted cost'),
     "objective.mask_nonfinite": ("-", "leave cases with a non-finite loss or gradient out of the mean"),
     "objective.case_clip_norm": ("-", "clip each case's gradient norm before the mean (0 = off)"),
     "objective.grad_from": ("s", "forward without a tape up to here (<= the earliest touchdown; 0 = tape all)"),
     "objective.window": ("s", "truncated backprop: stop-gradient through the state every window s of the "
                          "taped part (0 = off; biased once a cut follows touchdown)"),
+    "objective.cut_after_touchdown": ("s", "the loss's horizon H = t_td + this: integrals stop and a fall "
+                                      "is penalised (H - t*)/H only before H, the terminal terms read the "
+                                      "state at H (0 = the whole horizon, terminal terms at its end)"),
     "objective.estimator": ("-", '"first_order" (reverse mode), "zeroth_order" (antithetic Gaussian '
                             'smoothing) or "blend" (minimum-variance weighting per parameter, cross-fitted)'),
     "objective.sigma": ("-", "Gaussian-smoothing scale in u (zeroth order)"),

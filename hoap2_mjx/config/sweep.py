@@ -201,8 +201,9 @@ def _schedule(name: str, raw: Any, base: RunConfig, src: str, dt: float) -> Gain
     return sched
 
 
-def _perturb(raw: Any, src: str) -> replicas.Perturb:
-    """The [perturb] table: types and unknown keys, then the sizes' own checks (one line each)."""
+def parse_perturb(raw: Any, src: str) -> replicas.Perturb:
+    """The [perturb] table (of a sweep or a tune file): types and unknown keys, then the sizes'
+    own checks (one line each)."""
     values = PERTURB_SCHEMA.validate(raw, src, ("perturb",)).model_dump()
     try:
         return schema.build(replicas.Perturb, values)
@@ -231,7 +232,7 @@ def parse_sweep(data: dict, src: str = "<dict>", text: str | None = None, *, dt:
         seen[ax.key] = key
     scheds = top.schedules or {"base": {}}
     schedules = tuple((n, _schedule(n, s, base, src, dt)) for n, s in scheds.items())
-    perturb = replicas.NONE if top.perturb is None else _perturb(top.perturb, src)
+    perturb = replicas.NONE if top.perturb is None else parse_perturb(top.perturb, src)
     return SweepSpec(name=top.name if top.name is not None else Path(src).stem, base=base, axes=tuple(axes),
                      schedules=schedules, chunk_size=top.chunk_size,
                      text=text if text is not None else json.dumps(data, sort_keys=True), perturb=perturb)

@@ -17,13 +17,14 @@ from pathlib import Path
 import typing
 from typing import Any, Literal
 
-from hoap2_mjx.sim import cases
+from hoap2_mjx.sim import cases, replicas
 from hoap2_mjx.config import constraints, schema
 from hoap2_mjx.config import run as run_config
 from hoap2_mjx.sim import metrics
 from hoap2_mjx.config.run import DEFAULT_DT, ConfigError, RunConfig
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.config.schema import fail
+from hoap2_mjx.config.sweep import parse_perturb
 
 # Default bounds of the tunable schedule fields, in each field's unit (docs/config_reference.md;
 # a config may give its own, inside the physical constraints of config.CONSTRAINTS).
@@ -43,16 +44,22 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "recovery_duration": (0.1, 1.0),
     "impact_duration": (0.0, 0.1),
     "D_theta": (0.0, 300.0),
+    "late_descent_speed": (0.0, 0.5),
+    "late_descent_depth": (0.0, 0.1),
+    "height_gating": (0.0, 1.0),
+    "contact_height_center": (-0.01, 0.03),
+    "contact_height_width": (0.001, 0.01),
 }
 NOT_TUNABLE = ("tau",)
 NOT_DEFAULT_TUNED = ("impact_duration", "D_theta", "damper_axis_x", "damper_axis_y", "damper_axis_z",
-                     "impact_gating", "impact_speed_center", "impact_speed_width")  # the gate temperature is set by the tune config, not learnt
+                     "impact_gating", "impact_speed_center", "impact_speed_width", "late_descent_speed",
+                     "late_descent_depth", "height_gating", "contact_height_center", "contact_height_width")  # the gate temperature is set by the tune config, not learnt
 # Schedule fields that act before the latched touchdown (schedule.gains_at: the pre-touchdown
 # phase; D_theta: the null-space joint damping ξ = −D_θ θ̇ of eq. 30 in every phase). All other
 # fields enter through the touchdown gate γ_td or the damper window, both exactly 0 with zero
 # gradient before the latch (t_td = NO_TOUCHDOWN): objective.grad_from > 0 refuses these.
 PRE_TOUCHDOWN_FIELDS = ("K_X_pre", "K_oB_stiff", "K_wB_stiff", "t_compliant", "K_oB_swing", "K_wB_swing",
-                        "D_theta")
+                        "D_theta", "late_descent_speed", "late_descent_depth")
 MIN_TAU_STEPS = 3  # tuning uses tau >= 3 dt (DESIGN §6.12; constraints row "3*dt")
 # The option names, written once as the types the tune file is parsed with (tuples derived).
 Transform = Literal["none", "log1p"]  # φ of each case's weighted cost ([objective] transform)
@@ -62,7 +69,8 @@ TRANSFORMS: tuple[str, ...] = typing.get_args(Transform)
 ESTIMATORS: tuple[str, ...] = typing.get_args(Estimator)
 METHODS: tuple[str, ...] = typing.get_args(Method)
 DEFAULT_WEIGHTS = {"tilt": 1.0, "height": 1.0, "lC_post": 1.0, "dcm_err": 10.0, "cop": 10.0,
-                   "torque": 1e-5, "arm": 0.01, "fall": 0.0}
+                   "torque": 1e-5, "arm": 0.01, "fall": 0.0,
+                   "capture": 0.0, "lC_end": 0.0, "tilt_end": 0.0, "tilt_rate_end": 0.0}
 # [scenarios] when the table is absent: case key -> [lo, hi] (lo = hi: fixed)
 DEFAULT_SCENARIOS: dict[str, tuple[float, float]] = {
     "scenario.obstacle_height": (0.005, 0.04), "scenario.obstacle_offset": (-0.01, -0.01),
@@ -119,7 +127,7 @@ class HeldoutSection:
 
 
 WeightsSection = dataclasses.make_dataclass(  # one weight per cost term (absent = 0)
-    "WeightsSection", [(k, float, 0.0) for k in metrics.COST_TERMS], frozen=True)
+    "WeightsSection", [(k, float, 0.0) for k in metrics.LOSS_TERMS], frozen=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +137,7 @@ class ObjectiveSection:
     case_clip_norm: float = 0.0     # > 0: per-case gradient-norm clip before the mean (0 = off)
     grad_from: float = 0.0          # s: forward without a tape up to here (<= earliest touchdown)
     window: float = 0.0             # s: truncated backprop, stop-gradient through the state every window (0 = off)
+    cut_after_touchdown: float = 0.0  # s: the loss's horizon H = t_td + this, terminal terms at H (0 = the whole horizon)
     estimator: Estimator = "first_order"
     sigma: float = 0.3              # Gaussian-smoothing scale in u (zeroth order)
     n_pairs: int = 2                # antithetic pairs per case (zeroth order)
@@ -192,6 +201,7 @@ class TuneFile:
     checkpoint: CheckpointSection = dataclasses.field(default_factory=CheckpointSection)
     baseline: BaselineSection = dataclasses.field(default_factory=BaselineSection)
     race: RaceSection = dataclasses.field(default_factory=RaceSection)
+    perturb: dict[str, Any] | None = None  # replicas of the validation and test splits (sim/replicas.py)
 
 
 FILE_SCHEMA = schema.Schema.of(TuneFile)
@@ -215,13 +225,14 @@ class TuneConfig:
     train: TrainSection             # batch resolved (0 -> n)
     validation: ValidationSection   # duration resolved
     heldout: HeldoutSection         # duration resolved (the test split)
-    weights: Mapping[str, float]    # every metrics.COST_TERMS key
+    weights: Mapping[str, float]    # every metrics.LOSS_TERMS key
     objective: ObjectiveSection
     params: ParamSpec
     optimizer: OptimizerSection
     checkpoint: CheckpointSection
     baseline: BaselineSection
     race: RaceSection
+    perturb: replicas.Perturb = replicas.NONE  # validation / test: R perturbed rollouts per scenario
     source: str = "<dict>"
     raw: Mapping = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
@@ -383,6 +394,7 @@ def parse_tune_config(data: Mapping, source: str = "<dict>", *, rel_to: Path | N
         train=resolved.train, heldout=resolved.heldout, weights=weights, objective=top.objective,
         params=pspec, optimizer=top.optimizer, checkpoint=top.checkpoint, baseline=top.baseline,
         race=top.race, validation=resolved.validation,
+        perturb=replicas.NONE if top.perturb is None else parse_perturb(top.perturb, source),
         source=source, raw=json.loads(json.dumps(dict(data))))
 
 

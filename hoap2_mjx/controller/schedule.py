@@ -82,6 +82,20 @@ class GainSchedule:
         "v₀: the swing sole's impact speed at which the gate is half open")
     impact_speed_width: float = documented(0.05, 'm/s',
         "w: the gate's width; 0 = exact step at v₀")
+    height_gating: float = documented(0.0, '-',
+        'weight α_h of the contact-height gate s_h(Δz) = 1 − α_h + α_h·σ((Δz − h₀)/w_h) on the RAA level (the damper removed where closed); 0 = off')
+    contact_height_center: float = documented(0.005, 'm',
+        "h₀: the swing sole's contact height above the planned landing at which the gate is half open")
+    contact_height_width: float = documented(0.002, 'm', "w_h: the height gate's width; 0 = exact step at h₀")
+    # Late contact (a step down: the floor is lower than planned). Off (0) is the paper's
+    # controller: past the planned touchdown the swing reference rests at the goal. On: it keeps
+    # descending at this speed, at most late_descent_depth below the goal, until the detector
+    # latches a touchdown (the timed switch waits for it: touchdown.fallback is counted from the
+    # end of the late descent). It acts before the latch (config.tune.PRE_TOUCHDOWN_FIELDS).
+    late_descent_speed: float = documented(0.0, 'm/s',
+        'past the planned touchdown, the swing keeps descending at this speed until contact (0 = off: the paper)')
+    late_descent_depth: float = documented(0.05, 'm',
+        'the deepest the late descent goes below the planned landing height')
     recovery_duration: float = documented(0.5, 's',
         'post-impact II quintic ramp length')
     K_X_final: float = documented(100.0, '1/s', 'K_X after the ramp')
@@ -140,6 +154,18 @@ def impact_scale(schedule: GainSchedule, v_td: ArrayLike) -> Array:
     return 1.0 - a + a * smooth.gate(v_td, schedule.impact_speed_center, schedule.impact_speed_width)
 
 
+def height_scale(schedule: GainSchedule, dz_td: ArrayLike) -> Array:
+    """s_h(Δz) = 1 − α_h + α_h·σ((Δz − h₀)/w_h) ∈ [1 − α_h, 1]: the damper gain's contact-height
+    gate. Δz [m] the latched height of the swing sole's first contact above the planned landing
+    (touchdown.contact_height): the damper fires where the foot met something above the plan
+    (an obstacle), not on the planned floor or below it. It scales the RAA level's gate, not D_ω:
+    a closed gate removes the damper (as damper_gain = 0: DESIGN §6.2), where D_ω = 0 would hold
+    Δω̇ = 0 and lock the arms (measured on the step-down map: 0 % survival of step downs with
+    the gate on D_ω, against 56 % with the damper removed). α_h = 0 (default): s_h = 1 exactly."""
+    a = schedule.height_gating
+    return 1.0 - a + a * smooth.gate(dz_td, schedule.contact_height_center, schedule.contact_height_width)
+
+
 def damper_gains(schedule: GainSchedule, v_td: ArrayLike) -> Array:
     """(3,) D_ω,i = D_omega · a_i · s(v_td) [1/s] about world x, y, z."""
     axes = jnp.stack(jnp.broadcast_arrays(
@@ -147,14 +173,16 @@ def damper_gains(schedule: GainSchedule, v_td: ArrayLike) -> Array:
     return schedule.D_omega * axes * impact_scale(schedule, v_td)
 
 
-def gains_at(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, v_td: ArrayLike = 0.0) -> Gains:
+def gains_at(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, v_td: ArrayLike = 0.0,
+             dz_td: ArrayLike = 0.0) -> Gains:
     """Evaluate the schedule at absolute time t given the latched touchdown time t_td.
 
     Args:
       schedule: a ``GainSchedule``.  t: () [s].  t_td: () detected touchdown [s], or
       ``NO_TOUCHDOWN`` before touchdown (apply ``jax.lax.stop_gradient`` to a detected t_td,
       DESIGN §6.5).  v_td: () the latched impact speed [m/s] (``impact_scale``; it matters only
-      with impact_gating > 0; 0 before the first contact).
+      with impact_gating > 0; 0 before the first contact). dz_td: () the latched contact height
+      above the plan [m] (``height_scale``; it matters only with height_gating > 0).
     Returns:
       ``Gains`` of scalars, D_omega (3,).
     """
@@ -172,7 +200,7 @@ def gains_at(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, v_td: ArrayL
     K_X = phase_value(sc.K_X_pre, sc.K_X_pre, sc.K_X_impact, sc.K_X_final)
     K_oB = phase_value(sc.K_oB_stiff, sc.K_oB_swing, sc.K_oB_impact, sc.K_oB_final)
     K_wB = phase_value(sc.K_wB_stiff, sc.K_wB_swing, sc.K_wB_impact, sc.K_wB_final)
-    raa_gate = sc.damper_gain * damper_window(sc, t, t_td, tau)
+    raa_gate = sc.damper_gain * damper_window(sc, t, t_td, tau) * height_scale(sc, dz_td)
     one = jnp.ones_like(jnp.asarray(raa_gate))
     return Gains(K_X=K_X * one, K_oB=K_oB * one, K_wB=K_wB * one, raa_gate=raa_gate,
                  D_omega=damper_gains(sc, v_td) * one, D_theta=sc.D_theta * one)

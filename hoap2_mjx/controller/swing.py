@@ -74,3 +74,23 @@ def swing_reference(
     v = jnp.concatenate([vxy, vz[None]])
     a = jnp.concatenate([axy, az[None]])
     return p, v, a
+
+
+def late_descent(p: Array, v: Array, t: ArrayLike, t_end: ArrayLike, speed: ArrayLike,
+                 depth: ArrayLike) -> tuple[Array, Array]:
+    """The swing reference past the planned touchdown t_end when contact is late (a step down):
+    z keeps descending at `speed` [m/s] until it is `depth` [m] below the goal,
+
+      z(t) = z_goal − min(speed·(t − t_end), depth),  ż = −speed while descending (else 0),
+
+    and x, y rest at the goal. speed = 0 (the paper) returns (p, v) unchanged (bitwise). The
+    controller reads the swing rows only until the latched touchdown, so the descent ends at
+    contact."""
+    late = jnp.maximum(jnp.asarray(t) - t_end, 0.0)
+    travel = jnp.asarray(speed) * late
+    descending = (late > 0) & (travel < depth)
+    dz = jnp.minimum(travel, depth)
+    on = jnp.asarray(speed) > 0
+    p = jnp.where(on, p.at[2].add(-dz), p)
+    v = jnp.where(on, v.at[2].add(jnp.where(descending, -jnp.asarray(speed), 0.0)), v)
+    return p, v

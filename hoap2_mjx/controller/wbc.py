@@ -127,12 +127,14 @@ class Command:
 
 def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTables,
             params: ControllerParams, plan: Plan, touched: Array, t_td: Array,
-            opts: ControllerOptions = ControllerOptions(), v_td: Array | float = 0.0) -> Command:
+            opts: ControllerOptions = ControllerOptions(), v_td: Array | float = 0.0,
+            dz_td: Array | float = 0.0) -> Command:
     """One tick of the whole-body controller (module docstring). Pure; jit/vmap/grad-safe.
 
     touched, t_td: the detector's latched touchdown flag and time; v_td: its latched impact
     speed [m/s] (the damper's impact gate, schedule.impact_scale; only read when
-    schedule.impact_gating > 0)."""
+    schedule.impact_gating > 0); dz_td: its latched contact height above the plan [m]
+    (touchdown.contact_height: the contact-height gate, read only with height_gating > 0)."""
     st, sw, hp = params.step, params.swing, params.hold
     t = d.time
     # named scopes "wbc_<stage>" label every op of the tick in the compiled HLO (jobs/gpu_trace)
@@ -142,7 +144,8 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         ft = mixed.feet(m, d, idx, tables)
         mm = mixed.mixed(m, d, idx, c, ft)
     with jax.named_scope("wbc_commands"):
-        gn = schedule.gains_at(params.schedule, t, jax.lax.stop_gradient(t_td), jax.lax.stop_gradient(v_td))
+        gn = schedule.gains_at(params.schedule, t, jax.lax.stop_gradient(t_td), jax.lax.stop_gradient(v_td),
+                               jax.lax.stop_gradient(dz_td))
         theta, dtheta = d.qpos[idx.joint_qadr], d.qvel[idx.joint_dadr]
         n = theta.shape[0]
 
@@ -154,6 +157,8 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         Vdot_M = jnp.concatenate([a_C, dw_B])
         p_des, v_des, a_des = swing.swing_reference(t, st.t_start, st.duration, st.duration - st.descent,
                                                     plan.swing_start, plan.swing_goal, st.apex)
+        p_des, v_des = swing.late_descent(p_des, v_des, t, st.t_start + st.duration,
+                                          params.schedule.late_descent_speed, params.schedule.late_descent_depth)
         twist_R = ft.twist[RIGHT]
         acc_S = jnp.concatenate([
             a_des + sw.K_v * (v_des - twist_R[:3]) + sw.K_p * (p_des - ft.pos[RIGHT]),

@@ -136,6 +136,7 @@ class ModelIndex:
     sole_geoms: np.ndarray  # (2, 4) sphere geoms of each sole
     floor_geom: int
     obstacle_geom: int
+    landing_floor_geom: int  # the right sole's floor (lowered for a step down: plant.scenario)
     pair_foot: np.ndarray  # (npair,) which foot each contact pair belongs to
     pair_obstacle: np.ndarray  # (npair,) bool: the pair is with the obstacle
     fall_site: np.ndarray  # (k,)
@@ -187,6 +188,7 @@ def index(m: mujoco.MjModel, spec_factory=None) -> ModelIndex:
         sole_geoms=sole_geoms,
         floor_geom=geom("floor"),
         obstacle_geom=geom("obstacle"),
+        landing_floor_geom=geom("landing_floor"),
         pair_foot=pair_foot,
         pair_obstacle=pair_obstacle,
         fall_site=np.array([m.site(n).id for n in FALL_SITES]),

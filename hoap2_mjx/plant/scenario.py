@@ -10,6 +10,9 @@ Varied fields:
                         table of compiled inertial sets)
   geom_pos[obstacle]    top face at `obstacle_height` (0 = flat: sunk 1 cm below the floor)
   geom_size[obstacle]   half length along x (`obstacle_length` / 2); also geom_rbound
+  geom_pos[landing_floor]  the right sole's floor: z = 0, or a step down's depth
+                        (`obstacle_height` < 0: the obstacle box is then the upper level,
+                        `step_down_box`)
   pair_friction         tangential friction of every sole pair
   pair_solref           contact time constant and damping ratio of every sole pair
   body_mass, body_inertia  the torso scaled by `torso_mass_scale` after the body model. The
@@ -51,7 +54,8 @@ OBSTACLE_HALF_HEIGHT = 0.05  # m; the box is 0.1 m tall, only its top face matte
 OBSTACLE_HALF_WIDTH = 0.05  # m; centred 11 mm outside the landing foot's line (y = -0.05)
 OBSTACLE_CENTER_Y = -0.05  # m; inner edge at y = 0, 8 mm clear of the stance sole
 FLAT_SINK = 0.01  # m; height 0 puts the top 1 cm below the floor (no doubled constraints)
-FLAT_THRESHOLD = 1e-4  # m; heights at or below this are "flat ground"
+FLAT_THRESHOLD = 1e-4  # m; heights of at most this size are "flat ground"
+STEP_LEVEL_LENGTH = 1.0  # m; a step down's upper level: from 1 m behind the edge (the right foot starts on it)
 
 
 @jax.tree_util.register_dataclass
@@ -82,7 +86,9 @@ class Scenario:
                        latency. All 0: the unperturbed rollout, bitwise.
     """
 
-    obstacle_height: float = documented(0.02, 'm', 'top of the obstacle above the floor; 0 = flat ground')
+    obstacle_height: float = documented(0.02, 'm',
+        'top of the obstacle above the floor; 0 = flat ground; < 0 = a step down of that depth '
+        '(the landing floor below the level the robot stands on, its edge at obstacle_offset)')
     obstacle_offset: float = documented(-0.01, 'm',
         'rear edge of the obstacle relative to the nominal landing heel (world x; < 0 = '
         'behind)')
@@ -159,30 +165,52 @@ def joint_torque_limits(scenario: Scenario, idx: ModelIndex) -> jax.Array:
 
 
 def obstacle_top(scenario: Scenario) -> jax.Array:
-    """World z of the obstacle's top face: h, or -FLAT_SINK for flat ground."""
-    return jnp.where(has_obstacle(scenario), jnp.asarray(scenario.obstacle_height), -FLAT_SINK)
+    """World z of the obstacle box's top face: h; 0 for a step down (the box is the upper
+    level); -FLAT_SINK for flat ground."""
+    h = jnp.asarray(scenario.obstacle_height)
+    return jnp.where(has_obstacle(scenario), h, jnp.where(has_step_down(scenario), 0.0, -FLAT_SINK))
 
 
 def has_obstacle(scenario: Scenario) -> jax.Array:
-    """An obstacle above the floor (bool): height > FLAT_THRESHOLD (else flat ground)."""
+    """An obstacle above the floor (bool): height > FLAT_THRESHOLD (else flat ground or a step down)."""
     return jnp.asarray(scenario.obstacle_height) > FLAT_THRESHOLD
 
 
+def has_step_down(scenario: Scenario) -> jax.Array:
+    """A step down (bool): height < −FLAT_THRESHOLD, the landing floor |h| below the stance level."""
+    return jnp.asarray(scenario.obstacle_height) < -FLAT_THRESHOLD
+
+
+def landing_floor_z(scenario: Scenario) -> jax.Array:
+    """World z of the right sole's floor: the step's depth h < 0, else 0 (the floor)."""
+    return jnp.where(has_step_down(scenario), jnp.asarray(scenario.obstacle_height), 0.0)
+
+
 def obstacle_box(scenario: Scenario, landing_heel_x: float) -> tuple[jax.Array, jax.Array]:
-    """(centre (3,), half-size (3,)) of the obstacle box in the world frame."""
-    half_x = 0.5 * jnp.asarray(scenario.obstacle_length)
-    x_rear = landing_heel_x + jnp.asarray(scenario.obstacle_offset)
-    center = jnp.stack([x_rear + half_x, jnp.asarray(OBSTACLE_CENTER_Y),
-                        obstacle_top(scenario) - OBSTACLE_HALF_HEIGHT])
+    """(centre (3,), half-size (3,)) of the obstacle box in the world frame.
+
+    An obstacle (h > 0) or flat ground: obstacle_length long from its rear edge at the landing
+    heel + obstacle_offset. A step down (h < 0): the upper level the right foot starts on, its
+    top at z = 0, STEP_LEVEL_LENGTH long and ending at that edge (the drop: the floor beyond it,
+    `landing_floor_z`, is |h| lower); the stance sole stays on the floor at z = 0."""
+    length = jnp.where(has_step_down(scenario), STEP_LEVEL_LENGTH, jnp.asarray(scenario.obstacle_length))
+    half_x = 0.5 * length
+    edge = landing_heel_x + jnp.asarray(scenario.obstacle_offset)
+    cx = jnp.where(has_step_down(scenario), edge - half_x, edge + half_x)
+    center = jnp.stack([cx, jnp.asarray(OBSTACLE_CENTER_Y), obstacle_top(scenario) - OBSTACLE_HALF_HEIGHT])
     half = jnp.stack([half_x, jnp.asarray(OBSTACLE_HALF_WIDTH), jnp.asarray(OBSTACLE_HALF_HEIGHT)])
     return center, half
 
 
 def ground_height(scenario: Scenario, landing_heel_x: float, xy: jax.Array) -> jax.Array:
-    """Height of the ground (floor or obstacle top) below world points xy (..., 2)."""
+    """Height of the ground below world points xy (..., 2): the obstacle's top where it is, the
+    floor (0) elsewhere; for a step down, the landing floor's depth beyond the edge."""
     center, half = obstacle_box(scenario, landing_heel_x)
     inside = jnp.all(jnp.abs(xy - center[:2]) <= half[:2], axis=-1)
-    return jnp.where(inside, jnp.maximum(obstacle_top(scenario), 0.0), 0.0)
+    edge = landing_heel_x + jnp.asarray(scenario.obstacle_offset)
+    beyond = has_step_down(scenario) & (xy[..., 0] >= edge)
+    floor = jnp.where(beyond, landing_floor_z(scenario), 0.0)
+    return jnp.where(inside & has_obstacle(scenario), jnp.maximum(obstacle_top(scenario), 0.0), floor)
 
 
 def apply_scenario(mx: mjx.Model, scenario: Scenario, idx: ModelIndex,
@@ -193,6 +221,7 @@ def apply_scenario(mx: mjx.Model, scenario: Scenario, idx: ModelIndex,
     geom_pos = mx.geom_pos.at[g].set(center)
     geom_size = mx.geom_size.at[g].set(half)
     geom_rbound = mx.geom_rbound.at[g].set(jnp.linalg.norm(half))
+    geom_pos = geom_pos.at[idx.landing_floor_geom, 2].set(landing_floor_z(scenario))
     mu = jnp.asarray(scenario.friction)
     pair_friction = mx.pair_friction.at[:, 0].set(mu).at[:, 1].set(mu)
     pair_solref = (mx.pair_solref.at[:, 0].set(scenario.contact_timeconst)
@@ -246,6 +275,7 @@ def apply_scenario_mj(m, scenario: Scenario, idx: ModelIndex, landing_heel_x: fl
     out.geom_pos[g] = np.asarray(center)
     out.geom_size[g] = np.asarray(half)
     out.geom_rbound[g] = float(np.linalg.norm(np.asarray(half)))
+    out.geom_pos[idx.landing_floor_geom, 2] = float(landing_floor_z(scenario))
     out.pair_friction[:, :2] = float(scenario.friction)
     out.pair_solref[:, 0] = float(scenario.contact_timeconst)
     out.pair_solref[:, 1] = float(scenario.contact_dampratio)

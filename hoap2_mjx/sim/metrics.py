@@ -226,7 +226,7 @@ OUTPUTS = ("full", "survival")
 # the metrics of outputs = "survival" (a full rollout returns these and more): survival and its
 # end-of-run settle check, the fall, the touchdown detector, the impact, the |l_C| peaks
 SURVIVAL_METRICS = ("survived", "fallen", "diverged", "blowup", "cause", "fall_mode", "t_fall", "t_td", "touched",
-                    "timed_switch", "impact_speed", "impact_vz", "impact_on_obstacle", "impact_side",
+                    "timed_switch", "impact_speed", "impact_vz", "contact_height", "impact_on_obstacle", "impact_side",
                     "peak_lC", "peak_lC_pre", "final_dcm_margin", "final_com_speed")
 
 
@@ -267,6 +267,15 @@ jax.tree_util.register_pytree_node(
 # survival). Each is ≥ 0, differentiable, and grows as the robot approaches a fall criterion.
 SMOOTH_TERMS = ("tilt", "height", "lC_post", "dcm_err", "cop", "torque", "arm")
 COST_TERMS = SMOOTH_TERMS + ("fall",)  # + the terminal fall penalty (`fall_penalty`, once per fall)
+# Terminal viability terms of the truncated loss (`terminal_terms`; RolloutSpec.loss_cut > 0): the
+# state at H = t_td + cut, read as how far it is from a state the controller recovers from.
+TERMINAL_TERMS = ("capture", "lC_end", "tilt_end", "tilt_rate_end")
+LOSS_TERMS = COST_TERMS + TERMINAL_TERMS  # every weight of [weights]: metric cost_<term>
+# Reference sizes q_ref of the terminal terms (x = (q / q_ref)², term = x / (1 + x) = 1/2 at q_ref):
+CAPTURE_REF = 0.01     # m: the DCM 1 cm outside the support polygon of the loaded soles
+LC_END_REF = 0.1       # kg m²/s: |l_C| of the order of the impact's peak (0.1-0.2 at the paper's point)
+TILT_END_REF = 0.25    # (1 − R_zz)/(1 − cos max_tilt): a tilt of about half the fall criterion's angle
+TILT_RATE_END_REF = 1.0  # rad/s: horizontal torso angular speed; at 1 rad/s 22° are lost in 0.4 s
 SOFT_COP_SCALE = 0.005  # m: softplus width of the CoP-margin penalty
 # fall causes whose criterion is a continuous margin of the state (`fall_margins` order); the
 # others (flight time, divergence) have no crossing to interpolate
@@ -323,4 +332,25 @@ def smooth_terms(fc: FallCriteria, *, torso_z, torso_z0, torso_Rzz, touched, l_C
         cop=jnp.where(loaded, s * jax.nn.softplus(-jnp.clip(cop_margin, -0.1, 0.1) / s), 0.0),
         torque=jnp.sum(jax.nn.relu(jnp.abs(tau_raw) - tau_lim) ** 2),
         arm=jnp.sum(arm_dev**2),
+    )
+
+
+def terminal_terms(fc: FallCriteria, *, dcm_margin, l_C, torso_Rzz, torso_omega_xy) -> dict:
+    """Terminal viability terms (TERMINAL_TERMS) of a state, each x/(1 + x) ∈ [0, 1) with
+    x = (q/q_ref)² (1/2 at the reference size; bounded, so a state far from viable weighs like
+    a fall, never like a blow-up's magnitude; a fall before the cut reads 1 for each):
+
+    capture:       q = s·softplus(−m/s), m the DCM's signed margin to the support polygon of the
+                   loaded soles (> 0 inside), s = SOFT_COP_SCALE          q_ref = CAPTURE_REF [m]
+    lC_end:        q = |l_C|, the centroidal angular momentum             q_ref = LC_END_REF
+    tilt_end:      q = (1 − R_zz)/(1 − cos max_tilt)                       q_ref = TILT_END_REF
+    tilt_rate_end: q = |ω_torso,xy|, the torso's horizontal angular speed (world) q_ref = TILT_RATE_END_REF
+    """
+    s = SOFT_COP_SCALE
+    sat = lambda q, ref: (q / ref) ** 2 / (1.0 + (q / ref) ** 2)
+    return dict(
+        capture=sat(s * jax.nn.softplus(-jnp.clip(dcm_margin, -0.2, 0.2) / s), CAPTURE_REF),
+        lC_end=sat(jnp.linalg.norm(l_C), LC_END_REF),
+        tilt_end=sat((1.0 - torso_Rzz) / (1.0 - fc.cos_max_tilt), TILT_END_REF),
+        tilt_rate_end=sat(jnp.linalg.norm(torso_omega_xy), TILT_RATE_END_REF),
     )

@@ -9,8 +9,8 @@ over R perturbed rollouts does not depend on one rounding. Each replica r of a c
                                        `scenario.init_seed` (per-joint vectors are not case keys)
   the touchdown sensor                 a force offset ~ N(0, σ_F) on the swing sole's reading and,
                                        with probability p, one more step of latency
-  the obstacle                         height + U(−a_h, a_h) (only where there is one) and rear
-                                       edge + U(−a_x, a_x) (a manufacturing tolerance)
+  the obstacle                         height (or a step's depth) + U(−a_h, a_h) (only where there
+                                       is one) and rear edge + U(−a_x, a_x) (a manufacturing tolerance)
   friction                             μ (1 + U(−a_μ, a_μ))
 
 Every draw is data (leaves of `Scenario`): a batch of replicas is a batch of cases, one
@@ -132,9 +132,11 @@ def perturb_cases(cases: Cases, params, scenario, perturb: Perturb, cell_keys,
         vals["scenario.touchdown_latency"] = f32(d["latency"] < p.touchdown_latency)
     if p.obstacle_height:
         h = value("scenario.obstacle_height")
-        vals["scenario.obstacle_height"] = f32(np.where(h > FLAT_THRESHOLD,
-                                                        np.maximum(h + p.obstacle_height * d["height"],
-                                                                   2 * FLAT_THRESHOLD), h))
+        # an obstacle's top or a step's depth moves by the tolerance (never across flat ground)
+        dh = p.obstacle_height * d["height"]
+        vals["scenario.obstacle_height"] = f32(np.where(
+            h > FLAT_THRESHOLD, np.maximum(h + dh, 2 * FLAT_THRESHOLD),
+            np.where(h < -FLAT_THRESHOLD, np.minimum(h + dh, -2 * FLAT_THRESHOLD), h)))
     if p.obstacle_offset:
         vals["scenario.obstacle_offset"] = f32(value("scenario.obstacle_offset") + p.obstacle_offset * d["offset"])
     if p.friction:

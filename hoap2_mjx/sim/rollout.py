@@ -15,6 +15,7 @@ diagnostics (`diagnostics`) and the cost integrands of tuning.
 from __future__ import annotations
 
 import dataclasses
+import math
 import functools
 
 import jax
@@ -67,6 +68,13 @@ class RolloutSpec:
     (H_k − t*)/H_k of a fall at t* < H_k: the loss of a rollout whose horizon were H_k, read from
     one rollout (before touchdown t_td is schedule.NO_TOUCHDOWN, so every cut is open).
 
+    loss_cut: > 0: the surrogate is the loss of a horizon cut at H = t_td + loss_cut [s] after the
+    latched touchdown (`[objective] cut_after_touchdown`): the cost integrals stop at H, a fall
+    adds its penalty (H − t*)/H only when t* < H, and the terminal viability terms
+    (`metrics.TERMINAL_TERMS`, metrics cost_<term>) are read from the state at the first step
+    with t ≥ H (1 each after a fall before H). 0: the whole horizon, the terminal terms read
+    from its last state. outputs = "full".
+
     safe_after_fall: once a rollout has fallen, the step is fed a safe state (the stand keyframe
     at rest) instead of the held fallen one and its result is discarded (the double-where
     pattern): the held state of a fall can step to NaN or inf, and a discarded NaN still reaches
@@ -88,6 +96,7 @@ class RolloutSpec:
     outputs: str = "full"
     safe_after_fall: bool = True
     cost_cuts: tuple = ()
+    loss_cut: float = 0.0
 
     def __post_init__(self):
         check_joints(self.joints)
@@ -105,6 +114,10 @@ class RolloutSpec:
             raise ValueError(f"window={self.window} must be >= 0 (0 = no truncation)")
         if self.cost_cuts and (self.outputs != "full" or any(c < 0 for c in self.cost_cuts)):
             raise ValueError(f"cost_cuts={self.cost_cuts} must be times >= 0 after touchdown, with outputs='full'")
+        if not (self.loss_cut >= 0.0 and math.isfinite(self.loss_cut)):
+            raise ValueError(f"loss_cut={self.loss_cut} must be a time >= 0 after touchdown (0 = the whole horizon)")
+        if self.loss_cut > 0 and self.outputs != "full":
+            raise ValueError(f"loss_cut={self.loss_cut} reads the surrogate: it needs outputs='full'")
         if self.record_every and (self.grad_from or self.window):
             raise ValueError("grad_from / window apply to metrics-only rollouts (record_every = 0)")
 
@@ -124,6 +137,8 @@ class Carry:
     margin: Array | None  # (3,) metrics.fall_margins of the last step's state (the fall-time crossing)
     cost: dict | None  # surrogate terms (metrics.COST_TERMS): time integrals held at a fall + fall penalty
     cost_cut: dict | None = None  # the same, (K,) per term, truncated at t_td + spec.cost_cuts
+    terminal: dict | None = None  # metrics.TERMINAL_TERMS of the state at t_td + spec.loss_cut
+    terminal_read: Array | None = None  # bool: the terminal terms are latched (H reached, or a fall)
 
 
 def _signals(d, cmd: wbc.Command, cf: contacts.ContactForces, det: Detector, cop: Array) -> dict:
@@ -218,7 +233,8 @@ def step_input(fallen: Array, state: tuple, safe: tuple) -> tuple:
 def _cut(carry: Carry) -> Carry:
     """The carry with its state behind stop_gradient and the cost integrals (also the truncated
     ones) unchanged."""
-    return dataclasses.replace(jax.lax.stop_gradient(carry), cost=carry.cost, cost_cut=carry.cost_cut)
+    return dataclasses.replace(jax.lax.stop_gradient(carry), cost=carry.cost, cost_cut=carry.cost_cut,
+                               terminal=carry.terminal)
 
 
 def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start: Carry | None,
@@ -260,7 +276,7 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         # the controller, on its model (the plant's body, or the nominal body's inertial stages)
         d_ctrl = d if ctrl is plant else scen.inertial_state(ctrl, d)
         cmd = wbc.control(ctrl, d_ctrl, idx, tables, params, plan, det.touched, det.t_td, spec.opts,
-                          touchdown.impact_speed(det))
+                          touchdown.impact_speed(det), touchdown.contact_height(det, plan.swing_goal[2]))
         d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
         d1 = physics.fwd_acceleration(plant, d1)  # mjx's stage less its xfrc_applied Jacobians (0)
         with jax.named_scope("solve"):  # the name mjx.forward gives it (jobs/gpu_trace stages)
@@ -270,7 +286,8 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         with jax.named_scope("rollout_detector"):
             cf = contacts.contact_forces(plant, d1, idx, cmd.feet.pos)
             det_new = touchdown.update_detector(det, params, d2.time, dt, cf, idx, cmd.feet.twist[RIGHT, :3],
-                                                scenario.touchdown_force_offset, scenario.touchdown_latency)
+                                                scenario.touchdown_force_offset, scenario.touchdown_latency,
+                                                z_sole=cmd.feet.pos[RIGHT, 2])
 
         with jax.named_scope("rollout_fall"):
             # fall check on the state at the start of this step; divergence on the step's result
@@ -334,13 +351,27 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
                 tau_lim=tau_lim,
                 arm_dev=(theta - plan.theta0)[idx.arm_joints])
             integrate = finite & (~carry.acc.fallen | spec.after_fall)
-            cost = {k: carry.cost[k] + dt * jnp.where(integrate, v, 0.0) for k, v in terms.items()}
-            # one terminal penalty at the fall: (T − t*)/T, t* the interpolated crossing time
+            # the loss's horizon: T, or H = t_td + loss_cut (open while t < H; t_td is
+            # schedule.NO_TOUCHDOWN before the latch, so the cut is open before touchdown)
+            h_loss = det.t_td + spec.loss_cut if spec.loss_cut > 0 else t_end
+            open_loss = d.time < h_loss
+            cost = {k: carry.cost[k] + dt * jnp.where(integrate & open_loss, v, 0.0) for k, v in terms.items()}
+            # one terminal penalty at the fall: (H − t*)/H, t* the interpolated crossing time
             fall_m = metrics.fall_margins(fall, torso_z=torso_z, torso_z0=torso_z0,
                                           torso_Rzz=d.xmat[idx.torso_body, 2, 2], site_clear=clear)
             new_fall = acc.fallen & ~carry.acc.fallen & (not spec.after_fall)
             t_star = metrics.fall_time(acc.cause, carry.margin, fall_m, d.time, dt)
-            cost["fall"] = carry.cost["fall"] + jnp.where(new_fall, metrics.fall_penalty(t_star, t_end), 0.0)
+            pen = jnp.where(t_star < h_loss, metrics.fall_penalty(t_star, h_loss), 0.0)
+            cost["fall"] = carry.cost["fall"] + jnp.where(new_fall, pen, 0.0)
+            # terminal viability: the state's terms until latched at H (or at a fall: 1 each)
+            dcm_margin = support.hull_margin(cmd.r_X[:2], pts)
+            now = metrics.terminal_terms(fall, dcm_margin=dcm_margin, l_C=cmd.cent.l_C,
+                                         torso_Rzz=d.xmat[idx.torso_body, 2, 2],
+                                         torso_omega_xy=d.cvel[idx.torso_body, :2])
+            fell = carry.acc.fallen & (not spec.after_fall)
+            now = {k: jnp.where(fell | ~finite | ~jnp.isfinite(v), 1.0, v) for k, v in now.items()}
+            terminal = {k: jnp.where(carry.terminal_read, carry.terminal[k], v) for k, v in now.items()}
+            terminal_read = carry.terminal_read | fell | (d.time >= h_loss)
             cost_cut = None
             if cuts is not None:  # the same integrals and penalty at the horizons H_k = t_td + c_k
                 h_k = det.t_td + cuts
@@ -349,7 +380,8 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
                             for k, v in terms.items()}
                 pen_k = jnp.where(t_star < h_k, metrics.fall_penalty(t_star, h_k), 0.0)
                 cost_cut["fall"] = carry.cost_cut["fall"] + jnp.where(new_fall, pen_k, 0.0)
-        new = dataclasses.replace(new, full=facc, diag=diag, margin=fall_m, cost=cost, cost_cut=cost_cut)
+        new = dataclasses.replace(new, full=facc, diag=diag, margin=fall_m, cost=cost, cost_cut=cost_cut,
+                                  terminal=terminal, terminal_read=terminal_read)
         sig = _signals(d, cmd, cf, det, cop) if spec.record_every else None
         return new, sig
 
@@ -367,7 +399,9 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         diag=diagnostics.init_diag(dtype) if full else None,
         margin=jnp.ones(3, dtype) if full else None,
         cost={k: jnp.zeros((), dtype) for k in metrics.COST_TERMS} if full else None,
-        cost_cut={k: jnp.zeros(len(spec.cost_cuts), dtype) for k in metrics.COST_TERMS} if spec.cost_cuts else None)
+        cost_cut={k: jnp.zeros(len(spec.cost_cuts), dtype) for k in metrics.COST_TERMS} if spec.cost_cuts else None,
+        terminal={k: jnp.ones((), dtype) for k in metrics.TERMINAL_TERMS} if full else None,
+        terminal_read=jnp.zeros((), bool) if full else None)
     carry0 = _batched_like(carry0, (params, scenario))
     if spec.record_every:
         def outer(carry, _):
@@ -422,7 +456,10 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
         survived=survived, fallen=acc.fallen, diverged=acc.cause == metrics.Cause.DIVERGED,
         blowup=acc.cause == metrics.Cause.BLOWUP, cause=cause, fall_mode=mode, t_fall=acc.t_fall, **det,
         peak_lC=acc.peak_lC, peak_lC_pre=acc.peak_lC_pre,
-        final_dcm_margin=end(dcm_margin), final_com_speed=end(speed))
+        final_dcm_margin=end(dcm_margin), final_com_speed=end(speed),
+        # the swing sole's first contact above the planned landing [m] (NaN: none)
+        contact_height=jnp.where(final.det.first_contact,
+                                 touchdown.contact_height(final.det, plan.swing_goal[2]), jnp.nan))
     if outputs == "full":
         fa = final.full
         out |= dict(
@@ -430,7 +467,8 @@ def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: w
             torque_saturation=fa.sat_sum / jnp.maximum(fa.n_steps, 1.0),
             max_joint_speed=fa.max_joint_speed, range_violation_time=fa.range_violation_steps * mx.opt.timestep,
             max_swing_slip=fa.max_swing_slip, peak_impact_force=fa.peak_force,
-            **{f"cost_{k}": v for k, v in final.cost.items()}, **diagnostics.diag_metrics(final.diag))
+            **{f"cost_{k}": v for k, v in (final.cost | final.terminal).items()},
+            **diagnostics.diag_metrics(final.diag))
         if final.cost_cut is not None:
             out |= {f"cost_cut_{k}": v for k, v in final.cost_cut.items()}
     return metrics.Metrics(out, outputs)

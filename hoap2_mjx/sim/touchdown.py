@@ -32,6 +32,7 @@ class Detector:
     timed_switch: Array  # () bool: switched by time, nothing detected
     first_contact: Array  # () bool: any swing-sole force seen after arming
     impact_vel: Array  # (3,) swing sole velocity at the last step before first contact
+    impact_height: Array  # () swing sole height (controller's kinematics) at that step [m]
     impact_on_obstacle: Array  # () bool
     impact_side: Array  # () bool: first contact on a side face of the obstacle (toe trip)
     force_prev: Array  # () swing sole normal force of the previous solve
@@ -42,6 +43,7 @@ def init_detector(dtype) -> Detector:
     f = jnp.zeros((), bool)
     return Detector(touched=z, t_td=jnp.asarray(schedule.NO_TOUCHDOWN, dtype), unloaded_time=z,
                     armed=f, timed_switch=f, first_contact=f, impact_vel=jnp.zeros(3, dtype),
+                    impact_height=z,
                     impact_on_obstacle=f, impact_side=f, force_prev=z)
 
 
@@ -54,7 +56,7 @@ def sensed_force(f: Array, f_prev: Array, offset=0.0, latency=0.0) -> Array:
 
 def update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Array,
                     cf: contacts.ContactForces, idx: ModelIndex, v_sole: Array,
-                    force_offset=0.0, latency=0.0) -> Detector:
+                    force_offset=0.0, latency=0.0, z_sole: Array | float = 0.0) -> Detector:
     """One detector step. The arming and the latch read the sensor (`sensed_force`: the
     scenario's offset and latency); the impact record (first contact, its speed and face) reads
     the true contact, as a measurement of the run."""
@@ -69,7 +71,10 @@ def update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Array
     side = jnp.any(obst & (cf.normal > 0) & (cf.normal_dir[:, 2] < 0.7))
     first = armed & ~det.first_contact & (f_true > 0)
     hit = armed & (det.touched < 0.5) & (f > td.threshold)
-    timeout = (det.touched < 0.5) & (t_next > st.t_start + st.duration + td.fallback)
+    # the timed switch: fallback after the step end, or after the late descent's end (a step down)
+    sc = p.schedule
+    late = jnp.where(sc.late_descent_speed > 0, sc.late_descent_depth / jnp.maximum(sc.late_descent_speed, 1e-9), 0.0)
+    timeout = (det.touched < 0.5) & (t_next > st.t_start + st.duration + late + td.fallback)
     latch = hit | timeout
     return Detector(
         touched=jnp.where(latch, 1.0, det.touched),
@@ -78,6 +83,7 @@ def update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Array
         timed_switch=det.timed_switch | (timeout & ~hit),
         first_contact=det.first_contact | first,
         impact_vel=jnp.where(first, v_sole, det.impact_vel),
+        impact_height=jnp.where(first, z_sole, det.impact_height),
         impact_on_obstacle=jnp.where(first, on_obst, det.impact_on_obstacle),
         impact_side=jnp.where(first, side, det.impact_side),
         force_prev=f_true)
@@ -90,6 +96,14 @@ def impact_speed(det: Detector) -> Array:
     reads it (schedule.impact_scale): the first contact comes at or before the force latch, so
     it is known whenever the damper window is open."""
     return jax.lax.stop_gradient(jnp.maximum(-det.impact_vel[2], 0.0))
+
+
+def contact_height(det: Detector, planned_z: Array) -> Array:
+    """Δz_td = z_sole − z_plan [m]: how far above the planned landing height (the swing goal, the
+    controller's kinematics) the swing sole met something (+h on an obstacle of height h, ≈ 0 on
+    the planned floor, < 0 on a step down); 0 before the first contact. Latched, no gradient
+    (like t_td); the damper's contact-height gate reads it (schedule.height_scale)."""
+    return jax.lax.stop_gradient(jnp.where(det.first_contact, det.impact_height - planned_z, 0.0))
 
 
 def detector_metrics(det: Detector) -> dict:

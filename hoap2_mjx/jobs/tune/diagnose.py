@@ -81,7 +81,9 @@ def horizon_losses(u: Mapping, batch: Cases, ctx: Context) -> dict:
         w = ctx.weights
         cut = sum(w[k] * m[f"cost_cut_{k}"] for k in metrics.COST_TERMS)  # (K,)
         at_fall = sum(w[k] * m[f"cost_{k}"] for k in metrics.SMOOTH_TERMS)
-        end = at_fall + w["fall"] * m["cost_fall"]
+        # the whole loss: with its fall penalty and terminal viability terms (the config's cut:
+        # the cut horizons past it read the integrals up to it)
+        end = at_fall + w["fall"] * m["cost_fall"] + sum(w[k] * m[f"cost_{k}"] for k in metrics.TERMINAL_TERMS)
         loss = _phi(jnp.concatenate([cut, jnp.stack([at_fall, end])]), ctx.transform)
         return {"loss": loss, "survived": m["survived"], "fallen": m["fallen"], "cause": m["cause"],
                 "t_td": m["t_td"], "t_fall": m["t_fall"]}

@@ -46,14 +46,19 @@ def plot_learning_curves(history: Sequence[Mapping], path: str | Path) -> Path:
 def plot_heldout_map(heldout: Mapping, path: str | Path, bins: tuple[int, int] = (7, 6)) -> Path:
     """Held-out survival maps before/after tuning (host side): survival rate binned over
     obstacle height x impact speed (an outcome, DESIGN §6.4; the same for both schedules, which
-    differ only after touchdown), each case a dot (o survived, x fell), and after − before."""
+    differ only after touchdown), each case a dot (o survived, x fell: its probability over its
+    replicas >= 0.5 or not), and after − before."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     h = 1e3 * np.asarray(heldout["scenarios"]["obstacle_height"], float)
-    v = np.asarray(heldout["before"]["impact_speed"], float)
+    # per case: the survival probability over its R replicas, the mean impact speed of them
+    R = int(heldout["before"].get("replicas", 1))
+    with np.errstate(invalid="ignore"):
+        v = np.nanmean(np.asarray(heldout["before"]["impact_speed"], float).reshape(len(h), R), axis=1)
+    prob = {k: np.asarray(heldout[k].get("probability", heldout[k]["survived"]), float) for k in ("before", "after")}
     ok = np.isfinite(v)
     he = np.linspace(h.min(), h.max() + 1e-9, bins[0] + 1)
     ve = np.linspace(np.nanmin(v), np.nanmax(v) + 1e-9, bins[1] + 1)
@@ -65,12 +70,12 @@ def plot_heldout_map(heldout: Mapping, path: str | Path, bins: tuple[int, int] =
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(n > 0, k / n, np.nan).T
 
-    r = {k: rate(heldout[k]["survived"]) for k in ("before", "after")}
+    r = {k: rate(prob[k]) for k in ("before", "after")}
     fig, ax = plt.subplots(1, 3, figsize=(14, 4.2), sharey=True)
     ext = (he[0], he[-1], ve[0], ve[-1])
     for a, k in zip(ax[:2], ("before", "after")):
         im = a.imshow(r[k], origin="lower", extent=ext, aspect="auto", vmin=0, vmax=1, cmap="viridis")
-        s = np.asarray(heldout[k]["survived"], bool)
+        s = prob[k] >= 0.5
         a.scatter(h[ok & s], v[ok & s], s=6, marker="o", facecolors="none", edgecolors="w", lw=0.5)
         a.scatter(h[ok & ~s], v[ok & ~s], s=6, marker="x", c="k", lw=0.5)
         a.set_title(f"{heldout[k]['label']}: survival {heldout[k]['survival']:.3f}", fontsize=9)
@@ -83,7 +88,7 @@ def plot_heldout_map(heldout: Mapping, path: str | Path, bins: tuple[int, int] =
     ax[2].set_xlabel("obstacle height [mm]")
     ax[0].set_ylabel("impact speed [m/s] (outcome)")
     fig.suptitle(f"held-out: {heldout['n']} scenarios (seed {heldout['seed']}), {heldout['duration_s']:g} s, "
-                 f"tau = 0, binary survival; {int((~ok).sum())} without touchdown not shown", fontsize=9)
+                 f"tau = 0, survival probability over {R} replica(s) (o: >= 0.5); {int((~ok).sum())} without touchdown not shown", fontsize=9)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)

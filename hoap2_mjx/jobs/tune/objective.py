@@ -61,7 +61,7 @@ class Context:
     base: ControllerParams          # schedule.tau = the training tau
     scenario: Scenario              # the base scenario (cases overwrite their keys)
     fall: metrics.FallCriteria
-    weights: dict                   # term -> f32 weight (every metrics.COST_TERMS key)
+    weights: dict                   # term -> f32 weight (every metrics.LOSS_TERMS key)
     bounds: dict                    # name -> (lo, hi) f32
     spec: rollout.RolloutSpec
     transform: str = "none"         # φ of each case's cost: "none" | "log1p"
@@ -84,7 +84,7 @@ def make_context(cfg: TuneConfig, spec: rollout.RolloutSpec | None = None, tau: 
     ob = cfg.objective
     return Context(base=f32_tree(dataclasses.replace(base, schedule=sched)), scenario=f32_tree(cfg.run.scenario),
                    fall=f32_tree(cfg.run.fall),
-                   weights={k: jnp.float32(cfg.weights[k]) for k in metrics.COST_TERMS},
+                   weights={k: jnp.float32(cfg.weights[k]) for k in metrics.LOSS_TERMS},
                    bounds={n: (jnp.float32(lo), jnp.float32(hi)) for n, lo, hi in cfg.params.entries},
                    spec=spec if spec is not None else specs.train_spec(cfg), transform=ob.transform,
                    mask_nonfinite=ob.mask_nonfinite, case_clip_norm=ob.case_clip_norm)
@@ -109,7 +109,7 @@ def scenario_metrics(schedule: GainSchedule, case: Cases, ctx: Context) -> dict:
 
 def weighted_cost(m: Mapping, weights: Mapping) -> Array:
     """Σ_k w_k cost_k per rollout, the fall penalty among the terms (pure)."""
-    return sum(weights[k] * m[f"cost_{k}"] for k in metrics.COST_TERMS)
+    return sum(weights[k] * m[f"cost_{k}"] for k in metrics.LOSS_TERMS)
 
 
 def scenario_loss(u: Mapping[str, Array], case: Cases, ctx: Context):
@@ -130,7 +130,7 @@ def _aux(per: Array, m: Mapping, ok: Array) -> dict:
             # not fallen within the horizon: the informative rate when the training horizon is
             # too short to settle (survival needs the robot settled at the end, DESIGN §6.6)
             "upright": jnp.mean(~jax.lax.stop_gradient(m["fallen"])).astype(jnp.float32),
-            "terms": {k: masked_mean(m[f"cost_{k}"], ok) for k in metrics.COST_TERMS},
+            "terms": {k: masked_mean(m[f"cost_{k}"], ok) for k in metrics.LOSS_TERMS},
             "per_scenario": per,
             "masked": jnp.sum(~ok).astype(jnp.int32),
             "diverged": jnp.sum(m["diverged"].astype(jnp.int32))}
@@ -227,7 +227,7 @@ def case_losses(U: Mapping[str, Array], batch: Cases, ctx: Context) -> dict:
     def one(u, case):
         loss, m = scenario_loss(u, case, ctx)
         return {"loss": loss, "survived": m["survived"], "fallen": m["fallen"], "t_fall": m["t_fall"],
-                "costs": {k: m[f"cost_{k}"] for k in metrics.COST_TERMS}}
+                "costs": {k: m[f"cost_{k}"] for k in metrics.LOSS_TERMS}}
 
     per_case = jax.vmap(one, in_axes=(0, 0))
     return jax.vmap(per_case, in_axes=(0, None))(U, batch)

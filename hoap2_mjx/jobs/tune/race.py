@@ -58,8 +58,9 @@ RACE_DIR = "race"
 SELECTION = "validation_argmax_with_start"
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial rate k/n (95 % for z = 1.96)."""
+def wilson(k: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a rate k/n (95 % for z = 1.96): binomial for an integer k; for
+    k = Σ P_i of n scenarios' survival probabilities, the interval over scenarios."""
     if n <= 0:
         return (float("nan"), float("nan"))
     p = k / n
@@ -264,8 +265,12 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
             rec = _Run(cfg, method, seed, ctx, fctx, train_b, val, log, start_memo).run()
             # the selection is final: now (and only now) the test split judges it
             s = judge(rec["selected"]["x"])
-            k = int(round(s * len(test)))
-            rec["test"] = {"survival": s, "k": k, "n": len(test), "wilson95": wilson(k, len(test))}
+            # k = Σ_i P_i over the test scenarios (an integer count with R = 1): the Wilson interval
+            # of n = scenarios, not rollouts, since the R replicas of a scenario are not independent
+            # draws of the distribution (conservative: Var P_i <= p(1 − p))
+            k = s * len(test)
+            rec["test"] = {"survival": s, "k": k, "n": len(test), "replicas": cfg.perturb.replicas,
+                           "wilson95": wilson(k, len(test))}
             seen, curve = -1.0, []
             for i, v in enumerate(rec["validation"]):  # test of the selection-so-far at each mark
                 sel = max(rec["validation"][:i + 1], key=lambda r: (r["survival"], -r["spent_s"]))
@@ -295,7 +300,7 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
                       "calls_mean": float(np.mean([r["calls"] for r in runs])),
                       "rollouts_mean": float(np.mean([r["rollouts"] for r in runs])),
                       "shipped": {"seed": best["seed"], "file": f"tuned_{method}.toml", "params": best["params"]}})
-    kb = int(round(base * len(test)))
+    kb = base * len(test)
     res = {"device": device, "budget_s": cfg.race.budget_s, "test_n": len(test), "validation_n": len(val),
            "train_batch": cfg.train.batch, "train_n": len(train_b), "test_base": base,
            "test_base_wilson95": wilson(kb, len(test)), "warm_up": warm, "table": table,

@@ -5,7 +5,9 @@ training scenarios. For each schedule: the surrogate loss L_s = mean_i φ(Σ_k w
 training tau and horizon, and the survival rate at tau = 0 over the validation duration (binary,
 the criterion every result uses), on the same scenarios. Agreement = Spearman's ρ between −L and
 survival over the S schedules (average ranks for ties), with a bootstrap 95 % interval over
-schedules. Surrogates compared, from two sets of rollouts:
+schedules. With [perturb] in the config, each scenario's survival is its probability over R
+perturbed replicas (the validation split's), so ρ ranks against P. Surrogates compared, from
+two sets of rollouts:
 
   before   the pre-issue-13 surrogate (RolloutSpec.after_fall: the fallen robot keeps being
            simulated and its costs keep integrating; no fall penalty)
@@ -29,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hoap2_mjx.config.tune import TuneConfig, as_config
-from hoap2_mjx.sim import metrics
+from hoap2_mjx.sim import metrics, replicas
 from hoap2_mjx.jobs.tune.objective import case_losses_fn, engine, make_context, training_set
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN, init_params, to_vector
 from hoap2_mjx.jobs.tune import specs
@@ -65,7 +67,7 @@ def _boot(a, b, rng, n=1000) -> tuple[float, float]:
 
 
 def _loss(costs: dict, weights: dict, transform: str) -> np.ndarray:
-    c = sum(weights[k] * np.asarray(costs[k], np.float64) for k in metrics.COST_TERMS)
+    c = sum(weights[k] * np.asarray(costs[k], np.float64) for k in metrics.LOSS_TERMS)
     per = np.log1p(c) if transform == "log1p" else c
     fin = np.isfinite(per)
     return np.where(fin.any(axis=1), np.sum(np.where(fin, per, 0), axis=1) / np.maximum(fin.sum(axis=1), 1), np.inf)
@@ -92,12 +94,15 @@ def rank_agreement(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, sc
     X = np.log(frac / (1 - frac))
     X[0] = to_vector(init_params(cfg.run.params.schedule, cfg.params), cfg.params)
     fwd = specs.forward_spec(cfg, eng.dt)
-    specs = {"after": (fwd, cfg.tau), "before": (dataclasses.replace(fwd, after_fall=True), cfg.tau),
-             "survival": (specs.validation_spec(cfg, eng.dt), 0.0)}
+    # survival: each scenario R = cfg.perturb.replicas times under [perturb] (the validation
+    # split's replicas), so a schedule's rate is the mean of its scenarios' probabilities
+    reps, _, _ = replicas.expand(batch, cfg.run.params, cfg.run.scenario, cfg.perturb)
+    runs = {"after": (fwd, cfg.tau, batch), "before": (dataclasses.replace(fwd, after_fall=True), cfg.tau, batch),
+            "survival": (specs.validation_spec(cfg, eng.dt), 0.0, reps)}
     chunk = min(chunk, schedules)
-    got = {k: {"costs": {t: [] for t in metrics.COST_TERMS}, "survived": [], "fallen": []} for k in specs}
+    got = {k: {"costs": {t: [] for t in metrics.LOSS_TERMS}, "survived": [], "fallen": []} for k in runs}
     timing = {}
-    for key, (spec, tau) in specs.items():
+    for key, (spec, tau, rows) in runs.items():
         ctx = make_context(cfg, spec, tau=tau)
         fn = case_losses_fn(spec)
         t0 = time.perf_counter()
@@ -105,11 +110,11 @@ def rank_agreement(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, sc
             Xc = X[s0:s0 + chunk]
             if len(Xc) < chunk:  # pad to the compiled shape
                 Xc = np.concatenate([Xc, np.repeat(Xc[-1:], chunk - len(Xc), 0)])
-            U = {nm: jnp.asarray(np.repeat(Xc[:, j:j + 1], n, axis=1), jnp.float32)
+            U = {nm: jnp.asarray(np.repeat(Xc[:, j:j + 1], len(rows), axis=1), jnp.float32)
                  for j, nm in enumerate(cfg.params.names)}
-            res = jax.device_get(fn(U, batch, ctx))
+            res = jax.device_get(fn(U, rows, ctx))
             m = min(chunk, schedules - s0)
-            for t in metrics.COST_TERMS:
+            for t in metrics.LOSS_TERMS:
                 got[key]["costs"][t].append(np.asarray(res["costs"][t])[:m])
             got[key]["survived"].append(np.asarray(res["survived"])[:m])
             got[key]["fallen"].append(np.asarray(res["fallen"])[:m])
@@ -122,6 +127,8 @@ def rank_agreement(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, sc
     tr = cfg.objective.transform
     losses = {"before": _loss(got["before"]["costs"], {**w, "fall": 0.0}, tr),
               "held": _loss(got["after"]["costs"], {**w, "fall": 0.0}, tr)}
+    if any(w[t] for t in metrics.TERMINAL_TERMS):  # the same loss without its terminal viability terms
+        losses["no_terminal"] = _loss(got["after"]["costs"], {**w, **{t: 0.0 for t in metrics.TERMINAL_TERMS}}, tr)
     for wf in sorted(set(fall_weights) | {float(cfg.weights["fall"])}):
         losses[f"after_fall{wf:g}"] = _loss(got["after"]["costs"], {**w, "fall": float(wf)}, tr)
     brng = np.random.default_rng(seed + 1)
@@ -133,12 +140,15 @@ def rank_agreement(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, sc
     dev = jax.devices()[0]
     res = {"config": cfg.source, "device": f"{dev.platform}:{dev.device_kind}", "schedules": schedules,
            "scenarios": n, "tau_train": cfg.tau, "train_duration_s": cfg.duration,
-           "survival_duration_s": cfg.validation.duration, "transform": tr, "weights": w,
+           "survival_duration_s": cfg.validation.duration, "survival_replicas": cfg.perturb.replicas, "transform": tr, "weights": w,
            "spearman": rho, "survival_mean": float(surv.mean()), "timing_s": timing,
            "rho_upright_vs_survival": spearman(upright, surv),
            "per_schedule": {"x": X.tolist(), "survival": surv.tolist(),
                             **{f"loss_{k}": v.tolist() for k, v in losses.items()}}}
     write_json(out / "rank.json", res)
+    # every term per schedule and case (S, N), for other weightings of the same rollouts
+    np.savez_compressed(out / "rank_costs.npz", x=X, survived=got["survival"]["survived"],
+                        **{f"{k}_{t}": v for k in ("after", "before") for t, v in got[k]["costs"].items()})
     _plot(losses, surv, rho, out / "rank.png", f"{res['device']}: {schedules} schedules x {n} scenarios")
     log("rank: " + ", ".join(f"{k} rho {v['rho']:.3f}" for k, v in rho.items()))
     return res

@@ -6,6 +6,8 @@ validation and test simulate the same plant and solver."""
 
 from __future__ import annotations
 
+import dataclasses
+
 from hoap2_mjx.config.run import DEFAULT_DT
 from hoap2_mjx.config.tune import TuneConfig
 from hoap2_mjx.sim.rollout import RolloutSpec
@@ -16,12 +18,13 @@ def train_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
     (objective.grad_from) and truncation windows (objective.window)."""
     return RolloutSpec(horizon=cfg.horizon(dt), record_every=0, remat=True, opts=cfg.run.options,
                        iterations=cfg.run.iterations, joints=cfg.run.joints,
-                       grad_from=cfg.grad_from_steps(dt), window=cfg.window_steps(dt))
+                       grad_from=cfg.grad_from_steps(dt), window=cfg.window_steps(dt),
+                       loss_cut=cfg.objective.cut_after_touchdown)
 
 
 def forward_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
-    """The training horizon, forward only (baselines, the rollout-cost factor)."""
-    return _forward(cfg, cfg.horizon(dt))
+    """The training horizon and loss (its cut), forward only (baselines, zeroth order, rank)."""
+    return dataclasses.replace(_forward(cfg, cfg.horizon(dt)), loss_cut=cfg.objective.cut_after_touchdown)
 
 
 def heldout_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hoap2_mjx.sim import batch as chunked
+from hoap2_mjx.sim import batch as chunked, replicas
 from hoap2_mjx.sim.cases import Cases
 from hoap2_mjx.config import ConfigError, load_config
 from hoap2_mjx.sim.rollout import RolloutSpec
@@ -211,11 +211,15 @@ def select_params(cfg: TuneConfig, state: TrainState) -> tuple[dict, int]:
 
 def evaluate(cfg: TuneConfig, schedules: Mapping[str, GainSchedule], batch: Cases,
              spec: RolloutSpec | None = None) -> dict:
-    """Binary survival of each schedule on the cases at tau = 0 (host side).
+    """Survival of each schedule on the cases at tau = 0 (host side).
 
-    The cases run through the shared padded chunk evaluator (`batch.map_chunks`, the sweep's
+    Each case runs R = cfg.perturb.replicas times under the replica perturbations of [perturb]
+    (`sim.replicas`; keyed by the case's index, so every schedule meets the same perturbed
+    rollouts: a paired comparison), through the shared padded chunk evaluator (the sweep's
     compiled forward rollout), spec = specs.heldout_spec(cfg) by default. Returns name ->
-    {survival, survived[N], t_fall[N], ...}.
+    {survival: the mean of the cases' survival probabilities, probability[N] (k/R), survived[N·R]
+    (case-major), cause, t_fall, ...}; with R = 1 and no perturbation probability is the
+    binary survival of each case.
     """
     eng = engine(cfg.run.joints)
     run = chunked.evaluator(dataclasses.replace(spec or specs.heldout_spec(cfg, eng.dt), outputs="survival"), f32_tree(cfg.run.fall), eng)
@@ -224,9 +228,12 @@ def evaluate(cfg: TuneConfig, schedules: Mapping[str, GainSchedule], batch: Case
     for name, sched in schedules.items():
         sched = dataclasses.replace(jax.tree.map(float, sched), tau=0.0)
         params = dataclasses.replace(cfg.run.params, schedule=sched)
-        m = chunked.evaluate(run, lambda ids: batch.take(ids).inputs(params, cfg.run.scenario), n,
-                             min(cfg.heldout.chunk, n))
-        out[name] = {"survival": float(np.mean(m["survived"])), "survived": m["survived"].tolist(),
+        rows, case_id, _ = replicas.expand(batch, params, cfg.run.scenario, cfg.perturb)
+        m = chunked.evaluate(run, lambda ids: rows.take(ids).inputs(params, cfg.run.scenario), len(rows),
+                             min(cfg.heldout.chunk, len(rows)))
+        _, p, _, _ = replicas.case_probability(m["survived"], case_id, n)
+        out[name] = {"survival": float(np.mean(p)), "probability": p.tolist(), "replicas": cfg.perturb.replicas,
+                     "survived": m["survived"].tolist(),
                      "cause": m["cause"].tolist(), "t_fall": m["t_fall"].tolist(),
                      "peak_lC": m["peak_lC"].tolist(), "impact_speed": m["impact_speed"].tolist(),
                      "schedule": {k: float(v) for k, v in dataclasses.asdict(sched).items()}}
