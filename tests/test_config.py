@@ -92,7 +92,7 @@ BAD = [
     (_nested("scenario.friction", 0.0), "scenario.friction"),
     (_nested("scenario.friction", -0.5), "scenario.friction"),
     (_nested("scenario.contact_timeconst", 0.0015), "scenario.contact_timeconst"),
-    (_nested("scenario.obstacle_height", -0.01), "scenario.obstacle_height"),
+    (_nested("scenario.obstacle_height", -0.2), "scenario.obstacle_height"),  # a step down deeper than 10 cm
     (_nested("scenario.obstacle_length", 0.0), "scenario.obstacle_length"),
     (_nested("options.cop_margin", -0.001), "options.cop_margin"),
     (_nested("options.raa_axes", [1.0, -1.0, 1.0]), "options.raa_axes"),

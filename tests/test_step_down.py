@@ -24,6 +24,9 @@ LATE_SPEED = 0.3  # m/s
 # the sole site is on the sole plane, 5 mm spheres below it touch first: the sole's height at its
 # first contact is the floor's to within the sphere's penetration and the last step's travel
 CONTACT_HEIGHT_ATOL = 0.004  # m
+# a batch row's last bits depend on its position in a small batch (docs/findings.md, "How far a
+# map's cell can be trusted"): seen 1.6e-6 relative in contact_height between two such rows
+ROW_RTOL = 1e-4
 
 
 def test_a_step_down_lowers_the_landing_floor_and_ends_the_upper_level_at_the_edge():
@@ -95,7 +98,11 @@ def test_the_papers_controller_misses_a_step_down_and_the_late_descent_finds_it(
     assert not bool(m["timed_switch"][1]) and t_end < float(m["t_td"][1]) < t_end + abs(DEPTH) / LATE_SPEED + 0.05
     assert float(m["contact_height"][1]) == pytest.approx(DEPTH, abs=CONTACT_HEIGHT_ATOL)
     assert float(m["impact_speed"][1]) < 1.5 * LATE_SPEED
-    # on an obstacle the contact comes before the planned end: the late descent never acts
+    # on an obstacle the contact comes before the planned end: the late descent never acts (two
+    # rows of one batch: equal up to the float rounding of their position in it)
     for k in m:
-        np.testing.assert_array_equal(m[k][2], m[k][3], err_msg=k)
+        if m[k].dtype.kind == "f":
+            np.testing.assert_allclose(m[k][2], m[k][3], rtol=ROW_RTOL, atol=1e-9, err_msg=k)
+        else:
+            np.testing.assert_array_equal(m[k][2], m[k][3], err_msg=k)
     assert float(m["contact_height"][2]) == pytest.approx(0.02, abs=CONTACT_HEIGHT_ATOL)

@@ -665,7 +665,10 @@ def test_rank_reads_the_training_loss_of_each_schedule(cfg, ctx, tmp_path):
     from hoap2_mjx.jobs.tune.train import forward_context
     from hoap2_mjx.jobs.tune.rank import rank_agreement
 
-    res = rank_agreement(cfg, tmp_path, schedules=3, scenarios=1, chunk=1, fall_weights=(0.0,), log=print)
+    # survival over the training horizon: the validation spec is then the forward spec (one
+    # compiled function less; the survival read is the same code at any duration)
+    short = dataclasses.replace(cfg, validation=dataclasses.replace(cfg.validation, duration=cfg.duration))
+    res = rank_agreement(short, tmp_path, schedules=3, scenarios=1, chunk=1, fall_weights=(0.0,), log=print)
     assert res["schedules"] == 3 and res["scenarios"] == 1
     fctx = forward_context(cfg, ctx)
     u0 = init_params(cfg.run.params.schedule, cfg.params)

@@ -187,7 +187,7 @@ def test_closed_loop_rollout_on_the_welded_engine():
     met = batch.evaluator(spec, cfg.fall, eng)(stack([cfg.params] * 2), stack([cfg.scenario] * 2))
     assert not met["fallen"].any() and not met["diverged"].any()
     for k, v in met.items():
-        if k != "t_fall" and v.dtype.kind == "f":  # t_fall: NaN while upright
+        if k not in ("t_fall", "contact_height") and v.dtype.kind == "f":  # NaN while upright / before contact
             assert np.all(np.isfinite(v)), k
     assert (met["min_cop_margin"] > 0).all()  # the CoP stayed inside the support polygon
     assert (met["final_dcm_margin"] > 0).all()

@@ -71,8 +71,8 @@ def format_summary(s: dict) -> str:
     pairs = s.get("contact_pairs", [])
     if pairs:
         pad = " " * (width + 2)
-        lines.append(textwrap.fill(", ".join(pairs), 100, initial_indent=pad,
-                                   subsequent_indent=pad))
+        lines.append(textwrap.fill(", ".join(pairs), 100, initial_indent=pad, subsequent_indent=pad,
+                                   break_on_hyphens=False, break_long_words=False))  # a pair on one line
     return "\n".join(lines)
 
 
