@@ -161,6 +161,26 @@ def test_swing_velocity_acceleration_match_finite_differences():
     np.testing.assert_allclose(v_ad, v, atol=1e-4)
 
 
+def test_swing_approach_lead_arrives_early_and_descends_straight_down():
+    """λ = 0 is the paper's reference bitwise; with λ = 0.5 x, y rest at the goal from
+    t_s + T_step − λ·T_d on (zero velocity), where z is still the paper's z, unchanged."""
+    lead = 0.5
+    t_xy = T0 + TSTEP - lead * (TSTEP - TRISE)
+    ts = jnp.asarray(np.linspace(T0 - 0.05, T0 + TSTEP + 0.05, 401), jnp.float32)
+    ref = _swing_batch(ts)
+    zero = jax.jit(jax.vmap(lambda t: swing.swing_reference(t, T0, TSTEP, TRISE, P0, PG, APEX, 0.0)))(ts)
+    for r, z in zip(ref, zero):
+        np.testing.assert_array_equal(np.asarray(r), np.asarray(z))
+    p, v, a = jax.jit(jax.vmap(lambda t: swing.swing_reference(t, T0, TSTEP, TRISE, P0, PG, APEX, lead)))(ts)
+    after = np.asarray(ts) >= t_xy + 1e-6
+    np.testing.assert_allclose(p[after, :2], np.broadcast_to(PG[:2], (after.sum(), 2)), atol=F32_TIGHT)
+    np.testing.assert_allclose(v[after, :2], 0.0, atol=F32_TIGHT)
+    np.testing.assert_array_equal(np.asarray(p[:, 2]), np.asarray(ref[0][:, 2]))  # z is the paper's
+    # halfway through the shortened x-y quintic the foot is halfway there
+    mid = swing.swing_reference(T0 + 0.5 * (t_xy - T0), T0, TSTEP, TRISE, P0, PG, APEX, lead)[0]
+    np.testing.assert_allclose(mid[:2], 0.5 * PG[:2], atol=F32_TIGHT)
+
+
 # ======================================================================================
 # dcm
 # ======================================================================================

@@ -287,3 +287,65 @@ def test_fidelity_study_runs_variants_in_one_compilation_and_matches_simulate(ti
     assert eng.batched(sweep.chunk_spec(tiny, eng))._cache_size() == 1
     with pytest.raises(C.ConfigError, match="unknown key 'scenario.nope'"):
         fidelity.parse_study({"variants": {"x": {"scenario.nope": 1.0}}}, "bad.toml")
+
+
+def test_map_chunks_queues_the_next_chunk_before_yielding_and_gives_the_same_results():
+    """With run.dispatch, chunk k + 1 is built and queued before chunk k is yielded; the chunks,
+    their ids (padding dropped) and their values equal the unpipelined loop's."""
+    import jax.numpy as jnp
+
+    from hoap2_mjx.sim import batch
+
+    events = []
+
+    def inputs(ids):
+        events.append(("inputs", int(ids[0])))
+        return (np.asarray(ids, np.float32),), None
+
+    def dispatch(x, _):
+        events.append(("dispatch", int(x[0][0])))
+        return {"y": jnp.asarray(x[0]) * 2.0}
+
+    def plain(x, _):
+        return {"y": np.asarray(x[0]) * 2.0}
+
+    class Run:
+        __call__ = staticmethod(plain)
+
+    run = Run()
+    run.dispatch = dispatch
+    n, chunk = 7, 3  # three chunks, the last padded with two copies of case 6
+    got = []
+    for k, ids, met in batch.map_chunks(run, inputs, n, chunk):
+        events.append(("yield", k))
+        got.append((k, ids.tolist(), np.asarray(met["y"]).tolist()))
+    ref = [(k, ids.tolist(), np.asarray(m["y"]).tolist()) for k, ids, m in batch.map_chunks(plain, inputs, n, chunk)]
+    assert got == ref == [(0, [0, 1, 2], [0.0, 2.0, 4.0]), (1, [3, 4, 5], [6.0, 8.0, 10.0]), (2, [6], [12.0])]
+    order = [e for e in events if e[0] != "inputs"][:6]
+    assert order == [("dispatch", 0), ("dispatch", 3), ("yield", 0), ("dispatch", 6), ("yield", 1), ("yield", 2)]
+
+
+def test_default_chunk_size_is_the_devices_and_never_pads_a_small_sweep_to_it():
+    from hoap2_mjx.config.sweep import DEFAULT_CHUNK, default_chunk_size
+
+    assert default_chunk_size(10, "cpu", 1) == DEFAULT_CHUNK["cpu"] == 64
+    assert default_chunk_size(5000, "cpu", 1) == 64
+    assert default_chunk_size(163_200, "gpu", 1) == DEFAULT_CHUNK["gpu"] == 32768
+    assert default_chunk_size(100, "gpu", 1) == 128        # 100 rounded up to 64s, not 32 k
+    assert default_chunk_size(100, "gpu", 3) == 129        # and a multiple of the devices
+    spec = sweep.parse_sweep({k: v for k, v in TINY.items() if k != "chunk_size"}, "nochunk.toml")
+    assert spec.chunk_size == default_chunk_size(spec.n_rollouts)
+
+
+def test_resume_with_another_chunk_size_is_refused_with_the_reason(tmp_path):
+    """A sweep resumed with another chunk size (a file without one, moved to another device)
+    would write chunks of another layout: refused, naming both sizes, before anything runs."""
+    import json
+
+    spec = sweep.parse_sweep(TINY, "tiny.toml")
+    out = tmp_path / "s"
+    (out / "chunks").mkdir(parents=True)
+    (out / "sweep.json").write_text(json.dumps({"digest": spec.digest(), "chunk_size": 64, "outputs": "survival"}))
+    (out / "chunks" / "chunk_000000.npz").write_bytes(b"")
+    with pytest.raises(C.ConfigError, match="chunk_size = 64, not 2"):
+        sweep.run_sweep(spec, out, resume=True, progress=False)

@@ -42,6 +42,8 @@ CONSTRAINTS: tuple[tuple, ...] = (
     ("run", "controller.schedule.late_descent_speed", ">=", 0.0, "a descent speed (0 = no late descent)"),
     ("run", "controller.schedule.late_descent_depth", ">=", 0.0, "a depth below the planned landing"),
     ("run", "controller.schedule.late_descent_depth", "<=", 0.1, "at most the deepest step down (10 cm)"),
+    ("run", "controller.schedule.approach_lead", ">=", 0.0, "a fraction of the descent"),
+    ("run", "controller.schedule.approach_lead", "<=", 1.0, "a fraction of the descent (1: x, y arrive at the apex)"),
     ("run", "controller.schedule.height_gating", ">=", 0.0, "a gate weight in [0, 1]"),
     ("run", "controller.schedule.height_gating", "<=", 1.0, "a gate weight in [0, 1]"),
     ("run", "controller.schedule.contact_height_width", ">=", 0.0, "a width (0 = exact step)"),

@@ -49,7 +49,8 @@ SWEEP_DOCS: dict[str, tuple[str, str]] = {
     "name": ("-", "name of the sweep (default: the file's stem)"),
     "description": ("-", "free-text description"),
     "base": ("-", "run config the cells start from (packaged name or path)"),
-    "chunk_size": ("rollouts", "rollouts per compiled call (a multiple of the local devices)"),
+    "chunk_size": ("rollouts", "rollouts per compiled call (a multiple of the local devices); absent: the "
+                   "device's, 64 on a CPU and 32,768 on a GPU, at most the sweep's rollouts rounded up to 64"),
     "duration": ("s", "overrides the base config's sim.duration (absent: the base's)"),
     "axes": ("-", "case key = [values] or { values = [...] } or { start, stop, num } (np.linspace); "
              "any float leaf of scenario.* or controller.*; options.*, fall.*, sim.* are refused (recompile); "

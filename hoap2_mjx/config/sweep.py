@@ -2,7 +2,8 @@
 
     name = "default"
     base = "paper_obstacle"        # run config (name or path) the cells start from
-    chunk_size = 64                # rollouts per compiled call (a multiple of the devices)
+    chunk_size = 64                # rollouts per compiled call (a multiple of the devices;
+                                   # absent: the device's, 64 on a CPU, 32,768 on a GPU)
     duration = 2.5                 # optional: overrides the base config's sim.duration [s]
     [axes]                         # case keys (`hoap2_mjx.sim.cases`): values or a range
     "scenario.obstacle_height" = { start = 0.0, stop = 0.04, num = 9 }
@@ -50,7 +51,7 @@ class SweepFile:
     name: str | None = None
     description: str = ""
     base: str = DEFAULT_PRESET
-    chunk_size: int = 64
+    chunk_size: int | None = None  # None: the device's (`default_chunk_size`)
     duration: float | None = None
     axes: dict[str, Any] = dataclasses.field(default_factory=dict)
     schedules: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -135,6 +136,27 @@ class SweepSpec:
 
     def digest(self) -> str:
         return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+
+
+# Rollouts per compiled call when the sweep file sets none, by the platform that runs it: on
+# the CPU the batch that the tests and the 2-core maps use; on a GPU the batch at which the
+# closed loop's throughput saturates one card (`hoap2-mjx bench` on an H200: 3.21 M steps/s at
+# 32,768, 3.33 M at 65,536, 2.61 M at 8,192). Never more than the sweep's rollouts rounded up to
+# CHUNK_QUANTUM, so a small sweep on a GPU is not padded to 32 k.
+DEFAULT_CHUNK = {"cpu": 64, "gpu": 32768}
+CHUNK_QUANTUM = 64
+
+
+def default_chunk_size(n_rollouts: int, platform: str | None = None, devices: int | None = None) -> int:
+    """The chunk size of a sweep file without one: DEFAULT_CHUNK[platform] (the default JAX
+    backend; an unknown one is taken as a GPU), at most n_rollouts rounded up to CHUNK_QUANTUM,
+    a multiple of the local devices."""
+    import jax
+
+    platform = platform or jax.default_backend()
+    devices = devices or jax.local_device_count()
+    want = min(DEFAULT_CHUNK.get(platform, DEFAULT_CHUNK["gpu"]), -(-n_rollouts // CHUNK_QUANTUM) * CHUNK_QUANTUM)
+    return max(-(-want // devices) * devices, devices)
 
 
 def _probe(base: RunConfig, dt: float):
@@ -233,8 +255,12 @@ def parse_sweep(data: dict, src: str = "<dict>", text: str | None = None, *, dt:
     scheds = top.schedules or {"base": {}}
     schedules = tuple((n, _schedule(n, s, base, src, dt)) for n, s in scheds.items())
     perturb = replicas.NONE if top.perturb is None else parse_perturb(top.perturb, src)
+    chunk = top.chunk_size
+    if chunk is None:
+        n = int(np.prod([len(schedules)] + [len(a.values) for a in axes])) * perturb.replicas
+        chunk = default_chunk_size(n)
     return SweepSpec(name=top.name if top.name is not None else Path(src).stem, base=base, axes=tuple(axes),
-                     schedules=schedules, chunk_size=top.chunk_size,
+                     schedules=schedules, chunk_size=chunk,
                      text=text if text is not None else json.dumps(data, sort_keys=True), perturb=perturb)
 
 

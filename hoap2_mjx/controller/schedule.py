@@ -96,6 +96,12 @@ class GainSchedule:
         'past the planned touchdown, the swing keeps descending at this speed until contact (0 = off: the paper)')
     late_descent_depth: float = documented(0.05, 'm',
         'the deepest the late descent goes below the planned landing height')
+    # The swing's approach (the paper: x, y and z arrive together at the planned touchdown, so
+    # the sole still travels forward as it comes down onto an obstacle it does not know). With
+    # λ > 0, x, y arrive λ·T_d before the planned touchdown and the last part of the descent is
+    # vertical (controller.swing.swing_reference). Acts before the latch (PRE_TOUCHDOWN_FIELDS).
+    approach_lead: float = documented(0.0, '-',
+        'λ: the fraction of the descent for which the swing sole comes straight down (x, y already at the goal; 0 = the paper)')
     recovery_duration: float = documented(0.5, 's',
         'post-impact II quintic ramp length')
     K_X_final: float = documented(100.0, '1/s', 'K_X after the ramp')

@@ -156,7 +156,8 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         dw_B = gn.K_oB * quat_error(plan.quat_base, d.xquat[idx.torso_body]) - gn.K_wB * c.omega_B
         Vdot_M = jnp.concatenate([a_C, dw_B])
         p_des, v_des, a_des = swing.swing_reference(t, st.t_start, st.duration, st.duration - st.descent,
-                                                    plan.swing_start, plan.swing_goal, st.apex)
+                                                    plan.swing_start, plan.swing_goal, st.apex,
+                                                    params.schedule.approach_lead)
         p_des, v_des = swing.late_descent(p_des, v_des, t, st.t_start + st.duration,
                                           params.schedule.late_descent_speed, params.schedule.late_descent_depth)
         twist_R = ft.twist[RIGHT]

@@ -104,7 +104,8 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
     every metric). A resumed sweep keeps the outputs it was started with.
 
     Chunks are written atomically as they finish (tmp file + rename), so an interrupt loses at
-    most the chunk in flight; `resume=True` skips the chunks already on disk. `max_chunks`
+    most the two chunks in flight (the next one is queued on the device while the last one is
+    written); `resume=True` skips the chunks already on disk. `max_chunks`
     stops after that many new chunks (tests use it to simulate an interruption).
     """
     from tqdm import tqdm
@@ -122,6 +123,10 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
         old = json.loads(meta_path.read_text())
         if old.get("digest") != sw.digest():
             raise ConfigError(f"{out}: holds results of a different sweep ({old.get('name')}); use another --out")
+        if old.get("chunk_size", sw.chunk_size) != sw.chunk_size and any((out / "chunks").iterdir()):
+            raise ConfigError(f"{out}: started with chunk_size = {old['chunk_size']}, not {sw.chunk_size} (the "
+                              "device's default when the sweep file sets none); set chunk_size = "
+                              f"{old['chunk_size']} in the sweep file or use another --out")
         if old.get("outputs", "full") != outputs and any((out / "chunks").iterdir()):
             raise ConfigError(f"{out}: started with outputs={old.get('outputs', 'full')!r}, not {outputs!r}; "
                               "use that or another --out")

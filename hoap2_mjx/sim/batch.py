@@ -23,18 +23,25 @@ from hoap2_mjx.sim.rollout import RolloutSpec
 
 def evaluator(spec: RolloutSpec, fall, eng: Engine | None = None) -> Callable:
     """run(params[C], scenario[C]) -> metrics[C] (NumPy): the compiled forward rollout, the
-    batch axis sharded over the local devices when C is a multiple of their number."""
+    batch axis sharded over the local devices when C is a multiple of their number.
+    run.dispatch(params, scenario) returns the same metrics as device arrays at once (JAX's
+    asynchronous dispatch), so that `map_chunks` can queue the next chunk before this one is
+    copied back."""
     eng = eng or Engine.get(spec.joints)
     f = eng.batched(spec)
     devices = jax.local_devices()
     sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
 
-    def run(params, scen):
+    def dispatch(params, scen):
         c = int(np.shape(jax.tree.leaves(scen)[0])[0])
         if c % len(devices) == 0:
             params, scen = jax.device_put(params, sharding), jax.device_put(scen, sharding)
-        return jax.tree.map(np.asarray, f(params, scen, fall))
+        return f(params, scen, fall)
 
+    def run(params, scen):
+        return jax.tree.map(np.asarray, dispatch(params, scen))
+
+    run.dispatch = dispatch
     return run
 
 
@@ -48,11 +55,30 @@ def chunk_ids(k: int, chunk: int, n: int) -> tuple[np.ndarray, np.ndarray]:
 def map_chunks(run: Callable, inputs: Callable, n: int, chunk: int,
                chunks: Iterable[int] | None = None) -> Iterator[tuple[int, np.ndarray, dict]]:
     """Yield (k, ids, metrics) for each chunk k (default all): `inputs(ids) -> (params, scen)`
-    builds the padded chunk, `run` evaluates it; ids and metrics cover the valid cases only."""
+    builds the padded chunk, `run` evaluates it; ids and metrics (NumPy) cover the valid cases
+    only. With a `run.dispatch` (an `evaluator`), chunk k + 1 is built and queued on the device
+    before chunk k is copied back and yielded: the host's work (inputs, writing results) overlaps
+    the device's, and the device never waits for the host between chunks. The results are the
+    same function of the same inputs, so they do not depend on the overlap."""
+    dispatch = getattr(run, "dispatch", None)
+    pending = None  # (k, valid ids, valid mask, metrics on the device)
     for k in (range(-(-n // chunk)) if chunks is None else chunks):
         ids, valid = chunk_ids(k, chunk, n)
-        met = run(*inputs(ids))
-        yield k, ids[valid], jax.tree.map(lambda v: v[valid], met)  # a Metrics stays one
+        if dispatch is None:
+            met = run(*inputs(ids))
+            yield k, ids[valid], jax.tree.map(lambda v: v[valid], met)  # a Metrics stays one
+            continue
+        queued = (k, ids[valid], valid, dispatch(*inputs(ids)))
+        if pending is not None:
+            yield _fetched(pending)
+        pending = queued
+    if pending is not None:
+        yield _fetched(pending)
+
+
+def _fetched(pending) -> tuple[int, np.ndarray, dict]:
+    k, ids, valid, met = pending
+    return k, ids, jax.tree.map(lambda v: np.asarray(v)[valid], met)
 
 
 def evaluate(run: Callable, inputs: Callable, n: int, chunk: int) -> dict[str, np.ndarray]:
