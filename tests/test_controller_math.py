@@ -181,6 +181,25 @@ def test_swing_approach_lead_arrives_early_and_descends_straight_down():
     np.testing.assert_allclose(mid[:2], 0.5 * PG[:2], atol=F32_TIGHT)
 
 
+def test_swing_approach_delay_waits_for_the_climb():
+    """κ = 0.5: x, y rest at the start until t_s + κ·T_rise, then reach the goal at the step's
+    end with zero velocity; z is the paper's z."""
+    kappa = 0.5
+    t0 = T0 + kappa * TRISE
+    ts = jnp.asarray(np.linspace(T0, T0 + TSTEP + 0.02, 321), jnp.float32)
+    ref = _swing_batch(ts)
+    p, v, _ = jax.jit(jax.vmap(lambda t: swing.swing_reference(t, T0, TSTEP, TRISE, P0, PG, APEX, 0.0, kappa)))(ts)
+    before = np.asarray(ts) <= t0 - 1e-6
+    np.testing.assert_allclose(p[before, :2], 0.0, atol=F32_TIGHT)
+    np.testing.assert_allclose(v[before, :2], 0.0, atol=F32_TIGHT)
+    np.testing.assert_array_equal(np.asarray(p[:, 2]), np.asarray(ref[0][:, 2]))
+    mid = swing.swing_reference(0.5 * (t0 + T0 + TSTEP), T0, TSTEP, TRISE, P0, PG, APEX, 0.0, kappa)[0]
+    np.testing.assert_allclose(mid[:2], 0.5 * PG[:2], atol=F32_TIGHT)
+    end_p, end_v, _ = swing.swing_reference(T0 + TSTEP, T0, TSTEP, TRISE, P0, PG, APEX, 0.0, kappa)
+    np.testing.assert_allclose(end_p, PG, atol=F32_TIGHT)
+    np.testing.assert_allclose(end_v, 0.0, atol=F32_TIGHT)
+
+
 # ======================================================================================
 # dcm
 # ======================================================================================

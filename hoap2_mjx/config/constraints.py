@@ -44,6 +44,8 @@ CONSTRAINTS: tuple[tuple, ...] = (
     ("run", "controller.schedule.late_descent_depth", "<=", 0.1, "at most the deepest step down (10 cm)"),
     ("run", "controller.schedule.approach_lead", ">=", 0.0, "a fraction of the descent"),
     ("run", "controller.schedule.approach_lead", "<=", 1.0, "a fraction of the descent (1: x, y arrive at the apex)"),
+    ("run", "controller.schedule.approach_delay", ">=", 0.0, "a fraction of the rise"),
+    ("run", "controller.schedule.approach_delay", "<", 1.0, "a fraction of the rise (< 1: x, y need time to move)"),
     ("run", "controller.schedule.height_gating", ">=", 0.0, "a gate weight in [0, 1]"),
     ("run", "controller.schedule.height_gating", "<=", 1.0, "a gate weight in [0, 1]"),
     ("run", "controller.schedule.contact_height_width", ">=", 0.0, "a width (0 = exact step)"),

@@ -47,6 +47,7 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "late_descent_speed": (0.0, 0.5),
     "late_descent_depth": (0.0, 0.1),
     "approach_lead": (0.0, 0.9),
+    "approach_delay": (0.0, 0.9),
     "height_gating": (0.0, 1.0),
     "contact_height_center": (-0.01, 0.03),
     "contact_height_width": (0.001, 0.01),
@@ -54,13 +55,14 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
 NOT_TUNABLE = ("tau",)
 NOT_DEFAULT_TUNED = ("impact_duration", "D_theta", "damper_axis_x", "damper_axis_y", "damper_axis_z",
                      "impact_gating", "impact_speed_center", "impact_speed_width", "late_descent_speed",
-                     "late_descent_depth", "approach_lead", "height_gating", "contact_height_center", "contact_height_width")  # the gate temperature is set by the tune config, not learnt
+                     "late_descent_depth", "approach_lead", "approach_delay", "height_gating", "contact_height_center", "contact_height_width")  # the gate temperature is set by the tune config, not learnt
 # Schedule fields that act before the latched touchdown (schedule.gains_at: the pre-touchdown
 # phase; D_theta: the null-space joint damping ξ = −D_θ θ̇ of eq. 30 in every phase). All other
 # fields enter through the touchdown gate γ_td or the damper window, both exactly 0 with zero
 # gradient before the latch (t_td = NO_TOUCHDOWN): objective.grad_from > 0 refuses these.
 PRE_TOUCHDOWN_FIELDS = ("K_X_pre", "K_oB_stiff", "K_wB_stiff", "t_compliant", "K_oB_swing", "K_wB_swing",
-                        "D_theta", "late_descent_speed", "late_descent_depth", "approach_lead")
+                        "D_theta", "late_descent_speed", "late_descent_depth", "approach_lead",
+                        "approach_delay")
 MIN_TAU_STEPS = 3  # tuning uses tau >= 3 dt (DESIGN §6.12; constraints row "3*dt")
 # The option names, written once as the types the tune file is parsed with (tuples derived).
 Transform = Literal["none", "log1p"]  # φ of each case's weighted cost ([objective] transform)

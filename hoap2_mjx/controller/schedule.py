@@ -96,12 +96,17 @@ class GainSchedule:
         'past the planned touchdown, the swing keeps descending at this speed until contact (0 = off: the paper)')
     late_descent_depth: float = documented(0.05, 'm',
         'the deepest the late descent goes below the planned landing height')
-    # The swing's approach (the paper: x, y and z arrive together at the planned touchdown, so
-    # the sole still travels forward as it comes down onto an obstacle it does not know). With
-    # λ > 0, x, y arrive λ·T_d before the planned touchdown and the last part of the descent is
-    # vertical (controller.swing.swing_reference). Acts before the latch (PRE_TOUCHDOWN_FIELDS).
+    # The swing's approach (controller.swing.swing_reference). The paper: x, y move over the
+    # whole step while z rises over T_rise = T_step − T_d, so with a fast descent (a long, slow
+    # rise) the sole reaches an obstacle's rear face before it has climbed above it: the map's
+    # "toe trips" are such contacts during the rise (measured: the sole tracks its reference to
+    # < 0.3 mm there). κ > 0 holds x, y at the start for κ·T_rise while the sole climbs; λ > 0
+    # brings x, y to the goal λ·T_d early (the last part of the descent vertical). Both act
+    # before the latch (PRE_TOUCHDOWN_FIELDS); 0 is the paper's swing, bitwise.
     approach_lead: float = documented(0.0, '-',
         'λ: the fraction of the descent for which the swing sole comes straight down (x, y already at the goal; 0 = the paper)')
+    approach_delay: float = documented(0.0, '-',
+        'κ: the fraction of the rise for which x, y wait at the start while the sole climbs (0 = the paper)')
     recovery_duration: float = documented(0.5, 's',
         'post-impact II quintic ramp length')
     K_X_final: float = documented(100.0, '1/s', 'K_X after the ramp')

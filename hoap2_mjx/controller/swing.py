@@ -1,8 +1,9 @@
 """Swing-foot reference: quintic interpolation (DESIGN §2, §6.4; REFERENCE §8).
 
 x and y follow ONE quintic over the whole step [t_start, t_start + T_step] (the paper; with an
-approach lead λ > 0 they arrive λ·T_d earlier and the foot comes the rest of the way straight
-down); z follows two
+approach delay κ > 0 they start κ·T_rise later, once the sole has climbed, and with an approach
+lead λ > 0 they arrive λ·T_d earlier and the foot comes the rest of the way straight down); z
+follows two
 quintics, start → start + apex over the rise time T_rise, then → goal over the descent time
 T_d = T_step − T_rise (seed: 0.21 s / 0.09 s; the lab code splits at T/2). Every segment
 has zero velocity and acceleration at both ends and is clamped: before t_start the
@@ -49,10 +50,11 @@ def swing_reference(
     p_goal: ArrayLike,
     apex: ArrayLike,
     approach_lead: ArrayLike = 0.0,
+    approach_delay: ArrayLike = 0.0,
 ) -> tuple[Array, Array, Array]:
     """Desired swing-sole position, velocity, acceleration at time t.
 
-    p_xy(t) = p0_xy + (pg_xy − p0_xy) q((t − t_s)/T_xy),  T_xy = T_step − λ·T_d;
+    p_xy(t) = p0_xy + (pg_xy − p0_xy) q((t − t_s − κ·T_rise)/T_xy),  T_xy = T_step − κ·T_rise − λ·T_d;
     p_z(t)  = p0_z + apex · q((t − t_s)/T_rise)                      for t < t_s + T_rise,
               p0_z + apex + (pg_z − p0_z − apex) q((t − t_s − T_rise)/(T_step − T_rise)) after.
 
@@ -61,14 +63,19 @@ def swing_reference(
       p_start, p_goal: (3,) world-frame sole positions.
       approach_lead: λ ∈ [0, 1], the fraction of the descent T_d = T_step − T_rise for which x, y
         already rest at the goal (0: the paper's one quintic, bitwise; 1: x, y arrive at the apex).
+      approach_delay: κ ∈ [0, 1], the fraction of the rise T_rise for which x, y still rest at the
+        start (0: the paper, bitwise; towards 1: x, y move only during the descent; the config
+        keeps κ < 1, so x, y always have time to move).
     Returns:
       (p, v, a), each (3,). Segments of zero length give an exact step with zero v, a.
     """
     t = jnp.asarray(t)
     p_start = jnp.asarray(p_start)
     p_goal = jnp.asarray(p_goal)
-    T_xy = T_step - approach_lead * (T_step - jnp.asarray(T_rise))
-    pxy, vxy, axy = _segment(t, t_start, T_xy, p_start[:2], p_goal[:2])
+    T_rise = jnp.asarray(T_rise)
+    t0_xy = t_start + approach_delay * T_rise
+    T_xy = T_step - approach_delay * T_rise - approach_lead * (T_step - T_rise)
+    pxy, vxy, axy = _segment(t, t0_xy, T_xy, p_start[:2], p_goal[:2])
     z_apex = p_start[2] + apex
     z1, vz1, az1 = _segment(t, t_start, T_rise, p_start[2], z_apex)
     z2, vz2, az2 = _segment(t, t_start + T_rise, T_step - jnp.asarray(T_rise), z_apex, p_goal[2])
