@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call for the GPU's throughput on today's code (docs/performance.md, "To rerun"):
 # the closed loop beside bare mjx.step at batch 32,768 (survival outputs), the R = 8 replica map
-# of the default robot (sweeps/gpu_map_replicas.toml: 163,200 rollouts x 2.5 s) timed chunk by
+# of the default robot (sweeps/gpu_map_replicas.toml: 81,600 rollouts x 2.5 s) timed chunk by
 # chunk, and the per-stage trace at batch 8,192. Each step is bounded by scripts/device.sh's
 # LIMIT, so a machine taken back mid-call still returns what finished.
 #

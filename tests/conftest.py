@@ -89,9 +89,10 @@ LONGEST_FIRST = ("test_rollout", "test_tune", "test_diagnose", "test_sweep", "te
 # notebooks last): test_rollout_outputs reads test_rollout's batch (tests/paper_batch.py), and
 # notebook 03's tiny run is the tune_smoke gradient test_rollout compiles (through JAX's
 # persistent compilation cache, when JAX_COMPILATION_CACHE_DIR is set, as .ci/run does);
-# test_welded's closed loop is test_sweep's full-output chunk function
+# test_diagnose's reverse pass is test_rollout's tuning gradient (the same jitted function, in
+# process); test_welded's closed loop is test_sweep's full-output chunk function
 SHARED_UNITS = {"test_rollout_outputs": "test_rollout", "nb:03_tune_damper": "test_rollout",
-                "test_welded": "test_sweep"}
+                "test_diagnose": "test_rollout", "test_welded": "test_sweep"}
 
 
 def _is_notebook(item) -> bool:

@@ -1,10 +1,12 @@
 """`tune diagnose` on the smallest tuning config (tune_smoke: the default robot, an early step
-whose impact falls inside the 0.6 s training horizon; one scenario, the start schedule): the
-derivative through the converged solve against a least-squares slope scan, the identities the
-diagnosis rests on, and its files.
+whose impact falls inside the 0.6 s training horizon; its two training scenarios, the start
+schedule): the derivative through the converged solve against a least-squares slope scan, the
+identities the diagnosis rests on, and its files.
 
-Three compiled functions: the reverse-mode value-and-grad of training, the forward-mode
-derivative of the truncated losses (jax.jvp) and the 13-point scan along the gradient.
+Three compiled functions: the reverse-mode value-and-grad of training (on the whole training
+set it is test_rollout's tuning-gradient function, which this module shares: one unit in
+conftest.SHARED_UNITS, so it is traced and compiled once), the forward-mode derivative of the
+truncated losses (jax.jvp) and the 13-point scan along the gradient.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ ROUNDING_SLOPE_ATOL = 1e-6
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("diagnose")
-    return T.diagnose("tune_smoke", out, points=0, start=True, cases=1, log=print), out
+    return T.diagnose("tune_smoke", out, points=0, start=True, cases=None, log=print), out
 
 
 def test_writes_the_record_and_the_figure(result):

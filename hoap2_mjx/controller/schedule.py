@@ -157,12 +157,16 @@ def damper_window(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, tau: Ar
     return smooth.window(t, t0, t0 + schedule.damper_duration, tau)
 
 
+def weighted_gate(weight: ArrayLike, x: ArrayLike, center: ArrayLike, width: ArrayLike) -> Array:
+    """1 − α + α·σ((x − x₀)/w) ∈ [1 − α, 1]: a gate of weight α on a latched reading x; w ≤ 0 is
+    the exact step 1[x ≥ x₀] (smooth.gate); α = 0 gives 1 exactly. Differentiable in α, x₀, w > 0."""
+    return 1.0 - weight + weight * smooth.gate(x, center, width)
+
+
 def impact_scale(schedule: GainSchedule, v_td: ArrayLike) -> Array:
     """s(v_td) = 1 − α + α·σ((v_td − v₀)/w) ∈ [1 − α, 1]: the damper gain's impact gate
-    (module docstring). v_td [m/s] ≥ 0 the latched downward speed of the swing sole; w ≤ 0 is
-    the exact step 1[v_td ≥ v₀] (smooth.gate). Differentiable in α, v₀ and w > 0."""
-    a = schedule.impact_gating
-    return 1.0 - a + a * smooth.gate(v_td, schedule.impact_speed_center, schedule.impact_speed_width)
+    (module docstring). v_td [m/s] ≥ 0 the latched downward speed of the swing sole."""
+    return weighted_gate(schedule.impact_gating, v_td, schedule.impact_speed_center, schedule.impact_speed_width)
 
 
 def height_scale(schedule: GainSchedule, dz_td: ArrayLike) -> Array:
@@ -173,8 +177,8 @@ def height_scale(schedule: GainSchedule, dz_td: ArrayLike) -> Array:
     a closed gate removes the damper (as damper_gain = 0: DESIGN §6.2), where D_ω = 0 would hold
     Δω̇ = 0 and lock the arms (measured on the step-down map: 0 % survival of step downs with
     the gate on D_ω, against 56 % with the damper removed). α_h = 0 (default): s_h = 1 exactly."""
-    a = schedule.height_gating
-    return 1.0 - a + a * smooth.gate(dz_td, schedule.contact_height_center, schedule.contact_height_width)
+    return weighted_gate(schedule.height_gating, dz_td, schedule.contact_height_center,
+                         schedule.contact_height_width)
 
 
 def damper_gains(schedule: GainSchedule, v_td: ArrayLike) -> Array:

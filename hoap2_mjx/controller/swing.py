@@ -89,6 +89,12 @@ def swing_reference(
     return p, v, a
 
 
+def late_descent_duration(speed: ArrayLike, depth: ArrayLike) -> Array:
+    """How long the late descent lasts past the planned touchdown: depth / speed [s], 0 when it
+    is off (speed = 0). The touchdown detector's timed switch waits this long more."""
+    return jnp.where(jnp.asarray(speed) > 0, jnp.asarray(depth) / jnp.maximum(speed, 1e-9), 0.0)
+
+
 def late_descent(p: Array, v: Array, t: ArrayLike, t_end: ArrayLike, speed: ArrayLike,
                  depth: ArrayLike) -> tuple[Array, Array]:
     """The swing reference past the planned touchdown t_end when contact is late (a step down):

@@ -14,7 +14,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from hoap2_mjx.controller import schedule
+from hoap2_mjx.controller import schedule, swing
 from hoap2_mjx.controller.params import ControllerParams
 from hoap2_mjx.plant import contacts
 from hoap2_mjx.plant.model import RIGHT, ModelIndex
@@ -73,7 +73,7 @@ def update_detector(det: Detector, p: ControllerParams, t_next: Array, dt: Array
     hit = armed & (det.touched < 0.5) & (f > td.threshold)
     # the timed switch: fallback after the step end, or after the late descent's end (a step down)
     sc = p.schedule
-    late = jnp.where(sc.late_descent_speed > 0, sc.late_descent_depth / jnp.maximum(sc.late_descent_speed, 1e-9), 0.0)
+    late = swing.late_descent_duration(sc.late_descent_speed, sc.late_descent_depth)
     timeout = (det.touched < 0.5) & (t_next > st.t_start + st.duration + late + td.fallback)
     latch = hit | timeout
     return Detector(
