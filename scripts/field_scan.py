@@ -27,9 +27,9 @@ from hoap2_mjx.jobs.tune.params import init_params
 from hoap2_mjx.sim import metrics
 
 
-def evaluate(cfg, spec, tau, rows, schedules):
-    """case_losses of each schedule (λ, N) on `rows`."""
-    ctx = make_context(cfg, spec, tau=tau)
+def evaluate(cfg, spec, tau, rows, schedules, judge=False):
+    """case_losses of each schedule (λ, N) on `rows` (judge: the base config's fall criteria)."""
+    ctx = make_context(cfg, spec, tau=tau, judge=judge)
     us = [init_params(s, cfg.params) for s in schedules]
     U = {n: jnp.asarray(np.repeat(np.array([[float(u[n])] for u in us]), len(rows), axis=1), jnp.float32)
          for n in cfg.params.names}
@@ -53,7 +53,7 @@ def main():
     train = training_set(cfg)
     train = train.take(np.arange(min(a.train, len(train))))
     tr = evaluate(cfg, specs.forward_spec(cfg, eng.dt), cfg.tau, train, scheds)
-    va = evaluate(cfg, specs.validation_spec(cfg, eng.dt), 0.0, validation_set(cfg), scheds)
+    va = evaluate(cfg, specs.validation_spec(cfg, eng.dt), 0.0, validation_set(cfg), scheds, judge=True)
     w = dict(cfg.weights)
     rows = []
     for i, v in enumerate(a.values):

@@ -4,6 +4,7 @@ batch axis sharded over host devices."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -64,6 +65,9 @@ def test_interrupt_resume_gives_every_cell_once(tiny, tmp_path):
     for v in ("survived", "t_td", "impact_speed", "peak_lC"):
         np.testing.assert_array_equal(ds[v].values, ref[v].values, err_msg=v)
     assert "fall_criteria" in ds.attrs and "git_revision" in ds.attrs
+    # each process's timing.json: one write time per chunk it ran (the resumed run: the rest)
+    timing = json.loads((out / "timing.json").read_text())
+    assert len(timing["chunk_written_s"]) == tiny.n_chunks - 1 and timing["chunk_size"] == tiny.chunk_size
     # one compiled function served every chunk of both runs: the survival rollout (the maps' metrics)
     eng = sweep.Engine.get(tiny.base.joints)
     assert ds.attrs["outputs"] == sweep.MAP_OUTPUTS == "survival"
@@ -325,12 +329,22 @@ def test_map_chunks_queues_the_next_chunk_before_yielding_and_gives_the_same_res
     assert order == [("dispatch", 0), ("dispatch", 3), ("yield", 0), ("dispatch", 6), ("yield", 1), ("yield", 2)]
 
 
-def test_default_chunk_size_is_the_devices_and_never_pads_a_small_sweep_to_it():
+def test_chunk_timing_counts_the_steps_of_the_chunks_after_the_first():
+    t = sweep.chunk_timing([10.0, 12.0, 14.0], chunk_size=100, steps=50)
+    assert t["first_chunk_s"] == 10.0
+    assert t["steps_per_s_after_first"] == pytest.approx(2 * 100 * 50 / 4.0, rel=1e-12)
+    assert "steps_per_s_after_first" not in sweep.chunk_timing([3.0], 100, 50)
+
+
+def test_default_chunk_size_is_the_devices_and_pads_little():
     from hoap2_mjx.config.sweep import DEFAULT_CHUNK, default_chunk_size
 
     assert default_chunk_size(10, "cpu", 1) == DEFAULT_CHUNK["cpu"] == 64
     assert default_chunk_size(5000, "cpu", 1) == 64
-    assert default_chunk_size(163_200, "gpu", 1) == DEFAULT_CHUNK["gpu"] == 32768
+    assert default_chunk_size(7 * 32768, "gpu", 1) == DEFAULT_CHUNK["gpu"] == 32768  # 7 full chunks
+    assert default_chunk_size(200_000, "gpu", 1) == 28608  # 7 chunks, 256 padded (not 29,376)
+    assert default_chunk_size(163_200, "gpu", 1) == 32640  # 5 chunks, 0 padded rollouts (not 1,440)
+    assert default_chunk_size(81_600, "gpu", 1) == 27200   # 3 chunks, none padded (not 16,704)
     assert default_chunk_size(100, "gpu", 1) == 128        # 100 rounded up to 64s, not 32 k
     assert default_chunk_size(100, "gpu", 3) == 129        # and a multiple of the devices
     spec = sweep.parse_sweep({k: v for k, v in TINY.items() if k != "chunk_size"}, "nochunk.toml")

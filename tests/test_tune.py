@@ -719,3 +719,30 @@ def test_validation_and_test_splits_run_replicas_and_report_probabilities(cfg_pa
     p.write_text(cfg_path.read_text() + "\n[perturb]\nreplica = 3\n")
     with pytest.raises(ConfigError, match="perturb"):
         T.load_tune_config(p)
+
+
+def test_divergence_torque_freezes_the_training_rollouts_and_never_the_judges(cfg_path, tmp_path):
+    """[objective] divergence_torque lowers the blow-up torque bound of the training loss's
+    rollouts (every estimator and the gradient-free methods share its context) and of nothing
+    that judges survival: validation, test, rank's and field_scan's survival (judge=True)."""
+    from hoap2_mjx.jobs.tune.objective import make_context, training_fall
+    from hoap2_mjx.sim import metrics
+
+    text = cfg_path.read_text().replace("[objective]\n", "[objective]\ndivergence_torque = 100.0\n", 1)
+    assert "divergence_torque = 100.0" in text
+    p = tmp_path / "div.toml"
+    p.write_text(text)
+    cfg = T.load_tune_config(p)
+    base = cfg.run.fall.blowup_torque
+    assert base == metrics.FallCriteria().blowup_torque == 1.0e4
+    assert training_fall(cfg).blowup_torque == 100.0
+    assert float(make_context(cfg).fall.blowup_torque) == 100.0
+    assert float(make_context(cfg, judge=True).fall.blowup_torque) == base
+    # the bound is the blow-up check's: a 150 N m torque is a blow-up of the training loss only
+    kw = dict(joint_speed=jnp.zeros(3), torque=jnp.array([0.0, -150.0, 5.0]), torso_z=jnp.float32(0.3))
+    assert bool(metrics.blown_up(training_fall(cfg), **kw)) and not bool(metrics.blown_up(cfg.run.fall, **kw))
+    # 0 (the default) keeps the base criteria; a negative bound is a config error naming the key
+    assert training_fall(T.load_tune_config(cfg_path)) == T.load_tune_config(cfg_path).run.fall
+    p.write_text(text.replace("divergence_torque = 100.0", "divergence_torque = -1.0"))
+    with pytest.raises(ConfigError, match="divergence_torque"):
+        T.load_tune_config(p)

@@ -321,7 +321,12 @@ def _save_result(res: dict, path: Path) -> None:
               default=Path("out/trace"), show_default=True)
 def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, out_dir) -> None:
     """Device time per stage of a closed-loop step from a profiler trace; gpu_trace.json."""
+    from hoap2_mjx import xla_flags
     from hoap2_mjx.jobs import gpu_trace
+
+    if not xla_flags.without_command_buffers() and xla_flags.NO_COMMAND_BUFFERS not in xla_flags.in_force():
+        click.echo("note: GPU command buffers stay on (XLA_FLAGS sets them, or JAX already started): "
+                   "kernels inside them are charged to 'other'", err=True)
 
     res = gpu_trace.run_trace(batch, steps, grad_batch=grad_batch, grad_steps=grad_steps,
                               outputs=outputs, joints=joints, log=click.echo)

@@ -114,6 +114,7 @@ CONSTRAINTS: tuple[tuple, ...] = (
     ("tune", "objective.window", "<=", "duration", "a truncation window fits in the training horizon"),
     ("tune", "objective.cut_after_touchdown", ">=", 0.0, "the loss's horizon is a time after touchdown (0 = the whole horizon)"),
     ("tune", "objective.cut_after_touchdown", "<=", "duration", "the loss's horizon fits in the training horizon"),
+    ("tune", "objective.divergence_torque", ">=", 0.0, "a torque bound [N m] (0 = the base config's fall.blowup_torque)"),
     ("tune", "objective.sigma", ">", 0.0, "a Gaussian-smoothing scale in u is positive"),
     ("tune", "objective.n_pairs", ">=", 1, "the zeroth-order estimate needs at least one antithetic pair"),
     ("tune", "validation.n", ">=", 0, "a number of validation scenarios (0 = none)"),

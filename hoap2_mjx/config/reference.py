@@ -128,6 +128,10 @@ TUNE_DOCS: dict[str, tuple[str, str]] = {
     "objective.cut_after_touchdown": ("s", "the loss's horizon H = t_td + this: integrals stop and a fall "
                                       "is penalised (H - t*)/H only before H, the terminal terms read the "
                                       "state at H (0 = the whole horizon, terminal terms at its end)"),
+    "objective.divergence_torque": ("N m", "the training loss's rollouts (every estimator, diagnose, rank) "
+                                    "freeze at the first joint torque above this, as at a blow-up: the "
+                                    "diverging closed loop's derivative is cut before it amplifies "
+                                    "(0 = fall.blowup_torque; validation and test keep the base config's)"),
     "objective.estimator": ("-", '"first_order" (reverse mode), "zeroth_order" (antithetic Gaussian '
                             'smoothing) or "blend" (minimum-variance weighting per parameter, cross-fitted)'),
     "objective.sigma": ("-", "Gaussian-smoothing scale in u (zeroth order)"),

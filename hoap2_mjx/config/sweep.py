@@ -148,14 +148,18 @@ CHUNK_QUANTUM = 64
 
 
 def default_chunk_size(n_rollouts: int, platform: str | None = None, devices: int | None = None) -> int:
-    """The chunk size of a sweep file without one: DEFAULT_CHUNK[platform] (the default JAX
-    backend; an unknown one is taken as a GPU), at most n_rollouts rounded up to CHUNK_QUANTUM,
-    a multiple of the local devices."""
+    """The chunk size of a sweep file without one: the fewest chunks of at most
+    DEFAULT_CHUNK[platform] (the default JAX backend; an unknown one is taken as a GPU), each
+    then as small as holds them (rounded up to CHUNK_QUANTUM and to a multiple of the local
+    devices), so the last chunk pads little: 81,600 rollouts on a GPU run as 3 chunks of
+    27,200, not as 3 of 32,768 (17 % padding)."""
     import jax
 
     platform = platform or jax.default_backend()
     devices = devices or jax.local_device_count()
-    want = min(DEFAULT_CHUNK.get(platform, DEFAULT_CHUNK["gpu"]), -(-n_rollouts // CHUNK_QUANTUM) * CHUNK_QUANTUM)
+    most = DEFAULT_CHUNK.get(platform, DEFAULT_CHUNK["gpu"])
+    chunks = max(-(-n_rollouts // most), 1)
+    want = -(-(-(-n_rollouts // chunks)) // CHUNK_QUANTUM) * CHUNK_QUANTUM
     return max(-(-want // devices) * devices, devices)
 
 

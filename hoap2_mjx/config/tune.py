@@ -141,6 +141,7 @@ class ObjectiveSection:
     grad_from: float = 0.0          # s: forward without a tape up to here (<= earliest touchdown)
     window: float = 0.0             # s: truncated backprop, stop-gradient through the state every window (0 = off)
     cut_after_touchdown: float = 0.0  # s: the loss's horizon H = t_td + this, terminal terms at H (0 = the whole horizon)
+    divergence_torque: float = 0.0  # N m: training rollouts freeze once a joint torque exceeds this (0 = fall.blowup_torque)
     estimator: Estimator = "first_order"
     sigma: float = 0.3              # Gaussian-smoothing scale in u (zeroth order)
     n_pairs: int = 2                # antithetic pairs per case (zeroth order)

@@ -30,6 +30,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from hoap2_mjx import xla_flags
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
 from hoap2_mjx.controller.params import ControllerOptions
 from hoap2_mjx.jobs.bench import default_batch
@@ -169,15 +170,20 @@ def trace_compiled(fn, args, steps: int, label: str, log=print) -> dict:
                     "stage": stages.get(_norm(op), ("unmatched", ""))[0]}
                    for (k, op), v in by_name.most_common(40)]
     matched = sum(1 for e in events if _norm(e["args"]["hlo_op"]) in stages)
+    # a CUDA graph hides its kernels from the trace (xla_flags.without_command_buffers)
+    graphs = sum(1 for e in events if str(e["args"].get("hlo_op", "")).startswith("command_buffer"))
     busy = sum(r["device_s_per_step"] for r in rows) * steps
     res = {"label": label, "lower_s": t_lower, "compile_s": t_compile, "run_s": t_run,
            "trace_span_s": span, "device_busy_s": busy, "kernels": len(events),
            "hlo_instructions": len(stages), "steps": steps, "rows": rows,
-           "matched_events": matched, "kernels_top": kernels_top,
+           "matched_events": matched, "command_buffer_events": graphs, "kernels_top": kernels_top,
            "event_args_sample": [e["args"] for e in events[:10]]}
     log(f"[{label}] lower {t_lower:.1f} s, compile {t_compile:.1f} s, run {t_run * 1e3:.1f} ms; "
         f"trace: {len(events)} kernels, busy {busy * 1e3:.1f} of {span * 1e3:.1f} ms span; "
         f"{len(stages)} HLO instructions, {matched} events matched")
+    if graphs:
+        log(f"  {graphs} events are command buffers (CUDA graphs): their kernels are charged to 'other'; "
+            f"run with XLA_FLAGS={xla_flags.NO_COMMAND_BUFFERS}")
     for r in rows:
         log(f"  {r['stage']:24s} {r['device_s_per_step'] * 1e6:9.1f} us/step {r['share'] * 100:6.1f} %  "
             f"{r['kernels_per_step']:7.1f} kernels/step")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import time
 from pathlib import Path
 
 import jax
@@ -92,6 +93,17 @@ def chunk_function(sw: SweepSpec, eng: Engine, outputs: str = MAP_OUTPUTS):
     return batch.evaluator(chunk_spec(sw, eng, outputs), sw.base.fall, eng)
 
 
+def chunk_timing(written: list[float], chunk_size: int, steps: int) -> dict:
+    """timing.json of a sweep process: the wall seconds from its first dispatch to each chunk's
+    write, and the steps/s (rollouts × steps of the padded chunks) over the chunks after the
+    first, which is what runs once the compile (or the cache load) is paid."""
+    out = {"chunk_size": chunk_size, "steps_per_rollout": steps, "chunk_written_s": written,
+           "first_chunk_s": written[0] if written else None}
+    if len(written) > 1:
+        out["steps_per_s_after_first"] = (len(written) - 1) * chunk_size * steps / (written[-1] - written[0])
+    return out
+
+
 def _chunk_path(out: Path, k: int) -> Path:
     return out / "chunks" / f"chunk_{k:06d}.npz"
 
@@ -139,6 +151,8 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
     if resume and len(todo) < len(mine):
         log(f"resuming: {len(mine) - len(todo)} of {len(mine)} chunks already done")
     run = chunk_function(sw, eng, outputs)
+    steps = chunk_spec(sw, eng, outputs).horizon
+    t0, written = time.perf_counter(), []
     bar = tqdm(total=len(todo) * sw.chunk_size, unit="rollout", disable=not progress, smoothing=0.1,
                desc=f"sweep {sw.name}")
     done = 0
@@ -148,6 +162,8 @@ def run_sweep(sw: SweepSpec, out_dir, *, resume: bool = False, progress: bool = 
             tmp = _chunk_path(out, k).with_suffix(".tmp.npz")
             np.savez(tmp, ids=ids, **met)
             os.replace(tmp, _chunk_path(out, k))
+            written.append(time.perf_counter() - t0)
+            write_json(out / "timing.json", chunk_timing(written, sw.chunk_size, steps))
             done += 1
             bar.update(sw.chunk_size)
             if max_chunks is not None and done >= max_chunks and done < len(todo):

@@ -78,12 +78,27 @@ def f32_tree(tree):
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
 
 
-def make_context(cfg: TuneConfig, spec: rollout.RolloutSpec | None = None, tau: float | None = None) -> Context:
+def training_fall(cfg: TuneConfig) -> metrics.FallCriteria:
+    """The fall criteria of the training loss: the base config's, with the blow-up torque bound
+    lowered to `[objective] divergence_torque` when that is set. A closed loop that diverges
+    doubles its arm torque about every millisecond on the way to the 10⁴ N m blow-up mark, and
+    its derivative is amplified rounding by then; frozen at 100 N m (impacts peak below that) the
+    case keeps the derivative of what came before (docs/tuning.md: 4 of 5 random schedules of
+    tune_viability_cpu consistent with the loss's slope instead of 2). Validation and test
+    judge survival with the base config's criteria."""
+    tq = cfg.objective.divergence_torque
+    return cfg.run.fall if tq <= 0 else dataclasses.replace(cfg.run.fall, blowup_torque=tq)
+
+
+def make_context(cfg: TuneConfig, spec: rollout.RolloutSpec | None = None, tau: float | None = None,
+                 judge: bool = False) -> Context:
+    """The objective's context; judge=True: with the base config's fall criteria (survival as
+    validation and test judge it), else the training loss's (`training_fall`)."""
     base = cfg.run.params
     sched = dataclasses.replace(base.schedule, tau=cfg.tau if tau is None else tau)
     ob = cfg.objective
     return Context(base=f32_tree(dataclasses.replace(base, schedule=sched)), scenario=f32_tree(cfg.run.scenario),
-                   fall=f32_tree(cfg.run.fall),
+                   fall=f32_tree(cfg.run.fall if judge else training_fall(cfg)),
                    weights={k: jnp.float32(cfg.weights[k]) for k in metrics.LOSS_TERMS},
                    bounds={n: (jnp.float32(lo), jnp.float32(hi)) for n, lo, hi in cfg.params.entries},
                    spec=spec if spec is not None else specs.train_spec(cfg), transform=ob.transform,

@@ -103,7 +103,7 @@ def rank_agreement(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, sc
     got = {k: {"costs": {t: [] for t in metrics.LOSS_TERMS}, "survived": [], "fallen": []} for k in runs}
     timing = {}
     for key, (spec, tau, rows) in runs.items():
-        ctx = make_context(cfg, spec, tau=tau)
+        ctx = make_context(cfg, spec, tau=tau, judge=key == "survival")
         fn = case_losses_fn(spec)
         t0 = time.perf_counter()
         for s0 in range(0, schedules, chunk):
