@@ -25,44 +25,10 @@ from hoap2_mjx.config.run import DEFAULT_DT, ConfigError, RunConfig
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.config.schema import fail
 from hoap2_mjx.config.sweep import parse_perturb
+# the table of tunable schedule fields lives beside the schedule (re-exported: config.tune.X)
+from hoap2_mjx.controller.tunable import (DEFAULT_BOUNDS, NOT_DEFAULT_TUNED, NOT_TUNABLE,  # noqa: F401
+                                          PRE_TOUCHDOWN_FIELDS, ParamSpec)
 
-# Default bounds of the tunable schedule fields, in each field's unit (docs/config_reference.md;
-# a config may give its own, inside the physical constraints of config.CONSTRAINTS).
-DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
-    "D_omega": (0.0, 300.0),
-    "damper_axis_x": (0.0, 2.0),
-    "damper_axis_y": (0.0, 2.0),
-    "damper_axis_z": (0.0, 2.0),
-    "impact_gating": (0.0, 1.0),
-    "impact_speed_center": (0.05, 1.0),
-    "impact_speed_width": (0.01, 0.3),
-    "damper_delay": (0.0, 0.05),
-    "damper_duration": (0.005, 0.2),
-    "K_X_impact": (0.5, 100.0),
-    "K_oB_impact": (1.0, 300.0),
-    "K_wB_impact": (1.0, 300.0),
-    "recovery_duration": (0.1, 1.0),
-    "impact_duration": (0.0, 0.1),
-    "D_theta": (0.0, 300.0),
-    "late_descent_speed": (0.0, 0.5),
-    "late_descent_depth": (0.0, 0.1),
-    "approach_lead": (0.0, 0.9),
-    "approach_delay": (0.0, 0.9),
-    "height_gating": (0.0, 1.0),
-    "contact_height_center": (-0.01, 0.03),
-    "contact_height_width": (0.001, 0.01),
-}
-NOT_TUNABLE = ("tau",)
-NOT_DEFAULT_TUNED = ("impact_duration", "D_theta", "damper_axis_x", "damper_axis_y", "damper_axis_z",
-                     "impact_gating", "impact_speed_center", "impact_speed_width", "late_descent_speed",
-                     "late_descent_depth", "approach_lead", "approach_delay", "height_gating", "contact_height_center", "contact_height_width")  # the gate temperature is set by the tune config, not learnt
-# Schedule fields that act before the latched touchdown (schedule.gains_at: the pre-touchdown
-# phase; D_theta: the null-space joint damping ξ = −D_θ θ̇ of eq. 30 in every phase). All other
-# fields enter through the touchdown gate γ_td or the damper window, both exactly 0 with zero
-# gradient before the latch (t_td = NO_TOUCHDOWN): objective.grad_from > 0 refuses these.
-PRE_TOUCHDOWN_FIELDS = ("K_X_pre", "K_oB_stiff", "K_wB_stiff", "t_compliant", "K_oB_swing", "K_wB_swing",
-                        "D_theta", "late_descent_speed", "late_descent_depth", "approach_lead",
-                        "approach_delay")
 MIN_TAU_STEPS = 3  # tuning uses tau >= 3 dt (DESIGN §6.12; constraints row "3*dt")
 # The option names, written once as the types the tune file is parsed with (tuples derived).
 Transform = Literal["none", "log1p"]  # φ of each case's weighted cost ([objective] transform)
@@ -78,28 +44,6 @@ DEFAULT_WEIGHTS = {"tilt": 1.0, "height": 1.0, "lC_post": 1.0, "dcm_err": 10.0, 
 DEFAULT_SCENARIOS: dict[str, tuple[float, float]] = {
     "scenario.obstacle_height": (0.005, 0.04), "scenario.obstacle_offset": (-0.01, -0.01),
     "controller.step.descent": (0.07, 0.12), "scenario.friction": (1.0, 1.0)}
-
-
-@dataclasses.dataclass(frozen=True)
-class ParamSpec:
-    """Which schedule fields are tuned, with their bounds: ((name, lo, hi), ...), in order."""
-
-    entries: tuple[tuple[str, float, float], ...]
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return tuple(n for n, _, _ in self.entries)
-
-    @property
-    def bounds(self) -> dict[str, tuple[float, float]]:
-        return {n: (lo, hi) for n, lo, hi in self.entries}
-
-    @classmethod
-    def default(cls) -> "ParamSpec":
-        """The paper's post-impact fields (no per-axis factors, no impact gate, no
-        impact_duration, no D_theta): the tune file's [params] adds the others."""
-        return cls(tuple((n, lo, hi) for n, (lo, hi) in DEFAULT_BOUNDS.items()
-                         if n not in NOT_DEFAULT_TUNED))
 
 
 # --------------------------------------------------------------------------- the file's tables

@@ -91,7 +91,7 @@ class GainSchedule:
     # controller: past the planned touchdown the swing reference rests at the goal. On: it keeps
     # descending at this speed, at most late_descent_depth below the goal, until the detector
     # latches a touchdown (the timed switch waits for it: touchdown.fallback is counted from the
-    # end of the late descent). It acts before the latch (config.tune.PRE_TOUCHDOWN_FIELDS).
+    # end of the late descent). It acts before the latch (controller.tunable.PRE_TOUCHDOWN_FIELDS).
     late_descent_speed: float = documented(0.0, 'm/s',
         'past the planned touchdown, the swing keeps descending at this speed until contact (0 = off: the paper)')
     late_descent_depth: float = documented(0.05, 'm',

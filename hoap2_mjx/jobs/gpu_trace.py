@@ -144,8 +144,10 @@ def attribute(events: list[dict], stages: dict[str, tuple[str, str]], steps: int
             for st, _ in t.most_common()]
 
 
-def trace_compiled(fn, args, steps: int, label: str, log=print) -> dict:
-    """Lower, compile (timed apart), run once, then trace one run and attribute it."""
+def trace_compiled(fn, args, steps: int, label: str, log=print, ticks: int | None = None) -> dict:
+    """Lower, compile (timed apart), run once, then trace one run and attribute it. steps: the
+    rollout-steps of one call (batch × horizon); ticks: its horizon, for the log's per-tick
+    figures (a tick: one step of the whole batch; default: per rollout-step)."""
     t0 = time.perf_counter()
     lowered = fn.lower(*args)
     t_lower = time.perf_counter() - t0
@@ -185,8 +187,13 @@ def trace_compiled(fn, args, steps: int, label: str, log=print) -> dict:
         log(f"  {graphs} events are command buffers (CUDA graphs): their kernels are charged to 'other'; "
             f"run with XLA_FLAGS={xla_flags.NO_COMMAND_BUFFERS}")
     for r in rows:
-        log(f"  {r['stage']:24s} {r['device_s_per_step'] * 1e6:9.1f} us/step {r['share'] * 100:6.1f} %  "
-            f"{r['kernels_per_step']:7.1f} kernels/step")
+        if ticks:
+            per = steps / ticks
+            log(f"  {r['stage']:24s} {r['device_s_per_step'] * per * 1e3:9.3f} ms/tick {r['share'] * 100:6.1f} %  "
+                f"{r['kernels_per_step'] * per:7.1f} kernels/tick")
+        else:
+            log(f"  {r['stage']:24s} {r['device_s_per_step'] * 1e6:9.1f} us/step {r['share'] * 100:6.1f} %  "
+                f"{r['kernels_per_step']:7.1f} kernels/step")
     return res
 
 
@@ -207,7 +214,7 @@ def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = Cont
     f = jax.jit(lambda p, s: eng.batched(spec)(p, s, fall))
     out = {"options": str(opts), "batch": batch, "outputs": outputs, "joints": joints,
            "provenance": provenance(),
-           "forward": trace_compiled(f, (prm, sc), steps * batch, "forward", log)}
+           "forward": trace_compiled(f, (prm, sc), steps * batch, "forward", log, ticks=steps)}
     if grad_batch:
         gspec = RolloutSpec(horizon=grad_steps, opts=opts, remat=True, joints=joints)
         gp, gs = default_batch(grad_batch)
@@ -221,5 +228,6 @@ def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = Cont
             return jnp.sum(jax.vmap(one)(p, s, sched))
 
         g = jax.jit(jax.grad(total))
-        out["gradient"] = trace_compiled(g, (gp.schedule, gp, gs), grad_steps * grad_batch, "gradient", log)
+        out["gradient"] = trace_compiled(g, (gp.schedule, gp, gs), grad_steps * grad_batch, "gradient", log,
+                                         ticks=grad_steps)
     return out

@@ -56,18 +56,15 @@ def map_chunks(run: Callable, inputs: Callable, n: int, chunk: int,
                chunks: Iterable[int] | None = None) -> Iterator[tuple[int, np.ndarray, dict]]:
     """Yield (k, ids, metrics) for each chunk k (default all): `inputs(ids) -> (params, scen)`
     builds the padded chunk, `run` evaluates it; ids and metrics (NumPy) cover the valid cases
-    only. With a `run.dispatch` (an `evaluator`), chunk k + 1 is built and queued on the device
-    before chunk k is copied back and yielded: the host's work (inputs, writing results) overlaps
-    the device's, and the device never waits for the host between chunks. The results are the
-    same function of the same inputs, so they do not depend on the overlap."""
-    dispatch = getattr(run, "dispatch", None)
+    only. Chunk k + 1 is built and queued (`run.dispatch` of an `evaluator`: JAX's asynchronous
+    dispatch; else `run` itself) before chunk k is copied back and yielded: the host's work
+    (inputs, writing results) overlaps the device's, and the device never waits for the host
+    between chunks. The results are the same function of the same inputs, so they do not
+    depend on the overlap."""
+    dispatch = getattr(run, "dispatch", run)
     pending = None  # (k, valid ids, valid mask, metrics on the device)
     for k in (range(-(-n // chunk)) if chunks is None else chunks):
         ids, valid = chunk_ids(k, chunk, n)
-        if dispatch is None:
-            met = run(*inputs(ids))
-            yield k, ids[valid], jax.tree.map(lambda v: v[valid], met)  # a Metrics stays one
-            continue
         queued = (k, ids[valid], valid, dispatch(*inputs(ids)))
         if pending is not None:
             yield _fetched(pending)
