@@ -57,12 +57,29 @@ def main():
         fm = d["fall_mode"].values
         row["fall_modes"] = {metrics.FALL_MODE_NAMES[i]: int((fm == i).sum()) for i in range(len(metrics.FALL_MODE_NAMES))}
         row["all"] = {"rate": float(surv.mean())}
+        # paired against the paper's schedule rollout by rollout (the same replica draws): the
+        # share of its falls saved net, and of its survivals broken
+        s_ref = ref["survived"].values.astype(bool)
+        saved, broken = int((surv.astype(bool) & ~s_ref).sum()), int((~surv.astype(bool) & s_ref).sum())
+        row["paired"] = {"saved": saved, "broken": broken, "paper_falls": int((~s_ref).sum()),
+                         "paper_survivals": int(s_ref.sum()),
+                         "net_saved_share": (saved - broken) / max(int((~s_ref).sum()), 1),
+                         "broken_share": broken / max(int(s_ref.sum()), 1)}
+        descents = ds["descent"].values
+        row["by_descent"] = {r: {f"{float(t):.3f}": float(surv[region == r][:, j].mean())
+                                 for j, t in enumerate(descents)} for r in REGIONS}
         res[s] = row
         print(f"{s:16s}: " + "; ".join(
             f"{r} {100 * row[r]['rate']:.1f}% [{100 * row[r]['interval'][0]:.0f}, {100 * row[r]['interval'][1]:.0f}]"
             f" (+{row[r]['rescued_separated']}/-{row[r]['broken_separated']})" for r in REGIONS)
             + f"; toe trips {row['toe_trip_rollouts']['survived']}/{row['toe_trip_rollouts']['n']} survive"
-            + f"; all {100 * row['all']['rate']:.1f}%")
+            + f"; all {100 * row['all']['rate']:.1f}%"
+            + f"; paired: {row['paired']['saved']} saved, {row['paired']['broken']} broken"
+              f" ({100 * row['paired']['net_saved_share']:.0f}% of the paper's falls net,"
+              f" {100 * row['paired']['broken_share']:.1f}% of its survivals broken)")
+        for r in REGIONS:
+            print(f"{'':16s}  {r:9s} by descent: " + " ".join(
+                f"{t} {100 * v:.0f}%" for t, v in row["by_descent"][r].items()))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
 

@@ -211,6 +211,32 @@ R_A_DES = jnp.array([0.075, 0.0, 0.0])    # midpoint of the soles after the step
 SHIFT = jnp.array([0.0, 0.015, 0.0])
 
 
+
+def test_approach_delay_scheduled_on_the_descent():
+    """κ_eff = κ·(1 − α_d + α_d·σ((T_d − T₀)/w_d)): α_d = 0 is κ exactly for every descent; α_d = 1
+    is that sigmoid of the planned descent; an exact step (w_d = 0) below T₀ gives the paper's
+    swing bitwise."""
+    kappa = 0.6
+    sc = dataclasses.replace(schedule.GainSchedule(), approach_delay=kappa)
+    for td in (0.06, 0.07, 0.1, 0.16):
+        assert float(schedule.approach_delay_at(sc, td)) == np.float32(kappa)
+    on = dataclasses.replace(sc, approach_descent_gating=1.0, approach_descent_center=0.07,
+                             approach_descent_width=0.005)
+    for td in (0.06, 0.07, 0.08, 0.12):
+        want = kappa / (1.0 + math.exp(-(td - 0.07) / 0.005))
+        assert float(schedule.approach_delay_at(on, td)) == pytest.approx(want, rel=1e-5, abs=1e-7)
+    hard = dataclasses.replace(on, approach_descent_width=0.0)
+    assert float(schedule.approach_delay_at(hard, 0.06)) == 0.0
+    assert float(schedule.approach_delay_at(hard, 0.09)) == pytest.approx(kappa, rel=1e-7)
+    descent = 0.06  # below T₀: the gated swing is the paper's
+    rise = TSTEP - descent
+    ts = jnp.asarray(np.linspace(T0, T0 + TSTEP, 61), jnp.float32)
+    gated = jax.vmap(lambda t: swing.swing_reference(t, T0, TSTEP, rise, P0, PG, APEX, 0.0,
+                                                     schedule.approach_delay_at(hard, descent)))(ts)
+    paper = jax.vmap(lambda t: swing.swing_reference(t, T0, TSTEP, rise, P0, PG, APEX))(ts)
+    for a, b in zip(gated, paper):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
 def _plan():
     return dcm.plan_step(R_C0, R_A_DES, Z_BAR, TSTEP)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from pathlib import Path
 
 import jax
@@ -641,6 +642,18 @@ def test_race_warm_up_calls_each_compiled_function_once(cfg, monkeypatch):
     assert [c[0] for c in calls] == ["value_and_grad", "population", "evaluate", "evaluate"]
     assert calls[1][1] == (cfg.baseline.popsize, len(cfg.params.names))
     assert out["validation_base_survival"] == 0.5 and out["test_base_survival"] == 0.5
+
+
+def test_a_race_needing_cma_es_without_pycma_is_refused_before_any_work(monkeypatch):
+    """Without pycma the race's CMA methods are refused up front with the file, the methods and
+    the fix, not by an ImportError after the gradient runs; methods without CMA pass."""
+    from hoap2_mjx.config import ConfigError
+    from hoap2_mjx.jobs.tune import search
+
+    monkeypatch.setitem(sys.modules, "cma", None)  # `import cma` now raises ImportError
+    with pytest.raises(ConfigError, match=r"x\.toml: the methods \['cma', 'cma_gradient'\] need CMA-ES.*pip install cma"):
+        search.require_cma("x.toml", ("gradient", "cma", "random", "cma_gradient"))
+    search.require_cma("x.toml", ("gradient", "blend", "random"))
 
 
 def test_every_tuning_rollout_runs_the_base_configs_solver_iterations(cfg_path, tmp_path):

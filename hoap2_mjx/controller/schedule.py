@@ -107,6 +107,14 @@ class GainSchedule:
         'λ: the fraction of the descent for which the swing sole comes straight down (x, y already at the goal; 0 = the paper)')
     approach_delay: float = documented(0.0, '-',
         'κ: the fraction of the rise for which x, y wait at the start while the sole climbs (0 = the paper)')
+    # κ scheduled on the planned descent T_d, which the controller knows before the step starts
+    # (approach_delay_at): measured on the future-work map, a delay costs every region at the
+    # fastest descents (the compressed x, y land hard) and rescues obstacles at 0.08-0.12 s.
+    approach_descent_gating: float = documented(0.0, '-',
+        'weight α_d of the descent gate on κ: κ·(1 − α_d + α_d·σ((T_d − T₀)/w_d)); 0 = off (κ for every descent)')
+    approach_descent_center: float = documented(0.07, 's',
+        'T₀: the planned descent time at which the descent gate on κ is half open')
+    approach_descent_width: float = documented(0.005, 's', "w_d: the descent gate's width; 0 = exact step at T₀")
     recovery_duration: float = documented(0.5, 's',
         'post-impact II quintic ramp length')
     K_X_final: float = documented(100.0, '1/s', 'K_X after the ramp')
@@ -179,6 +187,17 @@ def height_scale(schedule: GainSchedule, dz_td: ArrayLike) -> Array:
     the gate on D_ω, against 56 % with the damper removed). α_h = 0 (default): s_h = 1 exactly."""
     return weighted_gate(schedule.height_gating, dz_td, schedule.contact_height_center,
                          schedule.contact_height_width)
+
+
+def approach_delay_at(schedule: GainSchedule, descent: ArrayLike) -> Array:
+    """κ_eff = κ·(1 − α_d + α_d·σ((T_d − T₀)/w_d)): the swing's approach delay scheduled on the
+    planned descent time T_d [s] (controller.step.descent), known before the step starts. A fast
+    descent (a long rise) is where the paper's swing trips on an obstacle's face, but also where
+    compressing x, y lands hardest; α_d = 1 with T₀ between them keeps κ off below T₀.
+    α_d = 0 (default): κ exactly (weighted_gate gives 1)."""
+    return schedule.approach_delay * weighted_gate(schedule.approach_descent_gating, descent,
+                                                   schedule.approach_descent_center,
+                                                   schedule.approach_descent_width)
 
 
 def damper_gains(schedule: GainSchedule, v_td: ArrayLike) -> Array:

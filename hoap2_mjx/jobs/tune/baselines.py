@@ -91,6 +91,7 @@ def compare_rollout_budget(cfg_path: TuneConfig | str | Path, out_dir: str | Pat
     to the configured `baseline.grad_rollout_factor`, which sets the budget.
     """
     cfg = as_config(cfg_path)
+    search.require_cma(cfg.source, ("cma",))
     out = Path(out_dir)
     if not (out / "history.json").is_file():
         train(cfg, out, progress=progress, log=log)

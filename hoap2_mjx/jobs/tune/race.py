@@ -224,6 +224,7 @@ def race(cfg_path: TuneConfig | str | Path, out_dir: str | Path, *, measured_fac
     cfg = as_config(cfg_path)
     if cfg.heldout.n < 1 or cfg.validation.n < 1:
         raise ConfigError(f"{cfg.source}: the race needs 'validation.n' >= 1 and 'heldout.n' >= 1")
+    search.require_cma(cfg.source, cfg.race.methods)
     if "blend" in cfg.race.methods and 2 * cfg.objective.n_pairs != cfg.baseline.popsize:
         log(f"race: note: 2 n_pairs = {2 * cfg.objective.n_pairs} != popsize {cfg.baseline.popsize}: "
             "the zeroth-order and population calls compile separately")

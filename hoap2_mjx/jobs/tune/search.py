@@ -27,7 +27,26 @@ from hoap2_mjx.jobs.tune.objective import case_losses_fn
 from hoap2_mjx.jobs.tune.params import INIT_MARGIN
 from hoap2_mjx.sim.cases import Cases
 
-__all__ = ["DeviceSeconds", "RolloutBudget", "cma_strategy", "population_losses", "random_strategy", "search"]
+__all__ = ["DeviceSeconds", "RolloutBudget", "cma_strategy", "population_losses", "random_strategy", "require_cma",
+           "search"]
+
+CMA_METHODS = ("cma", "cma_gradient")
+
+
+def require_cma(source: object, methods) -> None:
+    """Refuse, before any work, a run whose methods need CMA-ES when pycma is not importable (a
+    dependency of the package; an environment built without it, e.g. a bare device image, would
+    otherwise fail after the gradient runs): a ConfigError naming the file, the methods, the fix."""
+    need = [m for m in methods if m in CMA_METHODS]
+    if not need:
+        return
+    try:
+        import cma  # noqa: F401
+    except ImportError:
+        from hoap2_mjx.config import ConfigError
+
+        raise ConfigError(f"{source}: the methods {need} need CMA-ES (pycma), which is not installed: "
+                          "pip install cma, or leave them out of [race] methods") from None
 
 NONFINITE_TELL = 1e30  # what CMA-ES is told for a non-finite loss
 
