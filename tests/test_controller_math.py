@@ -200,6 +200,32 @@ def test_swing_approach_delay_waits_for_the_climb():
     np.testing.assert_allclose(end_v, 0.0, atol=F32_TIGHT)
 
 
+def test_swing_rise_cap_climbs_first_and_keeps_the_landing():
+    """Rise cap T_c: z reaches the apex at t_s + T_c with zero velocity, holds it until the
+    descent starts, and from then on (the descent, the landing) and in x, y for the whole step
+    is the paper's swing bitwise; T_c = 0 (off) and T_c ≥ T_rise are the paper's bitwise."""
+    cap = 0.5 * TRISE
+    ts = jnp.asarray(np.linspace(T0 - 0.01, T0 + TSTEP + 0.02, 341), jnp.float32)
+    ref = _swing_batch(ts)
+    ours = jax.jit(jax.vmap(lambda t: swing.swing_reference(t, T0, TSTEP, TRISE, P0, PG, APEX, 0.0, 0.0, cap)))(ts)
+    t = np.asarray(ts)
+    for k in range(3):  # position, velocity, acceleration
+        np.testing.assert_array_equal(np.asarray(ours[k][:, :2]), np.asarray(ref[k][:, :2]))
+        after = t >= T0 + TRISE
+        np.testing.assert_array_equal(np.asarray(ours[k][after, 2]), np.asarray(ref[k][after, 2]))
+    hold = (t >= T0 + cap + 1e-4) & (t < T0 + TRISE)
+    np.testing.assert_allclose(ours[0][hold, 2], P0[2] + APEX, atol=F32_TIGHT)
+    np.testing.assert_allclose(ours[1][hold, 2], 0.0, atol=F32_TIGHT)
+    # half-way through the capped climb z is half-way up (q(1/2) = 1/2), ahead of the paper's
+    mid = swing.swing_reference(T0 + 0.5 * cap, T0, TSTEP, TRISE, P0, PG, APEX, 0.0, 0.0, cap)[0]
+    np.testing.assert_allclose(mid[2], P0[2] + 0.5 * APEX, atol=F32_TIGHT)
+    assert float(mid[2]) > float(swing.swing_reference(T0 + 0.5 * cap, T0, TSTEP, TRISE, P0, PG, APEX)[0][2])
+    for off in (0.0, TRISE, TRISE + 0.05):
+        same = jax.jit(jax.vmap(lambda t: swing.swing_reference(t, T0, TSTEP, TRISE, P0, PG, APEX, 0.0, 0.0, off)))(ts)
+        for a, b in zip(same, ref):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 # ======================================================================================
 # dcm
 # ======================================================================================

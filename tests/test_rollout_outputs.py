@@ -3,7 +3,8 @@ and impact metrics bitwise, and nothing else (absent metrics are absent and say 
 
 The shared batch of tests/paper_batch.py (5 scenarios x 2.5 s: flat, obstacle without and with
 the damper, a torque-limited robot that falls after the impact, a NaN friction) under three
-specs: full (test_rollout's compiled call), survival, and survival stepping the held fallen state.
+specs: full (test_rollout's compiled call), survival, survival stepping the held fallen state, and
+survival with the solver's iterations in MJX's while loop (a forward run's) instead of the scan.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def both(paper_batch):
     # the fallen state itself stepped (and discarded) instead of the safe one
     specs["survival_held"] = R.RolloutSpec(horizon=HORIZON, outputs="survival", safe_after_fall=False,
                                             joints="held")
+    specs["survival_while"] = R.RolloutSpec(horizon=HORIZON, outputs="survival", solve_loop="while", joints="held")
     return {name: paper_batch(spec) for name, spec in specs.items()}
 
 
@@ -33,6 +35,23 @@ def test_safe_state_after_a_fall_changes_no_metric(both):
     assert both["survival"]["fallen"].any()
     for k in Mt.SURVIVAL_METRICS:
         np.testing.assert_array_equal(both["survival"][k], both["survival_held"][k], err_msg=k)
+
+
+def test_while_loop_solve_changes_no_metric(both):
+    """A forward run's solve (MJX's lax.while_loop, which stops once every rollout of the batch
+    has converged) gives the scan's metrics bitwise: the same iterations on the same values, the
+    finished ones no-ops in both."""
+    assert both["survival"]["fallen"].any() and both["survival"]["survived"].any()
+    for k in Mt.SURVIVAL_METRICS:
+        np.testing.assert_array_equal(both["survival"][k], both["survival_while"][k], err_msg=k)
+
+
+def test_while_loop_solve_refuses_reverse_mode_specs():
+    for kw in ({"remat": True}, {"grad_from": 5}, {"window": 10}):
+        with pytest.raises(ValueError, match="forward only"):
+            R.RolloutSpec(horizon=HORIZON, solve_loop="while", joints="held", **kw)
+    with pytest.raises(ValueError, match="solve_loop"):
+        R.RolloutSpec(horizon=HORIZON, solve_loop="fori", joints="held")
 
 
 def test_step_input_keeps_nan_of_a_fallen_state_out_of_the_gradient():

@@ -287,16 +287,23 @@ _joints_option = click.option(
 @_joints_option
 @click.option("--iterations", type=click.IntRange(min=1), default=None,
               help="Newton iterations of the constraint solve, bare and closed loop alike (default: the rollouts').")
+@click.option("--solve-loop", type=click.Choice(["scan", "while"]), default="while", show_default=True,
+              help="The closed loop's solver iterations: MJX's while loop (forward runs, sweeps) or the "
+                   "scan that reverse mode needs (tuning's gradient).")
+@click.option("--bare-loop", type=click.Choice(["scan", "while"]), default="while", show_default=True,
+              help="The bare step's solver iterations: mjx.step's while loop, or the closed loop's scan.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
-def bench_cmd(batches, steps, repeats, solver, priority, outputs, joints, iterations, out_dir) -> None:
+def bench_cmd(batches, steps, repeats, solver, priority, outputs, joints, iterations, solve_loop, bare_loop,
+              out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
 
     res = bench.run_bench(batches, steps, repeats, log=click.echo,
                           opts=ControllerOptions(solver=solver, priority=priority), outputs=outputs,
-                          joints=joints, **({"iterations": iterations} if iterations else {}))
+                          joints=joints, solve_loop=solve_loop, bare_loop=bare_loop,
+                          **({"iterations": iterations} if iterations else {}))
     _save_result(res, out_dir / "bench.json")
 
 

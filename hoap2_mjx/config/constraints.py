@@ -46,6 +46,7 @@ CONSTRAINTS: tuple[tuple, ...] = (
     ("run", "controller.schedule.approach_lead", "<=", 1.0, "a fraction of the descent (1: x, y arrive at the apex)"),
     ("run", "controller.schedule.approach_delay", ">=", 0.0, "a fraction of the rise"),
     ("run", "controller.schedule.approach_delay", "<", 1.0, "a fraction of the rise (< 1: x, y need time to move)"),
+    ("run", "controller.schedule.rise_cap", ">=", 0.0, "a duration (0 = off)"),
     ("run", "controller.schedule.approach_descent_gating", ">=", 0.0, "a gate weight in [0, 1]"),
     ("run", "controller.schedule.approach_descent_gating", "<=", 1.0, "a gate weight in [0, 1]"),
     ("run", "controller.schedule.approach_descent_width", ">=", 0.0, "a width (0 = exact step)"),

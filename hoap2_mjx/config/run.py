@@ -163,10 +163,14 @@ class RunConfig:
         return -(-n // self.record_every) * self.record_every
 
     def spec(self, dt: float = DEFAULT_DT, *, remat: bool = False):
-        """The static `rollout.RolloutSpec` of this run."""
+        """The static `rollout.RolloutSpec` of this run. A run is forward only, so its solver
+        iterations run in MJX's while loop (RolloutSpec.solve_loop; the same values as the
+        scan that reverse mode needs, fewer passes where a batch converges early); remat (a
+        spec to differentiate) takes the scan."""
 
         return RolloutSpec(horizon=self.horizon(dt), record_every=self.record_every, remat=remat,
-                           opts=self.options, iterations=self.iterations, joints=self.joints)
+                           opts=self.options, iterations=self.iterations, joints=self.joints,
+                           solve_loop="scan" if remat else "while")
 
     def to_dict(self) -> dict:
         """Plain JSON- (and TOML-) able dict in the file layout; `from_dict` inverts it."""

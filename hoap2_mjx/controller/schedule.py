@@ -115,6 +115,12 @@ class GainSchedule:
     approach_descent_center: float = documented(0.07, 's',
         'T₀: the planned descent time at which the descent gate on κ is half open')
     approach_descent_width: float = documented(0.005, 's', "w_d: the descent gate's width; 0 = exact step at T₀")
+    # Clearance first (swing.swing_reference's rise cap T_c): the climb to the apex takes at most
+    # T_c and the sole then holds the apex until the planned descent, so with a fast descent (a
+    # long rise) the sole is high before it reaches an obstacle's rear face, while x, y and the
+    # descent, hence the landing, stay the paper's. Acts before the latch (PRE_TOUCHDOWN_FIELDS).
+    rise_cap: float = documented(0.0, 's',
+        'T_c: the longest the swing sole takes to climb to the apex (0 = off: over the whole rise, the paper)')
     recovery_duration: float = documented(0.5, 's',
         'post-impact II quintic ramp length')
     K_X_final: float = documented(100.0, '1/s', 'K_X after the ramp')

@@ -51,12 +51,15 @@ def swing_reference(
     apex: ArrayLike,
     approach_lead: ArrayLike = 0.0,
     approach_delay: ArrayLike = 0.0,
+    rise_cap: ArrayLike = 0.0,
 ) -> tuple[Array, Array, Array]:
     """Desired swing-sole position, velocity, acceleration at time t.
 
     p_xy(t) = p0_xy + (pg_xy − p0_xy) q((t − t_s − κ·T_rise)/T_xy),  T_xy = T_step − κ·T_rise − λ·T_d;
-    p_z(t)  = p0_z + apex · q((t − t_s)/T_rise)                      for t < t_s + T_rise,
-              p0_z + apex + (pg_z − p0_z − apex) q((t − t_s − T_rise)/(T_step − T_rise)) after.
+    p_z(t)  = p0_z + apex · q((t − t_s)/T_climb)                     for t < t_s + T_rise,
+              p0_z + apex + (pg_z − p0_z − apex) q((t − t_s − T_rise)/(T_step − T_rise)) after,
+    T_climb = min(T_rise, T_c) for a rise cap T_c > 0, else T_rise (q clamps: z rests at the apex
+    over [t_s + T_climb, t_s + T_rise]).
 
     Args:
       t, t_start, T_step, T_rise, apex: scalars (s, s, s, s, m); apex is relative to p_start.z.
@@ -66,6 +69,8 @@ def swing_reference(
       approach_delay: κ ∈ [0, 1], the fraction of the rise T_rise for which x, y still rest at the
         start (0: the paper, bitwise; towards 1: x, y move only during the descent; the config
         keeps κ < 1, so x, y always have time to move).
+      rise_cap: T_c [s], the longest the climb to the apex takes (0: the paper, bitwise; the
+        descent and x, y are unchanged, so only the rise is faster).
     Returns:
       (p, v, a), each (3,). Segments of zero length give an exact step with zero v, a.
     """
@@ -77,7 +82,8 @@ def swing_reference(
     T_xy = T_step - approach_delay * T_rise - approach_lead * (T_step - T_rise)
     pxy, vxy, axy = _segment(t, t0_xy, T_xy, p_start[:2], p_goal[:2])
     z_apex = p_start[2] + apex
-    z1, vz1, az1 = _segment(t, t_start, T_rise, p_start[2], z_apex)
+    T_climb = jnp.where(jnp.asarray(rise_cap) > 0, jnp.minimum(T_rise, rise_cap), T_rise)
+    z1, vz1, az1 = _segment(t, t_start, T_climb, p_start[2], z_apex)
     z2, vz2, az2 = _segment(t, t_start + T_rise, T_step - jnp.asarray(T_rise), z_apex, p_goal[2])
     rising = t < t_start + T_rise
     pz = jnp.where(rising, z1, z2)

@@ -34,6 +34,7 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "approach_descent_gating": (0.0, 1.0),
     "approach_descent_center": (0.06, 0.16),
     "approach_descent_width": (0.001, 0.02),
+    "rise_cap": (0.0, 0.25),
     "height_gating": (0.0, 1.0),
     "contact_height_center": (-0.01, 0.03),
     "contact_height_width": (0.001, 0.01),
@@ -43,7 +44,7 @@ NOT_TUNABLE = ("tau",)  # the gate temperature is set by the tune config, not le
 NOT_DEFAULT_TUNED = ("impact_duration", "D_theta", "damper_axis_x", "damper_axis_y", "damper_axis_z",
                      "impact_gating", "impact_speed_center", "impact_speed_width", "late_descent_speed",
                      "late_descent_depth", "approach_lead", "approach_delay", "approach_descent_gating",
-                     "approach_descent_center", "approach_descent_width", "height_gating",
+                     "approach_descent_center", "approach_descent_width", "rise_cap", "height_gating",
                      "contact_height_center", "contact_height_width")
 # Schedule fields that act before the latched touchdown (schedule.gains_at: the pre-touchdown
 # phase; D_theta: the null-space joint damping ξ = −D_θ θ̇ of eq. 30 in every phase). All other
@@ -52,7 +53,7 @@ NOT_DEFAULT_TUNED = ("impact_duration", "D_theta", "damper_axis_x", "damper_axis
 PRE_TOUCHDOWN_FIELDS = ("K_X_pre", "K_oB_stiff", "K_wB_stiff", "t_compliant", "K_oB_swing", "K_wB_swing",
                         "D_theta", "late_descent_speed", "late_descent_depth", "approach_lead",
                         "approach_delay", "approach_descent_gating", "approach_descent_center",
-                        "approach_descent_width")
+                        "approach_descent_width", "rise_cap")
 
 
 @dataclasses.dataclass(frozen=True)

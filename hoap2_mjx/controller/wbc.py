@@ -158,7 +158,8 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         p_des, v_des, a_des = swing.swing_reference(t, st.t_start, st.duration, st.duration - st.descent,
                                                     plan.swing_start, plan.swing_goal, st.apex,
                                                     params.schedule.approach_lead,
-                                                    schedule.approach_delay_at(params.schedule, st.descent))
+                                                    schedule.approach_delay_at(params.schedule, st.descent),
+                                                    params.schedule.rise_cap)
         p_des, v_des = swing.late_descent(p_des, v_des, t, st.t_start + st.duration,
                                           params.schedule.late_descent_speed, params.schedule.late_descent_depth)
         twist_R = ft.twist[RIGHT]

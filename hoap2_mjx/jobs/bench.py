@@ -21,6 +21,7 @@ from mujoco import mjx
 
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
+from hoap2_mjx.plant import physics
 from hoap2_mjx.plant.physics import SOLVER_ITERATIONS
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.sim.metrics import FallCriteria
@@ -44,8 +45,19 @@ def default_batch(batch: int) -> tuple[ControllerParams, Scenario]:
     return rows(ControllerParams()), rows(Scenario())
 
 
-def bare_step_fn(eng: Engine, steps: int, iterations: int = SOLVER_ITERATIONS):
-    """Bare mjx.step under a joint PD hold, `iterations` Newton iterations (the closed loop's)."""
+def bare_step(mx: mjx.Model, d: mjx.Data, solve_loop: str = "while") -> mjx.Data:
+    """mjx.step (solve_loop "while", MJX's own) or the same stages with the constraint solve's
+    iterations in the closed loop's scan ("scan": physics.solve)."""
+    if solve_loop == "while":
+        return mjx.step(mx, d)
+    d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))
+    d = mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, d))
+    return mjx.euler(mx, physics.solve(mx, d, solve_loop))
+
+
+def bare_step_fn(eng: Engine, steps: int, iterations: int = SOLVER_ITERATIONS, solve_loop: str = "while"):
+    """Bare step under a joint PD hold, `iterations` Newton iterations (the closed loop's), the
+    solve's iterations in `solve_loop` (physics.SOLVE_LOOPS; "while" is mjx.step itself)."""
     idx, mx = eng.idx, eng.mx
     mx = mx.replace(opt=mx.opt.replace(iterations=iterations))
     q0 = jnp.asarray(idx.stand_qpos[idx.joint_qadr], jnp.float32)
@@ -55,7 +67,7 @@ def bare_step_fn(eng: Engine, steps: int, iterations: int = SOLVER_ITERATIONS):
 
         def body(d, _):
             ctrl = 100.0 * (q0 - d.qpos[idx.joint_qadr]) - 0.5 * d.qvel[idx.joint_dadr]
-            return mjx.step(mx, d.replace(ctrl=ctrl)), None
+            return bare_step(mx, d.replace(ctrl=ctrl), solve_loop), None
 
         d, _ = jax.lax.scan(body, d, None, length=steps)
         return d.qpos[2]
@@ -64,8 +76,9 @@ def bare_step_fn(eng: Engine, steps: int, iterations: int = SOLVER_ITERATIONS):
 
 
 def closed_loop_fn(eng: Engine, steps: int, opts: ControllerOptions = ControllerOptions(),
-                   outputs: str = "full", iterations: int = SOLVER_ITERATIONS):
-    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=eng.idx.joints, iterations=iterations)
+                   outputs: str = "full", iterations: int = SOLVER_ITERATIONS, solve_loop: str = "while"):
+    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=eng.idx.joints, iterations=iterations,
+                       solve_loop=solve_loop)
     f = eng.batched(spec)
     return lambda p, sc: f(p, sc, FallCriteria())["survived"]
 
@@ -99,22 +112,27 @@ def time_after_compile(f, *args, repeats: int = 2) -> tuple[float, float]:
 
 def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
               opts: ControllerOptions = ControllerOptions(), outputs=("full",),
-              joints: str = DEFAULT_RUN_JOINTS, iterations: int = SOLVER_ITERATIONS) -> dict:
+              joints: str = DEFAULT_RUN_JOINTS, iterations: int = SOLVER_ITERATIONS,
+              solve_loop: str = "while", bare_loop: str = "while") -> dict:
     """One row per (batch, outputs). Every call is compiled first; then the bare step and the
     closed loops are timed in turn, `repeats` rounds, best of each (`interleaved_best`). Both
-    run `iterations` Newton iterations of the constraint solve (default: the rollouts')."""
+    run `iterations` Newton iterations of the constraint solve (default: the rollouts'); the
+    closed loop's solve in `solve_loop`, the bare step's in `bare_loop` (physics.SOLVE_LOOPS;
+    the defaults: a forward rollout's while loop, as sweeps run it, against mjx.step itself)."""
     eng = Engine.get(joints)  # the run default's joint structure unless asked otherwise
     rows = []
     for B in batch_sizes:
         qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (B, 1))
         params, scen = default_batch(B)
-        calls = {"bare": (bare_step_fn(eng, steps, iterations), (qpos,))}
-        calls |= {out: (closed_loop_fn(eng, steps, opts, out, iterations), (params, scen)) for out in outputs}
+        calls = {"bare": (bare_step_fn(eng, steps, iterations, bare_loop), (qpos,))}
+        calls |= {out: (closed_loop_fn(eng, steps, opts, out, iterations, solve_loop), (params, scen))
+                  for out in outputs}
         first = {name: first_call_s(f, *args) for name, (f, args) in calls.items()}
         best = interleaved_best(calls, repeats)
         compile_s = {name: first[name] - best[name] for name in calls}
         for out in outputs:
             row = {"batch": B, "steps": steps, "outputs": out, "repeats": repeats, "iterations": iterations,
+                   "solve_loop": solve_loop, "bare_loop": bare_loop,
                    "bare_steps_per_s": B * steps / best["bare"],
                    "closed_loop_steps_per_s": B * steps / best[out],
                    "ratio_closed_over_bare": best["bare"] / best[out],
@@ -125,5 +143,5 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
                 f"bare {row['bare_steps_per_s']:12,.0f} steps/s   ratio {row['ratio_closed_over_bare']:.2f}   "
                 f"compile {row['compile_closed_loop_s']:.1f}/{row['compile_bare_s']:.1f} s")
     return {"rows": rows, "options": plain(opts), "outputs": list(outputs), "joints": joints,
-            "iterations": iterations,
+            "iterations": iterations, "solve_loop": solve_loop, "bare_loop": bare_loop,
             "repeats": repeats, "nv": int(eng.mj_model.nv), "provenance": provenance()}

@@ -206,7 +206,7 @@ def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = Cont
     outputs: the forward rollout's `RolloutSpec.outputs` (the gradient needs "full": its costs);
     joints: the joint structure (the run default unless asked)."""
     eng = Engine.get(joints)
-    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=joints)
+    spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=joints, solve_loop="while")  # a sweep's
     prm, sc = default_batch(batch)
     fall = FallCriteria()
     # every metric out (as a sweep keeps them): returning one would let XLA drop the others'

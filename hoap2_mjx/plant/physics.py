@@ -75,6 +75,13 @@ from mujoco.mjx._src.support import local_to_global  # private: see the module d
 # 2-4 a change of chunk size flips. The derivative through the loop is that of a converged solve.
 SOLVER_ITERATIONS = 4
 
+# The loop that runs the Newton iterations (RolloutSpec.solve_loop): "scan", MJX's fixed-length
+# `_while_loop_scan` (reverse mode differentiates it; always opt.iterations passes, the finished
+# ones no-ops), or "while", MJX's own `lax.while_loop` in `mjx.solve` (forward only: no reverse
+# mode; under vmap it stops when the slowest element of the batch has met the tolerance). Both
+# run the same operations on the same values (tests/test_dynamics.py).
+SOLVE_LOOPS = ("scan", "while")
+
 
 def fwd_acceleration(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """`mjx.fwd_acceleration` for a state with no applied Cartesian forces (d.xfrc_applied = 0)."""
@@ -93,10 +100,13 @@ def inertial_frames(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     return d.replace(xipos=xipos, ximat=ximat)
 
 
-def solve(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+def solve(m: mjx.Model, d: mjx.Data, loop: str = "scan") -> mjx.Data:
     """`mjx.solve` with a reverse-differentiable iteration loop (module docstring): qacc,
-    qfrc_constraint and efc_force of the constraint solve, at most m.opt.iterations iterations."""
-    if m.opt.iterations == 1:
+    qfrc_constraint and efc_force of the constraint solve, at most m.opt.iterations iterations.
+    loop = "while": `mjx.solve` itself (SOLVE_LOOPS; forward only)."""
+    if loop not in SOLVE_LOOPS:
+        raise ValueError(f"solve loop {loop!r} must be one of {SOLVE_LOOPS}")
+    if m.opt.iterations == 1 or loop == "while":
         return mjx.solve(m, d)
     S = mjx_solver
 

@@ -6,7 +6,7 @@ chunk size divides evenly. Sweeps (chunks written as they finish, resumable) and
 evaluation of tuning (chunks concatenated) both iterate `map_chunks`.
 
 Host side: the loop, the padding and the device transfers are impure; the compiled function is
-`Engine.batched(spec)` (pure).
+`Engine.batched(spec)` (pure), through the traced-program cache (sim.programs) when it is on.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from hoap2_mjx.sim import programs
 from hoap2_mjx.sim.engine import Engine
 from hoap2_mjx.sim.rollout import RolloutSpec
 
@@ -28,7 +29,7 @@ def evaluator(spec: RolloutSpec, fall, eng: Engine | None = None) -> Callable:
     asynchronous dispatch), so that `map_chunks` can queue the next chunk before this one is
     copied back."""
     eng = eng or Engine.get(spec.joints)
-    f = eng.batched(spec)
+    f = programs.cached(eng.batched(spec), "rollout_batched", repr(spec))
     devices = jax.local_devices()
     sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
 

@@ -78,6 +78,8 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     the cache a second `sweep`/`tune` of the same shapes starts in seconds. Directory:
     `path`, else $HOAP2_MJX_CACHE, else ~/.cache/hoap2-mjx/jax; "off" (or "") disables it.
     A cache directory already configured (JAX_COMPILATION_CACHE_DIR, a test harness) is kept.
+    With its own directory it also keeps the traced programs of the batched rollouts under
+    `programs/` (sim.programs: a warm start without tracing).
     Returns the directory used, or None when disabled.
     """
     import os
@@ -92,6 +94,9 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from hoap2_mjx.sim import programs
+
+    programs.enable(Path(path) / "programs")
     return path
 
 

@@ -42,7 +42,8 @@ class RolloutSpec:
     remat: jax.checkpoint around each step (reverse mode through long horizons);
     iterations: Newton iterations of the constraint solver (mjx.Model.opt is static; default
     physics.SOLVER_ITERATIONS, converged; physics.solve runs them in a loop reverse mode
-    differentiates); joints: the joint
+    differentiates); solve_loop: that loop (physics.SOLVE_LOOPS): "scan" (default; reverse mode)
+    or "while" (MJX's lax.while_loop, forward only: no reverse mode, no remat); joints: the joint
     structure of the model it runs on (model.JOINT_STRUCTURES: "held" 25 hinges, "welded" 20;
     static: nv changes), checked against the ModelIndex.
 
@@ -89,6 +90,7 @@ class RolloutSpec:
     remat: bool = False
     opts: ControllerOptions = ControllerOptions()
     iterations: int = physics.SOLVER_ITERATIONS
+    solve_loop: str = "scan"
     joints: str = DEFAULT_JOINTS
     grad_from: int = 0
     window: int = 0
@@ -100,6 +102,10 @@ class RolloutSpec:
 
     def __post_init__(self):
         check_joints(self.joints)
+        if self.solve_loop not in physics.SOLVE_LOOPS:
+            raise ValueError(f"solve_loop={self.solve_loop!r} must be one of {physics.SOLVE_LOOPS}")
+        if self.solve_loop == "while" and (self.remat or self.grad_from or self.window):
+            raise ValueError("solve_loop='while' is forward only: no remat, grad_from or window")
         if self.outputs not in metrics.OUTPUTS:
             raise ValueError(f"outputs={self.outputs!r} must be one of {metrics.OUTPUTS}")
         if self.record_every and self.outputs != "full":
@@ -280,7 +286,7 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
         d1 = physics.fwd_acceleration(plant, d1)  # mjx's stage less its xfrc_applied Jacobians (0)
         with jax.named_scope("solve"):  # the name mjx.forward gives it (jobs/gpu_trace stages)
-            d1 = physics.solve(plant, d1)  # mjx.solve, its iterations in a loop reverse mode differentiates
+            d1 = physics.solve(plant, d1, spec.solve_loop)  # mjx.solve, its iterations in a loop reverse mode differentiates
         d2 = mjx.euler(plant, d1)
         # named scopes "rollout_<stage>": the per-step bookkeeping, apart in jobs/gpu_trace
         with jax.named_scope("rollout_detector"):

@@ -38,5 +38,7 @@ def validation_spec(cfg: TuneConfig, dt: float = DEFAULT_DT) -> RolloutSpec:
 
 
 def _forward(cfg: TuneConfig, horizon: int) -> RolloutSpec:
+    """Forward only: the solve's iterations in MJX's while loop (RolloutSpec.solve_loop; the
+    values of train_spec's scan)."""
     return RolloutSpec(horizon=horizon, record_every=0, remat=False, opts=cfg.run.options,
-                       iterations=cfg.run.iterations, joints=cfg.run.joints)
+                       iterations=cfg.run.iterations, joints=cfg.run.joints, solve_loop="while")

@@ -1,0 +1,72 @@
+"""The traced-program cache (sim.programs): a warm start loads the exported program without
+tracing, and the cached program's metrics equal the plain jitted rollout's bitwise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hoap2_mjx.jobs import bench
+from hoap2_mjx.sim import batch, programs
+from hoap2_mjx.sim.engine import Engine
+from hoap2_mjx.sim.metrics import FallCriteria
+from hoap2_mjx.sim.rollout import RolloutSpec
+
+SPEC = RolloutSpec(horizon=40, outputs="survival", joints="welded", solve_loop="while")
+BATCH = 2
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    before = programs.directory()
+    d = programs.enable(tmp_path_factory.mktemp("programs"))
+    yield d
+    programs.enable(before)
+
+
+def _never_traced(*_):
+    raise AssertionError("the warm start traced the function")
+
+
+def test_warm_start_loads_the_program_and_gives_the_same_metrics(cache):
+    eng = Engine.get(SPEC.joints)
+    params, scen = bench.default_batch(BATCH)
+    cold = batch.evaluator(SPEC, FallCriteria(), eng)(params, scen)  # exports, saves, runs
+    files = sorted(p.suffix for p in cache.iterdir())
+    assert files == [".jaxexport", ".tree"], files
+    warm = programs.cached(_never_traced, "rollout_batched", repr(SPEC))(params, scen, FallCriteria())
+    plain = eng.batched(SPEC)(params, scen, FallCriteria())
+    assert sorted(cold) == sorted(warm) == sorted(plain)
+    for k in plain:
+        np.testing.assert_array_equal(np.asarray(cold[k]), np.asarray(plain[k]), err_msg=k)
+        np.testing.assert_array_equal(np.asarray(warm[k]), np.asarray(plain[k]), err_msg=k)
+    assert np.asarray(plain["survived"]).shape == (BATCH,)
+
+
+def test_another_signature_or_static_description_is_another_program(cache):
+    k = programs.program_key("rollout_batched", repr(SPEC), "tree", [])
+    assert k != programs.program_key("rollout_batched", repr(RolloutSpec(horizon=41, joints="welded")), "tree", [])
+    assert k != programs.program_key("other", repr(SPEC), "tree", [])
+
+
+def test_an_unreadable_program_is_exported_again(cache):
+    for p in cache.glob("*.jaxexport"):
+        p.write_bytes(b"not a program")
+    eng = Engine.get(SPEC.joints)
+    params, scen = bench.default_batch(BATCH)
+    with pytest.warns(UserWarning, match="unreadable"):
+        again = programs.cached(eng.batched(SPEC), "rollout_batched", repr(SPEC))(params, scen, FallCriteria())
+    np.testing.assert_array_equal(np.asarray(again["survived"]),
+                                  np.asarray(eng.batched(SPEC)(params, scen, FallCriteria())["survived"]))
+    warm = programs.cached(_never_traced, "rollout_batched", repr(SPEC))(params, scen, FallCriteria())
+    assert sorted(warm) == sorted(again)
+
+
+def test_off_runs_the_plain_function():
+    before = programs.directory()
+    programs.enable(None)
+    try:
+        with pytest.raises(AssertionError, match="traced"):
+            programs.cached(_never_traced, "rollout_batched", repr(SPEC))(1.0)
+    finally:
+        programs.enable(before)
