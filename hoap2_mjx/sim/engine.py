@@ -79,7 +79,8 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     `path`, else $HOAP2_MJX_CACHE, else ~/.cache/hoap2-mjx/jax; "off" (or "") disables it.
     A cache directory already configured (JAX_COMPILATION_CACHE_DIR, a test harness) is kept.
     With its own directory it also keeps the traced programs of the batched rollouts under
-    `programs/` (sim.programs: a warm start without tracing).
+    `programs/` (sim.programs: a warm start without tracing; HOAP2_MJX_PROGRAMS=off keeps only
+    the compilation cache).
     Returns the directory used, or None when disabled.
     """
     import os
@@ -96,7 +97,8 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     from hoap2_mjx.sim import programs
 
-    programs.enable(Path(path) / "programs")
+    if os.environ.get("HOAP2_MJX_PROGRAMS", "on").lower() != "off":
+        programs.enable(Path(path) / "programs")
     return path
 
 
