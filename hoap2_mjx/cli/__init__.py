@@ -324,9 +324,10 @@ def _save_result(res: dict, path: Path) -> None:
 @click.option("--outputs", type=click.Choice(["survival", "full"]), default="survival", show_default=True,
               help="Rollout outputs of the traced forward rollout (survival: what sweeps run).")
 @_joints_option
+@click.option("--bare", is_flag=True, help="Also trace the bare mjx.step (bench's) at the same batch and steps.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/trace"), show_default=True)
-def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, out_dir) -> None:
+def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, bare, out_dir) -> None:
     """Device time per stage of a closed-loop step from a profiler trace; gpu_trace.json."""
     from hoap2_mjx import xla_flags
     from hoap2_mjx.jobs import gpu_trace
@@ -336,7 +337,7 @@ def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, out_dir) ->
                    "kernels inside them are charged to 'other'", err=True)
 
     res = gpu_trace.run_trace(batch, steps, grad_batch=grad_batch, grad_steps=grad_steps,
-                              outputs=outputs, joints=joints, log=click.echo)
+                              outputs=outputs, joints=joints, bare=bare, log=click.echo)
     _save_result(res, out_dir / "gpu_trace.json")
 
 

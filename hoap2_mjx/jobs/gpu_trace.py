@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from hoap2_mjx import xla_flags
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
 from hoap2_mjx.controller.params import ControllerOptions
-from hoap2_mjx.jobs.bench import default_batch
+from hoap2_mjx.jobs.bench import bare_step_fn, default_batch
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.sim.rollout import RolloutSpec, rollout
@@ -199,12 +199,14 @@ def trace_compiled(fn, args, steps: int, label: str, log=print, ticks: int | Non
 
 def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = ControllerOptions(),
               grad_batch: int = 0, grad_steps: int = 50, outputs: str = "survival",
-              joints: str = DEFAULT_RUN_JOINTS, log=print) -> dict:
+              joints: str = DEFAULT_RUN_JOINTS, bare: bool = False, log=print) -> dict:
     """Trace the closed-loop rollout (batch × steps, the paper's schedule at a window state is
     not needed: every tick runs every stage under vmap) and, with grad_batch > 0, one reverse
     pass of a schedule gradient through grad_steps steps (remat, as the tuner runs it).
     outputs: the forward rollout's `RolloutSpec.outputs` (the gradient needs "full": its costs);
-    joints: the joint structure (the run default unless asked)."""
+    joints: the joint structure (the run default unless asked); bare: also trace `bench`'s bare
+    mjx.step (joint PD hold) at the same batch and steps, its stages named by MJX's scopes, so
+    that the closed loop's physics stages can be set beside the bare step's."""
     eng = Engine.get(joints)
     spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=joints, solve_loop="while")  # a sweep's
     prm, sc = default_batch(batch)
@@ -215,6 +217,9 @@ def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = Cont
     out = {"options": str(opts), "batch": batch, "outputs": outputs, "joints": joints,
            "provenance": provenance(),
            "forward": trace_compiled(f, (prm, sc), steps * batch, "forward", log, ticks=steps)}
+    if bare:
+        qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (batch, 1))
+        out["bare"] = trace_compiled(bare_step_fn(eng, steps), (qpos,), steps * batch, "bare", log, ticks=steps)
     if grad_batch:
         gspec = RolloutSpec(horizon=grad_steps, opts=opts, remat=True, joints=joints)
         gp, gs = default_batch(grad_batch)

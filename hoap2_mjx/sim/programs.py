@@ -9,8 +9,9 @@ second) and jits the exported call, whose compile the persistent cache then serv
 warm starts both compile that same exported module, so they share one compilation-cache entry,
 and its results are the traced function's bitwise (the same StableHLO; tests/test_programs.py).
 
-Key: SHA-256 over the package's own files (its source, model and config files: the code the
-trace runs), the jax, jaxlib and mujoco versions, the backend, the function's name and its
+Key: SHA-256 over the package's source files and its model assets (the code the trace runs and
+the model it closes over; not the packaged run, sweep and tune files, whose values reach the
+program through the spec and the inputs), the jax, jaxlib and mujoco versions, the backend, the function's name and its
 static description (a `RolloutSpec`'s repr), and the call's input tree and avals. The output
 tree is stored beside the program (pickled PyTreeDef). The plain jitted function runs instead
 when the cache is off (`enable(None)`, the default until the CLI enables the compilation cache),
@@ -33,7 +34,6 @@ import jax
 import jax.numpy as jnp
 
 _DIR: Path | None = None
-_SUFFIXES = (".py", ".xml", ".toml")
 
 
 def enable(path: str | os.PathLike | None) -> Path | None:
@@ -51,10 +51,11 @@ def directory() -> Path | None:
 
 @functools.cache
 def package_digest() -> str:
-    """SHA-256 of every source, model and config file of the package (path and bytes)."""
+    """SHA-256 of the package's Python sources and model assets (path and bytes)."""
     root = Path(__file__).resolve().parents[1]
+    files = [q for q in root.rglob("*.py")] + [q for q in (root / "assets").rglob("*") if q.is_file()]
     h = hashlib.sha256()
-    for p in sorted(q for q in root.rglob("*") if q.suffix in _SUFFIXES and q.is_file()):
+    for p in sorted(files):
         h.update(str(p.relative_to(root)).encode())
         h.update(p.read_bytes())
     return h.hexdigest()
