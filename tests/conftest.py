@@ -82,7 +82,7 @@ def paper_batch(mx, idx, tables):
 # `pytest -n 0` (or `-p no:xdist`) runs everything in this process, in file order.
 LONGEST_FIRST = ("test_rollout", "test_tune", "test_diagnose", "test_sweep", "test_controller",
                  "test_controller_math", "test_dynamics", "nb:02_survival_maps", "nb:01_reproduce_paper",
-                 "test_bodies", "test_programs")
+                 "test_bodies")
 
 
 # units that share compiled functions run as one (in one worker, one after the other; its
