@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call, ready (docs/performance.md, "Rerunning the GPU figures"): the optimised HLO of
-# the bench's closed loop and bare step with XLA's command-buffer calls counted per loop body
+# the bench's closed loop and bare step, each loop body's instructions counted by opcode
 # (scripts/hlo_graphs.py), the bench at 32,768 (survival outputs, the forward runs' while-loop
 # solve), and `sweep gpu_map_bodies` cold and warm.
 #

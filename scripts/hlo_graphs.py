@@ -1,13 +1,13 @@
-"""What XLA captures into command buffers (CUDA graphs) in the closed loop and in the bare step:
-the optimised HLO of each (the bench's functions at one batch), saved gzipped, and per while-loop
-body the instructions inside `command_buffer` calls against those left outside, by opcode.
+"""The optimised HLO of the bench's closed loop and bare step, and per while-loop body the
+instructions by opcode (fusion kinds and custom-call targets named): what could keep a run of
+kernels out of a CUDA graph (loops, conditionals, library calls).
 
     python scripts/hlo_graphs.py --batch 8192 --out DIR        # on the GPU: compile, save, count
     python scripts/hlo_graphs.py --read DIR                    # anywhere: count the saved HLO
 
-On the GPU, XLA's command-buffer scheduling pass outlines runs of capturable instructions into
-`command_buffer` computations, each launched as one graph; whatever is left between them is
-launched thunk by thunk. The count says which instructions break the runs.
+The text is `compiled.as_text()`, taken before XLA's thunk-level command-buffer conversion: it
+shows the programs' structure, not which thunks were captured (its `command_buffer` count is 0
+unless XLA outlines them in HLO; it did not on the H100, docs/performance.md).
 """
 from __future__ import annotations
 
@@ -21,13 +21,12 @@ from pathlib import Path
 
 def compile_texts(batch: int, steps: int) -> dict:
     import jax
-    import jax.numpy as jnp
 
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.sim.engine import Engine
 
     eng = Engine.get("welded")
-    q = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (batch, 1))
+    q = bench.stand_batch(eng, batch)
     p, sc = bench.default_batch(batch)
     bare = bench.bare_step_fn(eng, steps)
     closed = jax.jit(bench.closed_loop_fn(eng, steps, outputs="survival"))

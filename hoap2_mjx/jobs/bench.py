@@ -45,6 +45,11 @@ def default_batch(batch: int) -> tuple[ControllerParams, Scenario]:
     return rows(ControllerParams()), rows(Scenario())
 
 
+def stand_batch(eng: Engine, batch: int) -> jax.Array:
+    """(batch, nq) float32: the stand keyframe's qpos, the bare step's start state in every row."""
+    return jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (batch, 1))
+
+
 def bare_step(mx: mjx.Model, d: mjx.Data, solve_loop: str = "while") -> mjx.Data:
     """mjx.step (solve_loop "while", MJX's own) or the same stages with the constraint solve's
     iterations in the closed loop's scan ("scan": physics.solve)."""
@@ -122,7 +127,7 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
     eng = Engine.get(joints)  # the run default's joint structure unless asked otherwise
     rows = []
     for B in batch_sizes:
-        qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (B, 1))
+        qpos = stand_batch(eng, B)
         params, scen = default_batch(B)
         calls = {"bare": (bare_step_fn(eng, steps, iterations, bare_loop), (qpos,))}
         calls |= {out: (closed_loop_fn(eng, steps, opts, out, iterations, solve_loop), (params, scen))

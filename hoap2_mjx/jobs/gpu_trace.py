@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from hoap2_mjx import xla_flags
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
 from hoap2_mjx.controller.params import ControllerOptions
-from hoap2_mjx.jobs.bench import bare_step_fn, default_batch
+from hoap2_mjx.jobs.bench import bare_step_fn, default_batch, stand_batch
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.sim.metrics import FallCriteria
 from hoap2_mjx.sim.rollout import RolloutSpec, rollout
@@ -218,8 +218,8 @@ def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = Cont
            "provenance": provenance(),
            "forward": trace_compiled(f, (prm, sc), steps * batch, "forward", log, ticks=steps)}
     if bare:
-        qpos = jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (batch, 1))
-        out["bare"] = trace_compiled(bare_step_fn(eng, steps), (qpos,), steps * batch, "bare", log, ticks=steps)
+        out["bare"] = trace_compiled(bare_step_fn(eng, steps), (stand_batch(eng, batch),), steps * batch, "bare",
+                                     log, ticks=steps)
     if grad_batch:
         gspec = RolloutSpec(horizon=grad_steps, opts=opts, remat=True, joints=joints)
         gp, gs = default_batch(grad_batch)

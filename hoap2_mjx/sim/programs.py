@@ -99,7 +99,6 @@ def cached(fn, name: str, static: str):
         run, out_tree = compiled[sig]
         return jax.tree.unflatten(out_tree, run(*leaves))
 
-    call.uncached = fn
     return call
 
 
