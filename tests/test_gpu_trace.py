@@ -39,3 +39,7 @@ def test_trace_attributes_device_time_to_named_scopes():
     assert res["matched_events"] == res["kernels"] > 0
     assert shares.get("wbc_heavy", 0.0) > HEAVY_SHARE, shares
     assert shares.get("wbc_heavy", 0.0) > HEAVY_OVER_LIGHT * shares.get("wbc_light", 0.0), shares
+    # each stage's costliest instructions come with their optimised HLO, the ops they fuse
+    heavy_ops = [o["op"] for r in res["rows"] if r["stage"] == "wbc_heavy" for o in r["top_ops"]]
+    assert heavy_ops and all("wbc_heavy" in res["hlo_top"][op] for op in heavy_ops), res["hlo_top"]
+    assert gpu_trace.instruction_text("ENTRY %main () -> f32[] {\n  ROOT %c = f32[] constant(1)\n}", "no_such") == ""

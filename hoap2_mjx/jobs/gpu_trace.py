@@ -99,6 +99,41 @@ def instruction_stages(hlo_text: str) -> dict[str, tuple[str, str]]:
     return out
 
 
+def instruction_text(hlo_text: str, name: str, limit: int = 4000) -> str:
+    """The optimised HLO of instruction `name` (normalised as the runtime names kernels): its
+    own line and, for a fusion, the computation it calls, metadata cut to the op_name, at most
+    `limit` characters. "" when the module has no such instruction. What a costly kernel fuses
+    (which ops, which shapes) is what the trace's op_name alone cannot say."""
+    lines = hlo_text.splitlines()
+    own, comp_name = None, None
+    for line in lines:
+        mi = _INSTR_RE.match(line)
+        if mi and _norm(mi.group(1)) == name and _COMP_RE.match(line) is None:
+            own = line
+            mcall = _CALLS_RE.search(mi.group(2))
+            comp_name = mcall.group(1) if mcall else None
+            break
+    if own is None:
+        return ""
+    body, inside = [], False
+    for line in lines if comp_name else ():
+        mc = _COMP_RE.match(line)
+        if mc:
+            inside = mc.group(1) == comp_name
+            continue
+        if inside:
+            if line.strip() == "}":
+                break
+            body.append(line)
+    return "\n".join(_short_metadata(x) for x in [own] + body)[:limit]
+
+
+def _short_metadata(line: str) -> str:
+    mo = _OPNAME_RE.search(line)
+    head = line.split(", metadata=")[0].strip()
+    return f"{head}  # {mo.group(1)[-120:]}" if mo else head
+
+
 def _norm(name: str) -> str:
     return name.replace(".", "_").replace("-", "_")
 
@@ -171,6 +206,8 @@ def trace_compiled(fn, args, steps: int, label: str, log=print, ticks: int | Non
     kernels_top = [{"kernel": k, "hlo_op": op, "s_per_call": v,
                     "stage": stages.get(_norm(op), ("unmatched", ""))[0]}
                    for (k, op), v in by_name.most_common(40)]
+    # the optimised HLO of every stage's costliest instructions (what each kernel fuses)
+    hlo_top = {o["op"]: instruction_text(hlo, o["op"]) for r in rows for o in r["top_ops"]}
     matched = sum(1 for e in events if _norm(e["args"]["hlo_op"]) in stages)
     # a CUDA graph hides its kernels from the trace (xla_flags.without_command_buffers)
     graphs = sum(1 for e in events if str(e["args"].get("hlo_op", "")).startswith("command_buffer"))
@@ -179,6 +216,7 @@ def trace_compiled(fn, args, steps: int, label: str, log=print, ticks: int | Non
            "trace_span_s": span, "device_busy_s": busy, "kernels": len(events),
            "hlo_instructions": len(stages), "steps": steps, "rows": rows,
            "matched_events": matched, "command_buffer_events": graphs, "kernels_top": kernels_top,
+           "hlo_top": hlo_top,
            "event_args_sample": [e["args"] for e in events[:10]]}
     log(f"[{label}] lower {t_lower:.1f} s, compile {t_compile:.1f} s, run {t_run * 1e3:.1f} ms; "
         f"trace: {len(events)} kernels, busy {busy * 1e3:.1f} of {span * 1e3:.1f} ms span; "
