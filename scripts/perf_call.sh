@@ -13,8 +13,8 @@ for item in "$@"; do
   tag=${item%%|*}; cmd=${item#*|}; root=$PWD; envs=""
   # "python -m" puts the working directory first on sys.path: the baseline runs from inside it
   [ "$tag" = before ] && root=$PWD/baseline
-  # a leading NAME=value word (XLA_FLAGS=..., HOAP2_MJX_PROGRAMS=off) is that command's environment
-  case ${cmd%% *} in *=*) envs=${cmd%% *}; cmd=${cmd#* };; esac
+  # leading NAME=value words (XLA_FLAGS=..., HOAP2_MJX_PROGRAMS=off) are that command's environment
+  while [[ ${cmd%% *} == *=* ]]; do envs="$envs ${cmd%% *}"; cmd=${cmd#* }; done
   t=$(( LIMIT - ($(date +%s) - T0) - 30 )); (( t < 30 )) && { echo "skip [$tag] $cmd" | tee -a "$OUT/log.txt"; continue; }
   echo "=== [$tag] hoap2-mjx $cmd (limit ${t}s, $(date +%T))" | tee -a "$OUT/log.txt"
   s=$(date +%s)

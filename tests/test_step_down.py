@@ -76,6 +76,33 @@ def test_contact_height_gate_is_off_bitwise_and_a_sigmoid_of_the_contact_height(
         np.testing.assert_array_equal(np.asarray(g.D_omega), np.asarray(g0.D_omega))
 
 
+def test_window_impact_schedule_is_off_bitwise_and_sets_the_window_by_the_impact_speed():
+    """Off (α_w = 0, whatever Δ_s): the paper's window after every impact, bitwise. On: Δ(v_td) =
+    Δ + α_w (1 − σ((v_td − v_w)/w_w)) (Δ_s − Δ), so the window closes Δ_s after a soft impact and
+    Δ after a hard one; D_ω is never touched."""
+    sc = schedule.GainSchedule()
+    t_td = 0.76
+    off = dataclasses.replace(sc, soft_damper_duration=0.01, window_impact_center=1.0)
+    for v in (0.2, 1.0, 1.6):
+        for t in (0.765, 0.775, 0.789):
+            g, g0 = schedule.gains_at(off, t, t_td, v), schedule.gains_at(sc, t, t_td, v)
+            np.testing.assert_array_equal(np.asarray(g.raa_gate), np.asarray(g0.raa_gate))
+            np.testing.assert_array_equal(np.asarray(g.D_omega), np.asarray(g0.D_omega))
+        assert float(schedule.damper_duration_at(off, v)) == float(np.float32(sc.damper_duration))
+    on = dataclasses.replace(off, window_impact_gating=1.0, window_impact_width=0.1)
+    for v in (0.2, 1.0, 1.6):
+        soft = 1.0 - 1.0 / (1.0 + np.exp(-(v - 1.0) / 0.1))
+        want = 0.03 + soft * (0.01 - 0.03)
+        assert float(schedule.damper_duration_at(on, v)) == pytest.approx(want, rel=1e-6)
+    # exact step (w_w = 0): a soft impact closes the window after Δ_s, a hard one after Δ
+    step = dataclasses.replace(on, window_impact_width=0.0)
+    for v, closes in ((0.5, 0.01), (1.2, 0.03)):
+        assert float(schedule.gains_at(step, t_td + closes - 0.002, t_td, v).raa_gate) == 1.0
+        assert float(schedule.gains_at(step, t_td + closes + 0.002, t_td, v).raa_gate) == 0.0
+        np.testing.assert_array_equal(np.asarray(schedule.gains_at(step, t_td + 0.005, t_td, v).D_omega),
+                                      np.asarray(schedule.gains_at(sc, t_td + 0.005, t_td, v).D_omega))
+
+
 @pytest.fixture(scope="module")
 def step_runs():
     cfg = load_config("paper_obstacle")

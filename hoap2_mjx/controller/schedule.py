@@ -6,9 +6,11 @@ Phases (t absolute, t_td the latched, *detected* touchdown time):
   post-impact I      [t_td, t_td + impact_duration): K_X_impact, K_oB/K_ωB_impact
   post-impact II     quintic ramp over recovery_duration from the post-impact-I values to
                      the final values, then final
-  RAA damper window  [t_td + damper_delay, t_td + damper_delay + damper_duration),
+  RAA damper window  [t_td + damper_delay, t_td + damper_delay + Δ(v_td)),
                      raa_gate = damper_gain · window (separate from the gain phases;
-                     `damper_window`, also the window the diagnostics measure over)
+                     `damper_window`, also the window the diagnostics measure over); Δ =
+                     damper_duration, or scheduled on the latched impact speed between a
+                     soft-impact length and it (`damper_duration_at`; off by default)
   RAA damper gain    D_ω,i = D_omega · a_i · s(v_td), i ∈ {x, y, z} (world axes, eq. 28):
                      a = (damper_axis_x, damper_axis_y, damper_axis_z) the per-axis factors (a
                      zero factor keeps the row, asking Δω̇_i = 0: no damping, not no task;
@@ -87,6 +89,17 @@ class GainSchedule:
     contact_height_center: float = documented(0.005, 'm',
         "h₀: the swing sole's contact height above the planned landing at which the gate is half open")
     contact_height_width: float = documented(0.002, 'm', "w_h: the height gate's width; 0 = exact step at h₀")
+    # The damper window scheduled on the impact (damper_duration_at): the latched impact speed
+    # v_td sets how long the damper acts. Measured on the future-work map: the short windows that
+    # tuning over the distribution chose (7-12 ms) rescue the softer landings and break the
+    # hardest impacts (~1.5 m/s, the fastest descent), where the paper's 30 ms holds them.
+    soft_damper_duration: float = documented(0.03, 's',
+        "Δ_s: the damper window's length after a soft impact (v_td well below v_w)")
+    window_impact_gating: float = documented(0.0, '-',
+        'weight α_w of the impact schedule of the window: Δ(v_td) = Δ + α_w·(1 − σ((v_td − v_w)/w_w))·(Δ_s − Δ); 0 = off (Δ after every impact)')
+    window_impact_center: float = documented(1.0, 'm/s',
+        'v_w: the impact speed half way between the soft window Δ_s and damper_duration Δ')
+    window_impact_width: float = documented(0.1, 'm/s', "w_w: the window schedule's width; 0 = exact step at v_w")
     # Late contact (a step down: the floor is lower than planned). Off (0) is the paper's
     # controller: past the planned touchdown the swing reference rests at the goal. On: it keeps
     # descending at this speed, at most late_descent_depth below the goal, until the detector
@@ -162,13 +175,23 @@ def paper_flat() -> GainSchedule:
         GainSchedule(), impact_duration=0.0, K_X_impact=100.0, damper_gain=0.0)
 
 
-def damper_window(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, tau: ArrayLike) -> Array:
+def damper_window(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, tau: ArrayLike,
+                  v_td: ArrayLike = 0.0) -> Array:
     """The RAA window w(t) = gate(t, t₀, τ)·(1 − gate(t, t₀ + Δ, τ)), t₀ = t_td + damper_delay,
-    Δ = damper_duration: the exact indicator of [t₀, t₀ + Δ) at τ = 0; 0 before touchdown
-    (t_td = NO_TOUCHDOWN). Not scaled by damper_gain (the diagnostics measure a run without
-    the damper over the same interval)."""
+    Δ = damper_duration_at(v_td): the exact indicator of [t₀, t₀ + Δ) at τ = 0; 0 before
+    touchdown (t_td = NO_TOUCHDOWN). Not scaled by damper_gain (the diagnostics measure a run
+    without the damper over the same interval)."""
     t0 = t_td + schedule.damper_delay
-    return smooth.window(t, t0, t0 + schedule.damper_duration, tau)
+    return smooth.window(t, t0, t0 + damper_duration_at(schedule, v_td), tau)
+
+
+def damper_duration_at(schedule: GainSchedule, v_td: ArrayLike) -> Array:
+    """Δ(v_td) = Δ + α_w·(1 − σ((v_td − v_w)/w_w))·(Δ_s − Δ): the damper window's length after an
+    impact at the latched downward sole speed v_td [m/s]; Δ_s after a soft impact, Δ =
+    damper_duration after a hard one. α_w = 0 is Δ exactly (the paper's window)."""
+    soft = 1.0 - smooth.gate(v_td, schedule.window_impact_center, schedule.window_impact_width)
+    return schedule.damper_duration + schedule.window_impact_gating * soft * (
+        schedule.soft_damper_duration - schedule.damper_duration)
 
 
 def weighted_gate(weight: ArrayLike, x: ArrayLike, center: ArrayLike, width: ArrayLike) -> Array:
@@ -240,7 +263,7 @@ def gains_at(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, v_td: ArrayL
     K_X = phase_value(sc.K_X_pre, sc.K_X_pre, sc.K_X_impact, sc.K_X_final)
     K_oB = phase_value(sc.K_oB_stiff, sc.K_oB_swing, sc.K_oB_impact, sc.K_oB_final)
     K_wB = phase_value(sc.K_wB_stiff, sc.K_wB_swing, sc.K_wB_impact, sc.K_wB_final)
-    raa_gate = sc.damper_gain * damper_window(sc, t, t_td, tau) * height_scale(sc, dz_td)
+    raa_gate = sc.damper_gain * damper_window(sc, t, t_td, tau, v_td) * height_scale(sc, dz_td)
     one = jnp.ones_like(jnp.asarray(raa_gate))
     return Gains(K_X=K_X * one, K_oB=K_oB * one, K_wB=K_wB * one, raa_gate=raa_gate,
                  D_omega=damper_gains(sc, v_td) * one, D_theta=sc.D_theta * one)

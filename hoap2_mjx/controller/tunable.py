@@ -38,6 +38,10 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "height_gating": (0.0, 1.0),
     "contact_height_center": (-0.01, 0.03),
     "contact_height_width": (0.001, 0.01),
+    "soft_damper_duration": (0.0, 0.06),
+    "window_impact_gating": (0.0, 1.0),
+    "window_impact_center": (0.3, 1.6),
+    "window_impact_width": (0.02, 0.3),
 }
 NOT_TUNABLE = ("tau",)  # the gate temperature is set by the tune config, not learnt
 # tunable, but only when a tune file's [params] names them (ParamSpec.default leaves them out)
@@ -45,7 +49,8 @@ NOT_DEFAULT_TUNED = ("impact_duration", "D_theta", "damper_axis_x", "damper_axis
                      "impact_gating", "impact_speed_center", "impact_speed_width", "late_descent_speed",
                      "late_descent_depth", "approach_lead", "approach_delay", "approach_descent_gating",
                      "approach_descent_center", "approach_descent_width", "rise_cap", "height_gating",
-                     "contact_height_center", "contact_height_width")
+                     "contact_height_center", "contact_height_width", "soft_damper_duration",
+                     "window_impact_gating", "window_impact_center", "window_impact_width")
 # Schedule fields that act before the latched touchdown (schedule.gains_at: the pre-touchdown
 # phase; D_theta: the null-space joint damping ξ = −D_θ θ̇ of eq. 30 in every phase). All other
 # fields enter through the touchdown gate γ_td or the damper window, both exactly 0 with zero

@@ -346,7 +346,8 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
                                      jnp.linalg.norm(cmd.feet.twist[RIGHT, :2]), 0.0))
             # the schedule's damper window [t_td + δ, t_td + δ + Δ), also when the damper is off, so
             # that a run without the damper is measured over the same interval
-            in_window = schedule.damper_window(params.schedule, d.time, det.t_td, 0.0) > 0.5
+            in_window = schedule.damper_window(params.schedule, d.time, det.t_td, 0.0,
+                                               touchdown.impact_speed(det)) > 0.5
             diag = diagnostics.update_diag(
                 carry.diag, alive=alive, touched=det.touched > 0.5, in_window=in_window, dt=dt, cmd=cmd,
                 dtheta=d.qvel[idx.joint_dadr], cf=cf, dom_masks=dom_masks, motor_masks=motor_masks)
