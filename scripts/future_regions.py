@@ -7,7 +7,9 @@ For a sweep over obstacle height (< 0: a step down) x descent x schedules with r
 h > 0, and among the obstacle's rollouts those whose first contact was a side face: toe trips)
 with its Wilson interval over the region's cells (n = cells: a cell's replicas are not
 independent draws of the map), and against the paper's schedule the cells rescued / broken, counted only where the cells' Wilson intervals
-over their replicas separate, and where the cell's probability moved by at least 1/2.
+over their replicas separate, and where the cell's probability moved by at least 1/2; paired
+rollout by rollout (the same draws), the paper's falls saved and survivals broken, over the map
+and per region of the paper's rollout (step down, flat, obstacle top, toe trip).
 """
 
 from __future__ import annotations
@@ -65,6 +67,15 @@ def main():
                          "paper_survivals": int(s_ref.sum()),
                          "net_saved_share": (saved - broken) / max(int((~s_ref).sum()), 1),
                          "broken_share": broken / max(int(s_ref.sum()), 1)}
+        # ... per region of the paper's rollout: step down, flat, obstacle (first contact on its
+        # top) and the paper's toe trips (first contact on the obstacle's side face)
+        trip_ref = ref["impact_side"].values.astype(bool) & (region == "obstacle")[:, None, None]
+        where = {"step_down": (region == "step_down")[:, None, None] & ~trip_ref,
+                 "flat": (region == "flat")[:, None, None] & ~trip_ref,
+                 "obstacle_top": (region == "obstacle")[:, None, None] & ~trip_ref, "toe_trip": trip_ref}
+        sb = surv.astype(bool)
+        row["paired_by_region"] = {r: {"rollouts": int(w.sum()), "saved": int((sb & ~s_ref & w).sum()),
+                                       "broken": int((~sb & s_ref & w).sum())} for r, w in where.items()}
         descents = ds["descent"].values
         row["by_descent"] = {r: {f"{float(t):.3f}": float(surv[region == r][:, j].mean())
                                  for j, t in enumerate(descents)} for r in REGIONS}
@@ -77,6 +88,8 @@ def main():
             + f"; paired: {row['paired']['saved']} saved, {row['paired']['broken']} broken"
               f" ({100 * row['paired']['net_saved_share']:.0f}% of the paper's falls net,"
               f" {100 * row['paired']['broken_share']:.1f}% of its survivals broken)")
+        print(f"{'':16s}  paired by region: " + "; ".join(
+            f"{r} +{v['saved']}/-{v['broken']} of {v['rollouts']}" for r, v in row["paired_by_region"].items()))
         for r in REGIONS:
             print(f"{'':16s}  {r:9s} by descent: " + " ".join(
                 f"{t} {100 * v:.0f}%" for t, v in row["by_descent"][r].items()))
