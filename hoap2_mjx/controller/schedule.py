@@ -243,8 +243,9 @@ def gains_at(schedule: GainSchedule, t: ArrayLike, t_td: ArrayLike, v_td: ArrayL
     Args:
       schedule: a ``GainSchedule``.  t: () [s].  t_td: () detected touchdown [s], or
       ``NO_TOUCHDOWN`` before touchdown (apply ``jax.lax.stop_gradient`` to a detected t_td,
-      DESIGN §6.5).  v_td: () the latched impact speed [m/s] (``impact_scale``; it matters only
-      with impact_gating > 0; 0 before the first contact). dz_td: () the latched contact height
+      DESIGN §6.5).  v_td: () the latched impact speed [m/s] (``impact_scale``, ``damper_duration_at``;
+      it matters only with impact_gating > 0 or window_impact_gating > 0; 0 before the first
+      contact). dz_td: () the latched contact height
       above the plan [m] (``height_scale``; it matters only with height_gating > 0).
     Returns:
       ``Gains`` of scalars, D_omega (3,).

@@ -132,8 +132,9 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     """One tick of the whole-body controller (module docstring). Pure; jit/vmap/grad-safe.
 
     touched, t_td: the detector's latched touchdown flag and time; v_td: its latched impact
-    speed [m/s] (the damper's impact gate, schedule.impact_scale; only read when
-    schedule.impact_gating > 0); dz_td: its latched contact height above the plan [m]
+    speed [m/s] (the damper's impact gate, schedule.impact_scale, and its window's impact
+    schedule, schedule.damper_duration_at; only read when schedule.impact_gating > 0 or
+    schedule.window_impact_gating > 0); dz_td: its latched contact height above the plan [m]
     (touchdown.contact_height: the contact-height gate, read only with height_gating > 0)."""
     st, sw, hp = params.step, params.swing, params.hold
     t = d.time
