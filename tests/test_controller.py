@@ -63,6 +63,24 @@ def commands_crb(mx, idx, tables):
 
 
 @pytest.fixture(scope="module")
+def commands_crb_fused(mx, idx, tables):
+    """The authors' reading with the priority levels in the fused kernel (options.priority_kernel),
+    its program run through Pallas's interpreter here (on a GPU Triton compiles the same one)."""
+    from hoap2_mjx.controller import fused_levels
+    kernel, calls = fused_levels._kernel_levels, []
+
+    def interpreted(*a, **k):
+        calls.append(k)
+        return kernel(*a, **{**k, "interpret": True})
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(fused_levels, "on_gpu", lambda: True)
+        mp.setattr(fused_levels, "_kernel_levels", interpreted)
+        out = _commands(mx, idx, tables, dataclasses.replace(OPTS_CRB, priority_kernel="fused"))
+    assert len(calls) == 2  # traced once: the motion levels and the RAA level, both in the kernel
+    return out
+
+
+@pytest.fixture(scope="module")
 def commands_crb_no_raa(mx, idx, tables):
     """CRB reading with every RAA axis weight 0: the damper rows vanish, the re-solve stays."""
     return _commands(mx, idx, tables, dataclasses.replace(OPTS_CRB, raa_axes=(0.0, 0.0, 0.0)))
@@ -180,9 +198,11 @@ def test_crb_window_momentum_reference_is_seed_eq8(commands, commands_crb):
     assert np.linalg.norm(wb.Ldot[3:] - crb.Ldot[3:]) > 10 * CRB_RATE_TOL
 
 
-def test_crb_window_command_meets_contact_and_damper_rows(mj_model, idx, commands_crb):
-    """The re-solved command still keeps both stance feet still and realises Δω̇ = −D_ω Δω."""
-    qpos, qvel, cmds = commands_crb
+@pytest.mark.parametrize("kernel", ["xla", "fused"])
+def test_crb_window_command_meets_contact_and_damper_rows(mj_model, idx, request, kernel):
+    """The re-solved command still keeps both stance feet still and realises Δω̇ = −D_ω Δω
+    (with the levels as XLA ops and in the fused kernel)."""
+    qpos, qvel, cmds = request.getfixturevalue("commands_crb" if kernel == "xla" else "commands_crb_fused")
     cmd = cmds[WINDOW]
     mm = cmd.mixed
     tdq = np.zeros(mj_model.nv)
@@ -198,11 +218,12 @@ def test_crb_window_command_meets_contact_and_damper_rows(mj_model, idx, command
     np.testing.assert_allclose(dd_omega, target, atol=DAMPER_REL_TOL * np.abs(target).max() + 1e-3)
 
 
-def test_crb_window_base_absorbs_the_damper_reaction(mj_model, idx, commands_crb):
+@pytest.mark.parametrize("kernel", ["xla", "fused"])
+def test_crb_window_base_absorbs_the_damper_reaction(mj_model, idx, request, kernel):
     """Through MuJoCo C (τ and F_ref applied): the realised motion is the command plus the base's
     share of E = l̇_C,ref − l̇_C(q̈_M,ref), i.e. M_M (q̈*_M − q̈_M,ref) = (0, E, 0); the momentum
     rate is the commanded CRB one (the feet do not carry the arms' reaction)."""
-    qpos, qvel, cmds = commands_crb
+    qpos, qvel, cmds = request.getfixturevalue("commands_crb" if kernel == "xla" else "commands_crb_fused")
     cmd = cmds[WINDOW]
     c, mm = cmd.cent, cmd.mixed
     d, _, Jc = _forward_c(mj_model, idx, qpos, qvel, cmd.tau_raw, cmd.F.reshape(2, 6))
@@ -215,6 +236,19 @@ def test_crb_window_base_absorbs_the_damper_reaction(mj_model, idx, commands_crb
     np.testing.assert_allclose(residual[6:], 0.0, atol=REL_ACC_TOL * scale)
     # non-trivial: the reaction is of the order of I_C·D_ω·Δω (tens of N m at D_ω = 100)
     assert np.linalg.norm(E) > 0.1 * np.linalg.norm(c.I_C @ (cmd.gains.D_omega * c.delta_omega))
+
+
+# the fused kernel against the XLA levels over a whole tick (5 hold, 12 contact, 6 swing, 3 RAA
+# rows): float32 rounding of another summation order, carried through the torque
+FUSED_TICK_RTOL = 1e-4
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_fused_levels_tick_equals_the_xla_tick(commands_crb, commands_crb_fused, case):
+    a, b = commands_crb[2][case], commands_crb_fused[2][case]
+    for name in ("qacc_M", "tau_raw", "F"):
+        x, y = getattr(b, name), getattr(a, name)
+        assert np.abs(x - y).max() <= FUSED_TICK_RTOL * np.abs(y).max(), name
 
 
 def test_crb_resolve_is_consistent_with_the_crb_wrench(mj_model, idx, commands_crb_no_raa):

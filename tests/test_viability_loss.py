@@ -24,6 +24,7 @@ from hoap2_mjx.sim.engine import Engine, to_numpy
 # signals in float64 differs by float32 rounding of its inputs
 SAME_SUM_RTOL = 1e-6
 RECOMPUTED_RTOL = 1e-4
+CANCEL_ULPS = 4  # float32 roundings of R_zz in 1 − R_zz (tilt_end, below)
 CUT = 0.03  # s after touchdown: inside tune_smoke's 0.6 s horizon (touchdown ~0.56 s)
 
 
@@ -83,8 +84,12 @@ def test_terminal_terms_read_the_state_at_the_cut(recorded):
     w, x, y, z = np.asarray(s["qpos"][i, 3:7], np.float64)
     Rzz = 1.0 - 2.0 * (x * x + y * y)
     cos_max = np.cos(np.deg2rad(float(cfg.run.fall.max_tilt_deg)))
+    # 1 − R_zz of a nearly upright torso cancels in float32: R_zz carries ~eps32 of rounding (the
+    # rollout forms it from MJX's xmat), i.e. eps32 / (1 − cos θ_max) in the normalised term
+    # (measured 3.6e-7 on a Zen 5 CPU)
+    cancel_atol = CANCEL_ULPS * np.finfo(np.float32).eps / (1 - cos_max)
     np.testing.assert_allclose(m["cost_tilt_end"], _sat((1 - Rzz) / (1 - cos_max), metrics.TILT_END_REF),
-                               rtol=RECOMPUTED_RTOL, atol=1e-9)
+                               rtol=RECOMPUTED_RTOL, atol=cancel_atol)
     np.testing.assert_allclose(m["cost_lC_end"], _sat(np.linalg.norm(s["l_C"][i]), metrics.LC_END_REF),
                                rtol=RECOMPUTED_RTOL)
     assert 0.0 <= float(m["cost_tilt_rate_end"]) < 1.0 and 0.0 <= float(m["cost_capture"]) < 1.0

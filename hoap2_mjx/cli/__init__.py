@@ -270,6 +270,12 @@ _joints_option = click.option(
     show_default=True, help="Joint structure (sim.joints): the authors' 20 joints or the MJCF's 25.")
 
 
+# the priority levels' kernels (options.priority_kernel), for bench and trace
+_priority_kernel_option = click.option(
+    "--priority-kernel", type=click.Choice(["xla", "fused"]), default="xla", show_default=True,
+    help="The priority levels as XLA ops, or one fused Pallas kernel per call on a GPU (options.priority_kernel).")
+
+
 @main.command("bench")
 @click.option("--batch", "batches", type=click.IntRange(min=1), multiple=True, default=(64,), show_default=True,
               help="Batch sizes (repeatable), e.g. --batch 1024 --batch 8192.")
@@ -280,6 +286,7 @@ _joints_option = click.option(
               help="Cholesky of the controller's small solves (options.solver).")
 @click.option("--priority", type=click.Choice(["hierarchical", "stacked"]), default="hierarchical",
               show_default=True, help="Task priority (options.priority).")
+@_priority_kernel_option
 @click.option("--outputs", "outputs", type=click.Choice(["full", "survival"]), multiple=True,
               default=("full",), show_default=True,
               help="Rollout outputs to time (repeatable), each beside the same bare step: "
@@ -294,14 +301,15 @@ _joints_option = click.option(
               help="The bare step's solver iterations: mjx.step's while loop, or the closed loop's scan.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
-def bench_cmd(batches, steps, repeats, solver, priority, outputs, joints, iterations, solve_loop, bare_loop,
-              out_dir) -> None:
+def bench_cmd(batches, steps, repeats, solver, priority, priority_kernel, outputs, joints, iterations, solve_loop,
+              bare_loop, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
 
     res = bench.run_bench(batches, steps, repeats, log=click.echo,
-                          opts=ControllerOptions(solver=solver, priority=priority), outputs=outputs,
+                          opts=ControllerOptions(solver=solver, priority=priority, priority_kernel=priority_kernel),
+                          outputs=outputs,
                           joints=joints, solve_loop=solve_loop, bare_loop=bare_loop,
                           **({"iterations": iterations} if iterations else {}))
     _save_result(res, out_dir / "bench.json")
@@ -325,9 +333,10 @@ def _save_result(res: dict, path: Path) -> None:
               help="Rollout outputs of the traced forward rollout (survival: what sweeps run).")
 @_joints_option
 @click.option("--bare", is_flag=True, help="Also trace the bare mjx.step (bench's) at the same batch and steps.")
+@_priority_kernel_option
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/trace"), show_default=True)
-def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, bare, out_dir) -> None:
+def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, bare, priority_kernel, out_dir) -> None:
     """Device time per stage of a closed-loop step from a profiler trace; gpu_trace.json."""
     from hoap2_mjx import xla_flags
     from hoap2_mjx.jobs import gpu_trace
@@ -336,7 +345,10 @@ def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, bare, out_d
         click.echo("note: GPU command buffers stay on (XLA_FLAGS sets them, or JAX already started): "
                    "kernels inside them are charged to 'other'", err=True)
 
-    res = gpu_trace.run_trace(batch, steps, grad_batch=grad_batch, grad_steps=grad_steps,
+    from hoap2_mjx.controller.params import ControllerOptions
+
+    res = gpu_trace.run_trace(batch, steps, opts=ControllerOptions(priority_kernel=priority_kernel),
+                              grad_batch=grad_batch, grad_steps=grad_steps,
                               outputs=outputs, joints=joints, bare=bare, log=click.echo)
     _save_result(res, out_dir / "gpu_trace.json")
 

@@ -110,6 +110,10 @@ class ControllerOptions:
       CoP into its sole rectangle shrunk by this margin (REFERENCE §3's CoP limiter). The
       clipped moment is what the torque then asks of the ground; the unrealised part of the
       commanded motion shows up as base rotation, which the compliant base gains allow.
+    priority_kernel: "xla" (default) or "fused": the priority levels of each call as one Pallas
+      kernel per rollout on a GPU (controller.fused_levels: the same maths as the gauss_jordan
+      solver, equal to float32 rounding, not bitwise); off a GPU and under differentiation the
+      XLA ops run. Needs priority "hierarchical" and solver "gauss_jordan".
     controller_model: the body the controller's model has (centroidal inertia I_C, the mixed
       mass matrix, gravity and bias forces). "plant" (default): the simulated body, as in the
       authors' setup, where controller and simulator read one body file. "nominal": the default
@@ -139,6 +143,10 @@ class ControllerOptions:
         '"gauss_jordan" (in-place inverse by static fused steps, default), "unrolled" '
         '(Cholesky as static vector steps) or "xla" (cho_factor / cho_solve): the small '
         'SPD solves of the controller')
+    priority_kernel: str = documented("xla", '-',
+        '"xla" (every product and elimination step of the priority levels an XLA op, default) '
+        'or "fused" (the levels of each call in one Pallas kernel per rollout on a GPU, the XLA '
+        'ops elsewhere and under differentiation; hierarchical priority, gauss_jordan solver)')
     controller_model: str = documented("plant", '-',
         '"plant" (default: the controller knows the simulated body, as in the authors\' '
         'setup) or "nominal" (it keeps the default body model with an unscaled torso '
@@ -149,6 +157,9 @@ class ControllerOptions:
                               ("controller_model", ("plant", "nominal")),
                               ("priority", ("hierarchical", "stacked")),
                               ("momentum_reference", ("crb", "whole_body")),
-                              ("solver", SOLVERS)):
+                              ("solver", SOLVERS), ("priority_kernel", ("xla", "fused"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"controller option {name}={getattr(self, name)!r}: expected one of {allowed}")
+        if self.priority_kernel == "fused" and (self.priority, self.solver) != ("hierarchical", "gauss_jordan"):
+            raise ValueError(f"controller option priority_kernel='fused' runs the hierarchical levels with the "
+                             f"gauss_jordan solver; got priority={self.priority!r}, solver={self.solver!r}")

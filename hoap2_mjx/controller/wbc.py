@@ -32,13 +32,14 @@ and Δω decays at −D_ω Δω + J_ω δθ̈ rather than exactly at −D_ω Δ�
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
 from hoap2_mjx.plant import dynamics, mixed, precision
-from hoap2_mjx.controller import dcm, schedule, swing, tasks, wrench
+from hoap2_mjx.controller import dcm, fused_levels, schedule, swing, tasks, wrench
 from hoap2_mjx.controller.dcm import G
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.plant.model import LEFT, RIGHT, ModelIndex
@@ -189,9 +190,14 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         # 0.7 ms per batch-8 control tick)
         J_c, J_R, J_raa, S_h, b_h, xi = jax.lax.optimization_barrier(
             (J_c, mm.J_cM[RIGHT], J_raa, S_h, b_h, xi))
-        kw = {"solver": opts.solver}
+        kw = {"solver": opts.solver}  # the stacked solves
         if opts.priority == "hierarchical":
             kw["gate_mode"] = "blend"
+        # the hierarchical levels: XLA ops, or one fused kernel per call (opts.priority_kernel)
+        if opts.priority_kernel == "fused":
+            solve_levels = functools.partial(fused_levels.prioritized_levels, gate_mode="blend")
+        else:
+            solve_levels = functools.partial(tasks.prioritized_levels, **kw)
 
         def motion_levels(base_acc: Array, acc_S: Array, b_h: Array) -> list:
             """[hold] → contact → swing levels; base_acc (2, 6[, r]) is the feet's acceleration
@@ -223,7 +229,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
                                    with_cols(acc_S, jnp.zeros((6, 3), acc_S.dtype)),
                                    with_cols(b_h, jnp.zeros((b_h.shape[0], 3), b_h.dtype)) if hold else None)
             if opts.priority == "hierarchical":
-                X, N_m = tasks.prioritized_levels(levels, **kw)
+                X, N_m = solve_levels(levels)
                 th0, dth_dw = X[:, 0] + precision.mm(N_m, xi), X[:, 1:]
             else:
                 xi_cols = with_cols(xi, jnp.zeros((n, 3), xi.dtype))
@@ -236,13 +242,14 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
             Vdot_M = jnp.concatenate([a_C, dw_B])
             if opts.priority == "hierarchical":
                 x_m = X[:, 0] + precision.mm(dth_dw, step)  # the levels' solution at the re-solved ω̇_B
-                x, N = tasks.prioritized_levels([raa_level], x_m, N_m, **kw)
+                x, N = solve_levels([raa_level], x_m, N_m)
                 ddtheta = x + precision.mm(N, xi)
             else:
                 base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot_M) + mm.h
                 ddtheta = tasks.stacked_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
         elif opts.priority == "hierarchical":
-            ddtheta = tasks.prioritized_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
+            x, N = solve_levels(motion_levels(base_acc, acc_S, b_h) + [raa_level])
+            ddtheta = x + precision.mm(N, xi)  # = tasks.prioritized_solve(..., xi)
         else:
             ddtheta = tasks.stacked_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
     qacc_M = jnp.concatenate([Vdot_M, ddtheta])

@@ -1,0 +1,210 @@
+"""The priority levels of `tasks.prioritized_levels` as one fused GPU kernel per call (Pallas).
+
+The same recursion, the same maths as the "gauss_jordan" solver (tasks module docstring): for
+each level k, with A = J_k N_{k−1}, r = b_k − J_k x_{k−1}, λ² = lam_rel²‖J_k‖_F² + lam_abs²,
+
+    G = A Aᵀ + λ² I,  G⁻¹ by m_k in-place Gauss-Jordan steps,
+    y = G⁻¹ [r, A],   y ← G⁻¹ ([r, A] + λ² y)   (`refine` times: iterated Tikhonov),
+    x_k = x_{k−1} + w N_{k−1} Aᵀ y_r,   N_k = N_{k−1} − w N_{k−1} Aᵀ y_A,
+
+with the "rows" / "blend" gates of the tasks module (w = 1 with A, r gated, or w = g). What
+differs is where it runs: XLA emits every product and every elimination step of every level as
+its own kernel, a pass over the whole batch's task matrices each (about 70 kernels per tick on
+a GPU, docs/performance.md); here one Triton program per rollout holds its J's, G⁻¹, x and N in
+registers through all levels of the call, and reads and writes the batch once.
+
+Layout: one rollout per program (vmap adds the grid axis: Pallas's batching rule), its matrices
+zero-padded to power-of-two tiles (rows MP, unknowns NP, right-hand sides RP; Triton's shapes).
+Zero rows and columns are exact: a padded row of J gives a zero row of A, so G's padded block is
+λ²I and the padded entries of y, x and N stay 0 (N's padded block keeps the identity).
+
+Differentiation: the kernel has no derivative of its own. Under jvp / grad the levels run the XLA
+reference (`tasks.prioritized_levels`, "gauss_jordan"), primal and tangent alike (a custom JVP):
+the fused kernel serves forward runs; a gradient costs what it costs with the XLA kernels.
+Off a GPU the XLA reference runs (`interpret=True` runs the kernel's own program through Pallas's
+interpreter instead: the tests compare it with the reference on the CPU).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+
+from hoap2_mjx.controller import tasks
+
+Array = jax.Array
+
+MP = 16  # rows of one level, padded (m_k ≤ 16; Triton's dots need ≥ 16)
+NP = 32  # unknowns, padded (n ≤ 32)
+RP = 16  # right-hand sides, padded (r ≤ 16)
+LP = 16  # levels' gates, padded (≤ 16 levels)
+NUM_WARPS = 2  # warps per program (one rollout): its tiles are 16 × 32 (measured: docs/performance.md)
+
+_HI = jax.lax.Precision.HIGHEST  # fp32 products (Triton's IEEE path, no TF32)
+
+
+def _dot(a: Array, b: Array, ta: bool = False, tb: bool = False) -> Array:
+    """a·b, aᵀ·b (ta) or a·bᵀ (tb) of 2-D tiles, fp32."""
+    dims = (((0 if ta else 1,), (1 if tb else 0,)), ((), ()))
+    return jax.lax.dot_general(a, b, dims, precision=(_HI, _HI), preferred_element_type=jnp.float32)
+
+
+def _eye(k: int) -> Array:
+    i = jax.lax.broadcasted_iota(jnp.int32, (k, k), 0)
+    j = jax.lax.broadcasted_iota(jnp.int32, (k, k), 1)
+    return (i == j).astype(jnp.float32)
+
+
+def _gauss_jordan(G: Array, m: int) -> Array:
+    """G⁻¹ of the leading m × m block of the (MP, MP) tile G, in place (tasks.gauss_jordan_inverse:
+    for k < m, p = G_kk, r = G_k,: / p (r_k = 1/p), c = G_:,k (c_k = 0), G ← G|col k = 0, row k = r,
+    minus c rᵀ). Row and column k are read by masked sums: registers cannot be indexed."""
+    i = jax.lax.broadcasted_iota(jnp.int32, G.shape, 0)
+    j = jax.lax.broadcasted_iota(jnp.int32, G.shape, 1)
+    v = jax.lax.broadcasted_iota(jnp.int32, G.shape[:1], 0)  # 1-D (registers cannot be sliced either)
+    tiny = jnp.finfo(jnp.float32).tiny
+    for k in range(m):
+        row = jnp.sum(jnp.where(i == k, G, 0.0), axis=0)  # G_k,:  (MP,)
+        col = jnp.sum(jnp.where(j == k, G, 0.0), axis=1)  # G_:,k  (MP,)
+        p = jnp.maximum(jnp.sum(jnp.where((i == k) & (j == k), G, 0.0)), tiny)
+        r = jnp.where(v == k, 1.0 / p, row / p)
+        c = jnp.where(v == k, 0.0, col)
+        base = jnp.where(i == k, r[None, :], jnp.where(j == k, 0.0, G))
+        G = base - c[:, None] * r[None, :]
+    return G
+
+
+def _levels_kernel(*refs, ms: tuple, lams: tuple, lam_abs: float, gate_mode: str, refine: int,
+                   has_x: bool, has_N: bool):
+    """One rollout's levels: refs = J_1..J_K (MP, NP), b_1..b_K (MP, RP), gates (LP,),
+    [x (NP, RP)], [N (NP, NP)], then the outputs x (NP, RP), N (NP, NP)."""
+    K = len(ms)
+    J_refs, b_refs, g_ref = refs[:K], refs[K:2 * K], refs[2 * K]
+    rest = refs[2 * K + 1:]
+    x = rest[0][...] if has_x else None
+    N = rest[int(has_x)][...] if has_N else None
+    x_out, N_out = rest[-2:]
+    gates = g_ref[...]
+    lev = jax.lax.broadcasted_iota(jnp.int32, (LP,), 0)
+    for k in range(K):
+        J, b = J_refs[k][...], b_refs[k][...]
+        g = jnp.sum(jnp.where(lev == k, gates, 0.0))
+        lam_sq = lams[k] ** 2 * jnp.sum(J * J) + lam_abs ** 2
+        r = b if x is None else b - _dot(J, x)
+        A = J if N is None else _dot(J, N)
+        if gate_mode == "rows":
+            A, r, w = g * A, g * r, 1.0
+        else:
+            w = g
+        Ginv = _gauss_jordan(_dot(A, A, tb=True) + lam_sq * _eye(MP), ms[k])
+        y_r, y_A = _dot(Ginv, r), _dot(Ginv, A)
+        for _ in range(refine):
+            y_r, y_A = _dot(Ginv, r + lam_sq * y_r), _dot(Ginv, A + lam_sq * y_A)
+        dx, dN = _dot(A, y_r, ta=True), _dot(A, y_A, ta=True)  # Aᵀ y  (NP, RP), (NP, NP)
+        if N is not None:
+            dx, dN = _dot(N, dx), _dot(N, dN)
+        x = w * dx if x is None else x + w * dx
+        N = (_eye(NP) if N is None else N) - w * dN
+    x_out[...] = x
+    N_out[...] = N
+
+
+def _pad(a: Array, rows: int, cols: int | None = None) -> Array:
+    if cols is None:
+        return jnp.pad(a, (0, rows - a.shape[0]))
+    return jnp.pad(a, ((0, rows - a.shape[0]), (0, cols - a.shape[1])))
+
+
+def _kernel_levels(Js, bs, gs, x, N, *, lams, lam_abs, gate_mode, refine, interpret):
+    """The fused kernel on one rollout's (unpadded) levels: (x_K, N_K) as prioritized_levels."""
+    from jax.experimental import pallas as pl
+
+    n = Js[0].shape[1]
+    vec = bs[0].ndim == 1
+    r = 1 if vec else bs[0].shape[1]
+    cols = lambda v: v[:, None] if vec else v
+    ins = [_pad(J.astype(jnp.float32), MP, NP) for J in Js]
+    ins += [_pad(cols(b).astype(jnp.float32), MP, RP) for b in bs]
+    ins.append(_pad(jnp.stack(gs).astype(jnp.float32), LP))
+    if x is not None:
+        ins.append(_pad(cols(x).astype(jnp.float32), NP, RP))
+    if N is not None:
+        ins.append(_pad(N.astype(jnp.float32), NP, NP))
+    kernel = functools.partial(_levels_kernel, ms=tuple(J.shape[0] for J in Js), lams=lams, lam_abs=lam_abs,
+                               gate_mode=gate_mode, refine=refine, has_x=x is not None, has_N=N is not None)
+    params = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+        params["compiler_params"] = plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
+    out_shape = (jax.ShapeDtypeStruct((NP, RP), jnp.float32), jax.ShapeDtypeStruct((NP, NP), jnp.float32))
+    xo, No = pl.pallas_call(kernel, out_shape=out_shape, interpret=interpret, **params)(*ins)
+    xo = xo[:n, :r]
+    return (xo[:, 0] if vec else xo), No[:n, :n]
+
+
+def on_gpu() -> bool:
+    """Whether the kernel compiles here: JAX's default backend is a GPU (Triton)."""
+    return jax.default_backend() == "gpu"
+
+
+def fits(tasks_: Sequence[tasks.Task], x=None, N=None) -> str | None:
+    """Why the kernel cannot take these levels (None: it can): its tiles' sizes and float32."""
+    n = jnp.asarray(tasks_[0][0]).shape[1]
+    b0 = jnp.asarray(tasks_[0][1])
+    r = 1 if b0.ndim == 1 else b0.shape[1]
+    dtypes = {jnp.asarray(t[0]).dtype for t in tasks_} | ({jnp.asarray(x).dtype} if x is not None else set())
+    if n > NP:
+        return f"{n} unknowns > {NP}"
+    if r > RP:
+        return f"{r} right-hand sides > {RP}"
+    if len(tasks_) > LP:
+        return f"{len(tasks_)} levels > {LP}"
+    if any(jnp.asarray(t[0]).shape[0] > MP for t in tasks_):
+        return f"a level of more than {MP} rows"
+    if dtypes != {jnp.dtype(jnp.float32)}:
+        return f"dtype {sorted(map(str, dtypes))} (the kernel is float32)"
+    return None
+
+
+def prioritized_levels(tasks_: Sequence[tasks.Task], x=None, N=None, lam_rel: float = tasks.LAM_REL,
+                       lam_abs: float = tasks.LAM_ABS, gate_mode: str = "rows", refine: int = tasks.REFINE,
+                       interpret: bool | None = None) -> tuple[Array, Array]:
+    """`tasks.prioritized_levels` (solver "gauss_jordan"), its levels in one fused kernel on a GPU.
+
+    interpret: None = the kernel on a GPU backend, the XLA reference elsewhere (or where `fits`
+    refuses the shapes); True = the kernel through Pallas's interpreter (any backend: tests);
+    False = the kernel compiled (GPU only). Under differentiation: the XLA reference (module
+    docstring)."""
+    if gate_mode not in ("rows", "blend"):
+        raise ValueError(f"gate_mode must be 'rows' or 'blend', got {gate_mode!r}")
+    Js = tuple(jnp.asarray(t[0]) for t in tasks_)
+    bs = tuple(jnp.asarray(t[1]) for t in tasks_)
+    gs = tuple(jnp.asarray(t[2], Js[0].dtype) for t in tasks_)
+    lams = tuple(float(t[3]) if len(t) > 3 else float(lam_rel) for t in tasks_)
+    x = None if x is None else jnp.asarray(x)
+    N = None if N is None else jnp.asarray(N)
+
+    def reference(Js, bs, gs, x, N):
+        levels = [(J, b, g, lam) for J, b, g, lam in zip(Js, bs, gs, lams)]
+        return tasks.prioritized_levels(levels, x, N, lam_rel, lam_abs, gate_mode, refine, solver="gauss_jordan")
+
+    if interpret is None:
+        if not on_gpu() or fits(tasks_, x, N) is not None:
+            return reference(Js, bs, gs, x, N)
+        interpret = False
+    elif (why := fits(tasks_, x, N)) is not None:
+        raise ValueError(f"fused priority levels: {why}")
+
+    @jax.custom_jvp
+    def levels(Js, bs, gs, x, N):
+        return _kernel_levels(Js, bs, gs, x, N, lams=lams, lam_abs=float(lam_abs), gate_mode=gate_mode,
+                              refine=int(refine), interpret=interpret)
+
+    @levels.defjvp
+    def levels_jvp(primals, tangents):
+        return jax.jvp(reference, primals, tangents)
+
+    return levels(Js, bs, gs, x, N)
