@@ -64,19 +64,26 @@ def commands_crb(mx, idx, tables):
 
 @pytest.fixture(scope="module")
 def commands_crb_fused(mx, idx, tables):
-    """The authors' reading with the priority levels in the fused kernel (options.priority_kernel),
-    its program run through Pallas's interpreter here (on a GPU Triton compiles the same one)."""
+    """The authors' reading with the priority levels and the centroidal stage in their fused
+    kernels (options.priority_kernel, centroidal_kernel), their programs run through Pallas's
+    interpreter here (on a GPU Triton compiles the same ones)."""
     from hoap2_mjx.controller import fused_levels
-    kernel, calls = fused_levels._kernel_levels, []
+    from hoap2_mjx.plant import fused_centroidal
+    calls = []
 
-    def interpreted(*a, **k):
-        calls.append(k)
-        return kernel(*a, **{**k, "interpret": True})
+    def interpreted(kernel):
+        def run(*a, **k):
+            calls.append(kernel.__name__)
+            return kernel(*a, **{**k, "interpret": True})
+        return run
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(fused_levels, "on_gpu", lambda: True)
-        mp.setattr(fused_levels, "_kernel_levels", interpreted)
-        out = _commands(mx, idx, tables, dataclasses.replace(OPTS_CRB, priority_kernel="fused"))
-    assert len(calls) == 2  # traced once: the motion levels and the RAA level, both in the kernel
+        for mod, name in ((fused_levels, "_kernel_levels"), (fused_centroidal, "_kernel_centroidal")):
+            mp.setattr(mod, "on_gpu", lambda: True)
+            mp.setattr(mod, name, interpreted(getattr(mod, name)))
+        out = _commands(mx, idx, tables, dataclasses.replace(OPTS_CRB, priority_kernel="fused",
+                                                             centroidal_kernel="fused"))
+    # traced once: the motion levels, the RAA level and the centroidal stage, all in their kernels
+    assert sorted(calls) == ["_kernel_centroidal", "_kernel_levels", "_kernel_levels"]
     return out
 
 

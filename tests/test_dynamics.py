@@ -47,19 +47,38 @@ def states(mj_model, idx):
     return _random_states(mj_model, idx, N_STATES)
 
 
-@pytest.fixture(scope="module")
-def ours(mx, idx, tables, states):
+def _ours(mx, idx, tables, states, centroidal):
     qpos, qvel, _ = states
 
     @jax.jit
     @jax.vmap
     def f(qp, qv):
         d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qp, qvel=qv))
-        c = D.centroidal(mx, d, idx, tables)
+        c = centroidal(mx, d, idx, tables)
         ft = X.feet(mx, d, idx, tables)
         return c, ft, X.mixed(mx, d, idx, c, ft), D.omega_dot_bias(c)
 
     return jax.tree.map(np.asarray, f(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)))
+
+
+@pytest.fixture(scope="module")
+def ours(mx, idx, tables, states):
+    return _ours(mx, idx, tables, states, D.centroidal)
+
+
+@pytest.fixture(scope="module")
+def ours_fused(mx, idx, tables, states):
+    """The same with the fused centroidal kernel (plant.fused_centroidal) through Pallas's
+    interpreter: the program Triton compiles on a GPU, checked against MuJoCo C as the XLA one."""
+    from hoap2_mjx.plant import fused_centroidal
+    return _ours(mx, idx, tables, states,
+                 lambda m, d, i, t: fused_centroidal.centroidal(m, d, i, t, interpret=True))
+
+
+@pytest.fixture(params=["xla", "fused"])
+def centroidal_impl(request):
+    """`ours` of the XLA centroidal stage, or of the fused kernel."""
+    return request.getfixturevalue("ours" if request.param == "xla" else "ours_fused")
 
 
 def _c_data(m, qpos, qvel):
@@ -81,8 +100,8 @@ def _c_inertia_about_com(m, d):
     return I
 
 
-def test_centroidal_matches_mujoco_c(mj_model, idx, states, ours):
-    c, ft, mm, _ = ours
+def test_centroidal_matches_mujoco_c(mj_model, idx, states, centroidal_impl):
+    c, ft, mm, _ = centroidal_impl
     for k, (qp, qv, _) in enumerate(zip(*states)):
         d = _c_data(mj_model, qp, qv)
         np.testing.assert_allclose(c.com[k], d.subtree_com[1], atol=POS_TOL)
@@ -109,9 +128,9 @@ def test_centroidal_matches_mujoco_c(mj_model, idx, states, ours):
             np.testing.assert_allclose(ft.pos[k, f], d.site_xpos[idx.sole_site[f]], atol=POS_TOL)
 
 
-def test_bias_terms_match_finite_differences(mj_model, idx, states, ours):
+def test_bias_terms_match_finite_differences(mj_model, idx, states, centroidal_impl):
     """J̇q̇ of the CoM and soles (mj_jacDot), c_m = l̇_C − A q̈, İ_C, J̇_ω θ̇: float64 FD in C."""
-    c, ft, _, jw_dot = ours
+    c, ft, _, jw_dot = centroidal_impl
     m = mj_model
     for k, (qp, qv, qa) in enumerate(zip(*states)):
         def at(eps):

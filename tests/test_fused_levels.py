@@ -120,3 +120,5 @@ def test_fused_option_needs_the_hierarchical_gauss_jordan_levels():
         ControllerOptions(priority_kernel="fused", solver="unrolled")
     with pytest.raises(ValueError, match="priority_kernel"):
         ControllerOptions(priority_kernel="triton")
+    with pytest.raises(ValueError, match="centroidal_kernel"):
+        ControllerOptions(centroidal_kernel="pallas")

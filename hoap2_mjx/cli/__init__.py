@@ -270,10 +270,14 @@ _joints_option = click.option(
     show_default=True, help="Joint structure (sim.joints): the authors' 20 joints or the MJCF's 25.")
 
 
-# the priority levels' kernels (options.priority_kernel), for bench and trace
-_priority_kernel_option = click.option(
-    "--priority-kernel", type=click.Choice(["xla", "fused"]), default="xla", show_default=True,
-    help="The priority levels as XLA ops, or one fused Pallas kernel per call on a GPU (options.priority_kernel).")
+# the fused GPU kernels (options.priority_kernel, options.centroidal_kernel), for bench and trace
+def _kernel_options(f):
+    f = click.option("--centroidal-kernel", type=click.Choice(["xla", "fused"]), default="xla", show_default=True,
+                     help="The centroidal quantities as XLA ops, or one fused Pallas kernel per rollout on a "
+                          "GPU (options.centroidal_kernel).")(f)
+    return click.option("--priority-kernel", type=click.Choice(["xla", "fused"]), default="xla", show_default=True,
+                        help="The priority levels as XLA ops, or one fused Pallas kernel per call on a GPU "
+                             "(options.priority_kernel).")(f)
 
 
 @main.command("bench")
@@ -286,7 +290,7 @@ _priority_kernel_option = click.option(
               help="Cholesky of the controller's small solves (options.solver).")
 @click.option("--priority", type=click.Choice(["hierarchical", "stacked"]), default="hierarchical",
               show_default=True, help="Task priority (options.priority).")
-@_priority_kernel_option
+@_kernel_options
 @click.option("--outputs", "outputs", type=click.Choice(["full", "survival"]), multiple=True,
               default=("full",), show_default=True,
               help="Rollout outputs to time (repeatable), each beside the same bare step: "
@@ -301,14 +305,15 @@ _priority_kernel_option = click.option(
               help="The bare step's solver iterations: mjx.step's while loop, or the closed loop's scan.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
-def bench_cmd(batches, steps, repeats, solver, priority, priority_kernel, outputs, joints, iterations, solve_loop,
-              bare_loop, out_dir) -> None:
+def bench_cmd(batches, steps, repeats, solver, priority, priority_kernel, centroidal_kernel, outputs, joints,
+              iterations, solve_loop, bare_loop, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
 
     res = bench.run_bench(batches, steps, repeats, log=click.echo,
-                          opts=ControllerOptions(solver=solver, priority=priority, priority_kernel=priority_kernel),
+                          opts=ControllerOptions(solver=solver, priority=priority, priority_kernel=priority_kernel,
+                                                 centroidal_kernel=centroidal_kernel),
                           outputs=outputs,
                           joints=joints, solve_loop=solve_loop, bare_loop=bare_loop,
                           **({"iterations": iterations} if iterations else {}))
@@ -333,10 +338,11 @@ def _save_result(res: dict, path: Path) -> None:
               help="Rollout outputs of the traced forward rollout (survival: what sweeps run).")
 @_joints_option
 @click.option("--bare", is_flag=True, help="Also trace the bare mjx.step (bench's) at the same batch and steps.")
-@_priority_kernel_option
+@_kernel_options
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/trace"), show_default=True)
-def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, bare, priority_kernel, out_dir) -> None:
+def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, bare, priority_kernel, centroidal_kernel,
+              out_dir) -> None:
     """Device time per stage of a closed-loop step from a profiler trace; gpu_trace.json."""
     from hoap2_mjx import xla_flags
     from hoap2_mjx.jobs import gpu_trace
@@ -347,7 +353,8 @@ def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, bare, prior
 
     from hoap2_mjx.controller.params import ControllerOptions
 
-    res = gpu_trace.run_trace(batch, steps, opts=ControllerOptions(priority_kernel=priority_kernel),
+    res = gpu_trace.run_trace(batch, steps, opts=ControllerOptions(priority_kernel=priority_kernel,
+                                                                     centroidal_kernel=centroidal_kernel),
                               grad_batch=grad_batch, grad_steps=grad_steps,
                               outputs=outputs, joints=joints, bare=bare, log=click.echo)
     _save_result(res, out_dir / "gpu_trace.json")

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from hoap2_mjx.controller import tasks
+from hoap2_mjx.plant.precision import on_gpu
 
 Array = jax.Array
 
@@ -143,11 +144,6 @@ def _kernel_levels(Js, bs, gs, x, N, *, lams, lam_abs, gate_mode, refine, interp
     xo, No = pl.pallas_call(kernel, out_shape=out_shape, interpret=interpret, **params)(*ins)
     xo = xo[:n, :r]
     return (xo[:, 0] if vec else xo), No[:n, :n]
-
-
-def on_gpu() -> bool:
-    """Whether the kernel compiles here: JAX's default backend is a GPU (Triton)."""
-    return jax.default_backend() == "gpu"
 
 
 def fits(tasks_: Sequence[tasks.Task], x=None, N=None) -> str | None:

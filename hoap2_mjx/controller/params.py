@@ -114,6 +114,10 @@ class ControllerOptions:
       kernel per rollout on a GPU (controller.fused_levels: the same maths as the gauss_jordan
       solver, equal to float32 rounding, not bitwise); off a GPU and under differentiation the
       XLA ops run. Needs priority "hierarchical" and solver "gauss_jordan".
+    centroidal_kernel: "xla" (default) or "fused": the tick's centroidal quantities (I_C, A_ang,
+      İ_C, c_m, the bias accelerations) as one Pallas kernel per rollout on a GPU
+      (plant.fused_centroidal: the same equations, equal to float32 rounding); off a GPU and
+      under differentiation the XLA ops run.
     controller_model: the body the controller's model has (centroidal inertia I_C, the mixed
       mass matrix, gravity and bias forces). "plant" (default): the simulated body, as in the
       authors' setup, where controller and simulator read one body file. "nominal": the default
@@ -147,6 +151,9 @@ class ControllerOptions:
         '"xla" (every product and elimination step of the priority levels an XLA op, default) '
         'or "fused" (the levels of each call in one Pallas kernel per rollout on a GPU, the XLA '
         'ops elsewhere and under differentiation; hierarchical priority, gauss_jordan solver)')
+    centroidal_kernel: str = documented("xla", '-',
+        '"xla" (the centroidal quantities as XLA ops, default) or "fused" (one Pallas kernel '
+        'per rollout on a GPU, the XLA ops elsewhere and under differentiation)')
     controller_model: str = documented("plant", '-',
         '"plant" (default: the controller knows the simulated body, as in the authors\' '
         'setup) or "nominal" (it keeps the default body model with an unscaled torso '
@@ -157,7 +164,8 @@ class ControllerOptions:
                               ("controller_model", ("plant", "nominal")),
                               ("priority", ("hierarchical", "stacked")),
                               ("momentum_reference", ("crb", "whole_body")),
-                              ("solver", SOLVERS), ("priority_kernel", ("xla", "fused"))):
+                              ("solver", SOLVERS), ("priority_kernel", ("xla", "fused")),
+                              ("centroidal_kernel", ("xla", "fused"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"controller option {name}={getattr(self, name)!r}: expected one of {allowed}")
         if self.priority_kernel == "fused" and (self.priority, self.solver) != ("hierarchical", "gauss_jordan"):

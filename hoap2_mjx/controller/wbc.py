@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from hoap2_mjx.plant import dynamics, mixed, precision
+from hoap2_mjx.plant import dynamics, fused_centroidal, mixed, precision
 from hoap2_mjx.controller import dcm, fused_levels, schedule, swing, tasks, wrench
 from hoap2_mjx.controller.dcm import G
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
@@ -141,7 +141,10 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     t = d.time
     # named scopes "wbc_<stage>" label every op of the tick in the compiled HLO (jobs/gpu_trace)
     with jax.named_scope("wbc_centroidal"):
-        c = dynamics.centroidal(m, d, idx, tables)
+        if opts.centroidal_kernel == "fused":  # one fused kernel per rollout on a GPU
+            c = fused_centroidal.centroidal(m, d, idx, tables)
+        else:
+            c = dynamics.centroidal(m, d, idx, tables)
     with jax.named_scope("wbc_feet_mixed"):
         ft = mixed.feet(m, d, idx, tables)
         mm = mixed.mixed(m, d, idx, c, ft)

@@ -19,3 +19,9 @@ def solve_precision():
 def mm(a, b):
     """a @ b at the controller's precision."""
     return jax.numpy.matmul(a, b, precision=solve_precision())
+
+
+def on_gpu() -> bool:
+    """Whether JAX's default backend is a GPU: where the fused Pallas (Triton) kernels compile
+    (controller.fused_levels, plant.fused_centroidal)."""
+    return jax.default_backend() == "gpu"

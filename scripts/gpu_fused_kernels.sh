@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# One device call, ready (docs/performance.md, "The priority levels in one fused kernel"):
-# the levels alone, XLA ops vs the fused Pallas kernel (1, 2, 4 warps per program) at 8,192 and
-# 32,768 rollouts, with their largest difference; then the closed loop's bench at 32,768 with
-# each kernel (the same bare step, cached for the second), and the trace of the fused tick.
+# One device call, ready (docs/performance.md, "The fused kernels"): the priority levels alone,
+# XLA ops vs the fused Pallas kernel (1, 2, 4 warps per program) at 8,192 and 32,768 rollouts,
+# with their largest difference; then the closed loop's bench at 32,768 with both fused kernels,
+# with none (the same bare step, cached after the first), with the fused levels only, and the
+# trace of the fused tick.
 #
-#   run(command="bash scripts/gpu_fused_levels.sh", carry=[".whl"])
+#   run(command="bash scripts/gpu_fused_kernels.sh", carry=[".whl"])
 set -uo pipefail
 T0=$(date +%s); LIMIT=${LIMIT:-540}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
@@ -21,9 +22,10 @@ step() {  # step NAME SECONDS_WANTED CMD...: run CMD unless the call's time is s
   echo "wall: $(( $(date +%s) - s )) s" | tee -a "$OUT/log.txt"
 }
 step levels 60 python3 scripts/fused_levels_bench.py ${FL_ARGS:---batch 8192 --batch 32768} --out "$OUT/fused_levels.json"
-step bench_fused 150 python3 -m hoap2_mjx bench --batch 32768 --steps 100 --repeats 2 --outputs survival \
-  --priority-kernel fused --out "$OUT/bench_fused"
-step bench_xla 120 python3 -m hoap2_mjx bench --batch 32768 --steps 100 --repeats 2 --outputs survival \
-  --priority-kernel xla --out "$OUT/bench_xla"
-step trace_fused 100 python3 -m hoap2_mjx trace --batch 8192 --steps 20 --priority-kernel fused --out "$OUT/trace_fused"
+B="bench --batch 32768 --steps 100 --repeats 2 --outputs survival"
+step bench_fused 150 python3 -m hoap2_mjx $B --priority-kernel fused --centroidal-kernel fused --out "$OUT/bench_fused"
+step bench_xla 110 python3 -m hoap2_mjx $B --out "$OUT/bench_xla"
+step bench_fused_levels 110 python3 -m hoap2_mjx $B --priority-kernel fused --out "$OUT/bench_fused_levels"
+step trace_fused 100 python3 -m hoap2_mjx trace --batch 8192 --steps 20 --priority-kernel fused \
+  --centroidal-kernel fused --out "$OUT/trace_fused"
 ls -R "$OUT" | head -30
