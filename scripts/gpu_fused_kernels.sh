@@ -21,7 +21,7 @@ step() {  # step NAME SECONDS_WANTED CMD...: run CMD unless the call's time is s
   timeout -k 10 -s INT "$t" "$@" 2>&1 | tr '\r' '\n' | grep -v "^ *$" | tail -40 | tee -a "$OUT/log.txt"
   echo "wall: $(( $(date +%s) - s )) s" | tee -a "$OUT/log.txt"
 }
-step levels 60 python3 scripts/fused_levels_bench.py ${FL_ARGS:---batch 8192 --batch 32768} --out "$OUT/fused_levels.json"
+step stages 90 python3 scripts/fused_kernels_bench.py ${FL_ARGS:---batch 8192 --batch 32768} --out "$OUT/fused_kernels.json"
 B="bench --batch 32768 --steps 100 --repeats 2 --outputs survival"
 step bench_fused 150 python3 -m hoap2_mjx $B --priority-kernel fused --centroidal-kernel fused --out "$OUT/bench_fused"
 step bench_xla 110 python3 -m hoap2_mjx $B --out "$OUT/bench_xla"

@@ -1,0 +1,170 @@
+"""The fused kernels' stages of one control tick, XLA ops vs the Pallas kernel, batched (GPU).
+
+levels: the priority levels in the controller's shapes (the default robot: 20 unknowns; contact
+12 rows and swing 6 rows with 4 right-hand sides, then the RAA level's 3 rows continuing from
+their (x, N)), random well-posed levels. centroidal: the centroidal stage on perturbed stand
+states of the default robot (mjx.forward of each). `--batch` rollouts vmapped; `--reps` ticks of
+each call in one compiled loop (the next tick's input depends on this tick's output, so nothing
+is hoisted), best of `--repeats`; prints and writes ms per tick, their ratio, and the largest
+difference between the two (relative to each output's largest entry). The kernels' warps per
+program are swept (`--warps`).
+
+    python scripts/fused_kernels_bench.py --batch 8192 --batch 32768 --out out/fused_kernels.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mujoco import mjx
+
+from hoap2_mjx.controller import fused_levels, tasks
+from hoap2_mjx.plant import dynamics, fused_centroidal
+from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
+from hoap2_mjx.sim.engine import Engine
+
+
+def inputs(B: int, n: int = 20, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    f = lambda *s: jnp.asarray(rng.normal(size=(B, *s)), jnp.float32)
+    return {"Jc": f(12, n), "bc": f(12, 4), "JR": f(6, n), "bR": f(6, 4), "Jr": f(3, n), "br": f(3),
+            "g": jnp.asarray(rng.uniform(size=B), jnp.float32)}
+
+
+def tick(levels_fn):
+    """One rollout's levels as the controller's crb path calls them: motion levels, then the RAA."""
+    def one(Jc, bc, JR, bR, Jr, br, g):
+        X, N = levels_fn([(Jc, bc, 1.0), (JR, bR, 1.0 - g)])
+        x, N = levels_fn([(Jr, br, g, 1e-3)], X[:, 0], N)
+        return x, N
+    return jax.vmap(one)
+
+
+def looped(levels_fn, reps: int):
+    f = tick(levels_fn)
+
+    @jax.jit
+    def run(a):
+        def body(_, c):
+            Jc, acc = c
+            x, N = f(Jc, a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"])
+            return Jc + 1e-7 * x[:, None, :], acc + N[:, 0, 0]
+        return jax.lax.fori_loop(0, reps, body, (a["Jc"], jnp.zeros(a["g"].shape)))
+    return run
+
+
+def centroidal_states(B: int, seed: int = 0):
+    """(engine, batched mjx.Data): B perturbed stand states of the default robot after mjx.forward."""
+    eng = Engine.get(DEFAULT_RUN_JOINTS)  # the default robot, as bench runs it
+    mx, idx = eng.mx, eng.idx
+    rng = np.random.default_rng(seed)
+    qpos = np.tile(idx.stand_qpos, (B, 1))
+    qpos[:, 7:] += rng.normal(0, 0.1, (B, qpos.shape[1] - 7))
+    qvel = rng.normal(0, 0.5, (B, mx.nv))
+    fwd = jax.jit(jax.vmap(lambda q, v: mjx.forward(mx, mjx.make_data(mx).replace(qpos=q, qvel=v))))
+    return eng, fwd(jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32))
+
+
+def looped_centroidal(eng, fn, reps: int):
+    mx, idx, tables = eng.mx, eng.idx, eng.tables
+
+    @jax.jit
+    def run(d):
+        def body(_, c):
+            qvel, acc = c
+            cen = jax.vmap(lambda dd: fn(mx, dd, idx, tables))(d.replace(qvel=qvel))
+            return qvel + 1e-7 * cen.l_C[:, :1], acc + cen.I_C[:, 0, 0] + cen.c_m[:, 0]
+        return jax.lax.fori_loop(0, reps, body, (d.qvel, jnp.zeros(d.qvel.shape[0])))
+    return run
+
+
+def best_time(f, a, repeats: int) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(a))
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(a))
+        best = min(best, time.perf_counter() - t0)
+    return first - best, best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, action="append", default=None)
+    ap.add_argument("--reps", type=int, default=50)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--warps", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--out", type=Path, default=Path("out/fused_kernels.json"))
+    ap.add_argument("--interpret", action="store_true", help="Pallas's interpreter (a CPU smoke run of this script)")
+    ap.add_argument("--stage", choices=["levels", "centroidal"], action="append", default=None)
+    args = ap.parse_args()
+    xla = lambda lv, x=None, N=None: tasks.prioritized_levels(lv, x, N, gate_mode="blend", solver="gauss_jordan")
+    rows = []
+    stages = args.stage or ["levels", "centroidal"]
+    for B in (args.batch or [8192]) if "levels" in stages else []:
+        a = inputs(B)
+        ref = tick(xla)(a["Jc"], a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"])
+        c, t = best_time(looped(xla, args.reps), a, args.repeats)
+        row = {"stage": "levels", "batch": B, "reps": args.reps, "xla_ms_per_tick": 1e3 * t / args.reps,
+               "xla_compile_s": c}
+        print(f"levels, batch {B}: xla {row['xla_ms_per_tick']:.4f} ms/tick (compile {c:.1f} s)", flush=True)
+        for w in args.warps:
+            fused_levels.NUM_WARPS = w
+            fl = lambda lv, x=None, N=None: fused_levels.prioritized_levels(lv, x, N, gate_mode="blend",
+                                                                              interpret=args.interpret)
+            try:
+                got = tick(fl)(a["Jc"], a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"])
+                diff = max(float(jnp.max(jnp.abs(g_ - r_)) / jnp.max(jnp.abs(r_))) for g_, r_ in zip(got, ref))
+                c, t = best_time(looped(fl, args.reps), a, args.repeats)
+                row[f"fused_w{w}_ms_per_tick"] = 1e3 * t / args.reps
+                row[f"fused_w{w}_compile_s"] = c
+                row[f"fused_w{w}_max_rel_diff"] = diff
+                print(f"  fused, {w} warps: {1e3 * t / args.reps:.4f} ms/tick (compile {c:.1f} s), "
+                      f"xla / fused {row['xla_ms_per_tick'] / (1e3 * t / args.reps):.2f}, max rel diff {diff:.2e}",
+                      flush=True)
+            except Exception as exc:  # noqa: BLE001  (report and go on to the next setting)
+                row[f"fused_w{w}_error"] = f"{type(exc).__name__}: {exc}"[:2000]
+                print(f"  fused, {w} warps: {row[f'fused_w{w}_error'][:500]}", flush=True)
+        rows.append(row)
+    for B in (args.batch or [8192]) if "centroidal" in stages else []:
+        eng, d = centroidal_states(B)
+        xla = dynamics.centroidal
+        ref = jax.jit(jax.vmap(lambda dd: xla(eng.mx, dd, eng.idx, eng.tables)))(d)
+        c, t = best_time(looped_centroidal(eng, xla, args.reps), d, args.repeats)
+        row = {"stage": "centroidal", "batch": B, "reps": args.reps, "xla_ms_per_tick": 1e3 * t / args.reps,
+               "xla_compile_s": c}
+        print(f"centroidal, batch {B}: xla {row['xla_ms_per_tick']:.4f} ms/tick (compile {c:.1f} s)", flush=True)
+        for w in args.warps:
+            fused_centroidal.NUM_WARPS = w
+            fc = lambda m, dd, i, tb: fused_centroidal.centroidal(m, dd, i, tb, interpret=args.interpret)
+            try:
+                got = jax.jit(jax.vmap(lambda dd: fc(eng.mx, dd, eng.idx, eng.tables)))(d)
+                diff = max(float(jnp.max(jnp.abs(g_ - r_)) / jnp.maximum(jnp.max(jnp.abs(r_)), 1e-6))
+                           for g_, r_ in zip(jax.tree.leaves(got), jax.tree.leaves(ref)))
+                c, t = best_time(looped_centroidal(eng, fc, args.reps), d, args.repeats)
+                row |= {f"fused_w{w}_ms_per_tick": 1e3 * t / args.reps, f"fused_w{w}_compile_s": c,
+                        f"fused_w{w}_max_rel_diff": diff}
+                print(f"  fused, {w} warps: {1e3 * t / args.reps:.4f} ms/tick (compile {c:.1f} s), "
+                      f"xla / fused {row['xla_ms_per_tick'] / (1e3 * t / args.reps):.2f}, max rel diff {diff:.2e}",
+                      flush=True)
+            except Exception as exc:  # noqa: BLE001  (report and go on to the next setting)
+                row[f"fused_w{w}_error"] = f"{type(exc).__name__}: {exc}"[:2000]
+                print(f"  fused, {w} warps: {row[f'fused_w{w}_error'][:500]}", flush=True)
+        rows.append(row)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"rows": rows, "device": str(jax.devices()[0]),
+                                    "jax": jax.__version__}, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
