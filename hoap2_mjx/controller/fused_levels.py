@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from hoap2_mjx.controller import tasks
-from hoap2_mjx.plant.precision import on_gpu
+from hoap2_mjx.plant.precision import on_gpu, triton_params
 
 Array = jax.Array
 
@@ -136,10 +136,7 @@ def _kernel_levels(Js, bs, gs, x, N, *, lams, lam_abs, gate_mode, refine, interp
         ins.append(_pad(N.astype(jnp.float32), NP, NP))
     kernel = functools.partial(_levels_kernel, ms=tuple(J.shape[0] for J in Js), lams=lams, lam_abs=lam_abs,
                                gate_mode=gate_mode, refine=refine, has_x=x is not None, has_N=N is not None)
-    params = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as plgpu
-        params["compiler_params"] = plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
+    params = {} if interpret else triton_params(NUM_WARPS)
     out_shape = (jax.ShapeDtypeStruct((NP, RP), jnp.float32), jax.ShapeDtypeStruct((NP, NP), jnp.float32))
     xo, No = pl.pallas_call(kernel, out_shape=out_shape, interpret=interpret, **params)(*ins)
     xo = xo[:n, :r]

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hoap2_mjx.plant import dynamics
-from hoap2_mjx.plant.precision import on_gpu
+from hoap2_mjx.plant.precision import on_gpu, triton_params
 
 Array = jax.Array
 
@@ -179,10 +179,7 @@ def _kernel_centroidal(m, tables, idx, fields: dict, interpret: bool) -> dynamic
                             fields["body_inertia"][1:]], axis=1)
     dof = jnp.concatenate([fields["cdof"], fields["cdof_dot"], fields["qvel"][:, None]], axis=1)
     anc, own, quat = _constants(tables, nv)
-    params = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as plgpu
-        params["compiler_params"] = plgpu.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
+    params = {} if interpret else triton_params(NUM_WARPS)
     out_shape = (jax.ShapeDtypeStruct((8, NV), jnp.float32), jax.ShapeDtypeStruct((32,), jnp.float32))
     dof_tile, s = pl.pallas_call(_kernel, out_shape=out_shape, interpret=interpret, **params)(
         _pad(f32(body), NB, BODY_COLS), _pad(f32(dof), NV, DOF_COLS), jnp.asarray(anc), jnp.asarray(own),
