@@ -97,6 +97,31 @@ def best_time(f, a, repeats: int) -> tuple[float, float]:
     return first - best, best
 
 
+def compare(stage: str, B: int, args, module, looped_fn, one_tick, data) -> dict:
+    """One row: the XLA stage's ms per tick, then the fused kernel's at each warp count with its
+    largest difference to the XLA stage (relative to each output's largest entry)."""
+    ref = jax.tree.leaves(one_tick(False))
+    c, t = best_time(looped_fn(False), data, args.repeats)
+    row = {"stage": stage, "batch": B, "reps": args.reps, "xla_ms_per_tick": 1e3 * t / args.reps, "xla_compile_s": c}
+    print(f"{stage}, batch {B}: xla {row['xla_ms_per_tick']:.4f} ms/tick (compile {c:.1f} s)", flush=True)
+    for w in args.warps:
+        module.NUM_WARPS = w
+        try:
+            got = jax.tree.leaves(one_tick(True))
+            diff = max(float(jnp.max(jnp.abs(g_ - r_)) / jnp.maximum(jnp.max(jnp.abs(r_)), 1e-6))
+                       for g_, r_ in zip(got, ref))
+            c, t = best_time(looped_fn(True), data, args.repeats)
+            row |= {f"fused_w{w}_ms_per_tick": 1e3 * t / args.reps, f"fused_w{w}_compile_s": c,
+                    f"fused_w{w}_max_rel_diff": diff}
+            print(f"  fused, {w} warps: {1e3 * t / args.reps:.4f} ms/tick (compile {c:.1f} s), "
+                  f"xla / fused {row['xla_ms_per_tick'] / (1e3 * t / args.reps):.2f}, max rel diff {diff:.2e}",
+                  flush=True)
+        except Exception as exc:  # noqa: BLE001  (report and go on to the next setting)
+            row[f"fused_w{w}_error"] = f"{type(exc).__name__}: {exc}"[:2000]
+            print(f"  fused, {w} warps: {row[f'fused_w{w}_error'][:500]}", flush=True)
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, action="append", default=None)
@@ -107,59 +132,26 @@ def main() -> None:
     ap.add_argument("--interpret", action="store_true", help="Pallas's interpreter (a CPU smoke run of this script)")
     ap.add_argument("--stage", choices=["levels", "centroidal"], action="append", default=None)
     args = ap.parse_args()
-    xla = lambda lv, x=None, N=None: tasks.prioritized_levels(lv, x, N, gate_mode="blend", solver="gauss_jordan")
     rows = []
     stages = args.stage or ["levels", "centroidal"]
     for B in (args.batch or [8192]) if "levels" in stages else []:
         a = inputs(B)
-        ref = tick(xla)(a["Jc"], a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"])
-        c, t = best_time(looped(xla, args.reps), a, args.repeats)
-        row = {"stage": "levels", "batch": B, "reps": args.reps, "xla_ms_per_tick": 1e3 * t / args.reps,
-               "xla_compile_s": c}
-        print(f"levels, batch {B}: xla {row['xla_ms_per_tick']:.4f} ms/tick (compile {c:.1f} s)", flush=True)
-        for w in args.warps:
-            fused_levels.NUM_WARPS = w
-            fl = lambda lv, x=None, N=None: fused_levels.prioritized_levels(lv, x, N, gate_mode="blend",
-                                                                              interpret=args.interpret)
-            try:
-                got = tick(fl)(a["Jc"], a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"])
-                diff = max(float(jnp.max(jnp.abs(g_ - r_)) / jnp.max(jnp.abs(r_))) for g_, r_ in zip(got, ref))
-                c, t = best_time(looped(fl, args.reps), a, args.repeats)
-                row[f"fused_w{w}_ms_per_tick"] = 1e3 * t / args.reps
-                row[f"fused_w{w}_compile_s"] = c
-                row[f"fused_w{w}_max_rel_diff"] = diff
-                print(f"  fused, {w} warps: {1e3 * t / args.reps:.4f} ms/tick (compile {c:.1f} s), "
-                      f"xla / fused {row['xla_ms_per_tick'] / (1e3 * t / args.reps):.2f}, max rel diff {diff:.2e}",
-                      flush=True)
-            except Exception as exc:  # noqa: BLE001  (report and go on to the next setting)
-                row[f"fused_w{w}_error"] = f"{type(exc).__name__}: {exc}"[:2000]
-                print(f"  fused, {w} warps: {row[f'fused_w{w}_error'][:500]}", flush=True)
-        rows.append(row)
+        levels = lambda fused: (
+            (lambda lv, x=None, N=None: fused_levels.prioritized_levels(lv, x, N, gate_mode="blend",
+                                                                         interpret=args.interpret))
+            if fused else
+            (lambda lv, x=None, N=None: tasks.prioritized_levels(lv, x, N, gate_mode="blend", solver="gauss_jordan")))
+        one_tick = lambda fused: tick(levels(fused))(a["Jc"], a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"])
+        rows.append(compare("levels", B, args, fused_levels, lambda fused: looped(levels(fused), args.reps),
+                            one_tick, a))
     for B in (args.batch or [8192]) if "centroidal" in stages else []:
         eng, d = centroidal_states(B)
-        xla = dynamics.centroidal
-        ref = jax.jit(jax.vmap(lambda dd: xla(eng.mx, dd, eng.idx, eng.tables)))(d)
-        c, t = best_time(looped_centroidal(eng, xla, args.reps), d, args.repeats)
-        row = {"stage": "centroidal", "batch": B, "reps": args.reps, "xla_ms_per_tick": 1e3 * t / args.reps,
-               "xla_compile_s": c}
-        print(f"centroidal, batch {B}: xla {row['xla_ms_per_tick']:.4f} ms/tick (compile {c:.1f} s)", flush=True)
-        for w in args.warps:
-            fused_centroidal.NUM_WARPS = w
-            fc = lambda m, dd, i, tb: fused_centroidal.centroidal(m, dd, i, tb, interpret=args.interpret)
-            try:
-                got = jax.jit(jax.vmap(lambda dd: fc(eng.mx, dd, eng.idx, eng.tables)))(d)
-                diff = max(float(jnp.max(jnp.abs(g_ - r_)) / jnp.maximum(jnp.max(jnp.abs(r_)), 1e-6))
-                           for g_, r_ in zip(jax.tree.leaves(got), jax.tree.leaves(ref)))
-                c, t = best_time(looped_centroidal(eng, fc, args.reps), d, args.repeats)
-                row |= {f"fused_w{w}_ms_per_tick": 1e3 * t / args.reps, f"fused_w{w}_compile_s": c,
-                        f"fused_w{w}_max_rel_diff": diff}
-                print(f"  fused, {w} warps: {1e3 * t / args.reps:.4f} ms/tick (compile {c:.1f} s), "
-                      f"xla / fused {row['xla_ms_per_tick'] / (1e3 * t / args.reps):.2f}, max rel diff {diff:.2e}",
-                      flush=True)
-            except Exception as exc:  # noqa: BLE001  (report and go on to the next setting)
-                row[f"fused_w{w}_error"] = f"{type(exc).__name__}: {exc}"[:2000]
-                print(f"  fused, {w} warps: {row[f'fused_w{w}_error'][:500]}", flush=True)
-        rows.append(row)
+        stage = lambda fused: (
+            (lambda m, dd, i, tb: fused_centroidal.centroidal(m, dd, i, tb, interpret=args.interpret))
+            if fused else dynamics.centroidal)
+        one_tick = lambda fused: jax.jit(jax.vmap(lambda dd: stage(fused)(eng.mx, dd, eng.idx, eng.tables)))(d)
+        rows.append(compare("centroidal", B, args, fused_centroidal,
+                            lambda fused: looped_centroidal(eng, stage(fused), args.reps), one_tick, d))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"rows": rows, "device": str(jax.devices()[0]),
                                     "jax": jax.__version__}, indent=1))
