@@ -16,6 +16,7 @@ from jax import export
 from mujoco import mjx
 
 from hoap2_mjx.plant import dynamics, fused_centroidal, model
+from hoap2_mjx.sim import programs
 
 # float32 sums over 28 bodies in another order than XLA's: measured ≤ 2.3e-7 of each field's scale
 FUSED_REL_TOL = 2e-6
@@ -66,5 +67,5 @@ def test_fused_centroidal_lowers_to_triton(mx, idx, tables):
     spec = jax.tree.map(lambda x: jax.ShapeDtypeStruct((4, *jnp.shape(x)), jnp.asarray(x).dtype), d)
     f = jax.vmap(lambda d: fused_centroidal.centroidal(mx, d, idx, tables, interpret=False).A_ang)
     exp = export.export(jax.jit(f), platforms=["cuda"],
-                        disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(spec)
+                        disabled_checks=programs._disabled_checks(export))(spec)
     assert exp.mlir_module().count("__gpu$xla.gpu.triton") == 1

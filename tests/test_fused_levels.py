@@ -16,6 +16,7 @@ from jax import export
 
 from hoap2_mjx.controller import fused_levels, tasks
 from hoap2_mjx.controller.params import ControllerOptions
+from hoap2_mjx.sim import programs
 
 N_DOF = 20  # the default robot's joints (the controller's unknowns)
 # float32: the kernel sums its products in another order than XLA's kernels; measured 1e-6-2e-5
@@ -98,7 +99,7 @@ def test_fused_kernel_lowers_to_triton():
     args = [motion[0][0], motion[0][1], motion[1][0], motion[1][1], raa[0][2], raa[0][0], raa[0][1]]
     specs = [jax.ShapeDtypeStruct((8, *jnp.shape(a)), jnp.float32) for a in args]
     exp = export.export(jax.jit(jax.vmap(tick)), platforms=["cuda"],
-                        disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(*specs)
+                        disabled_checks=programs._disabled_checks(export))(*specs)
     assert exp.mlir_module().count("__gpu$xla.gpu.triton") == 2
 
 

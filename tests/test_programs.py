@@ -70,3 +70,14 @@ def test_off_runs_the_plain_function():
             programs.cached(_never_traced, "rollout_batched", repr(SPEC))(1.0)
     finally:
         programs.enable(before)
+
+
+def test_a_program_that_cannot_be_exported_runs_traced(cache):
+    """A host callback has no serialisable form: the call warns and runs the jitted function."""
+    import jax
+    import jax.numpy as jnp
+
+    f = jax.jit(lambda x: jax.pure_callback(lambda v: np.asarray(v) * 2, jax.ShapeDtypeStruct((3,), jnp.float32), x))
+    with pytest.warns(UserWarning, match="not exported"):
+        out = programs.cached(f, "callback", "none")(jnp.arange(3.0, dtype=jnp.float32))
+    np.testing.assert_array_equal(np.asarray(out), [0.0, 2.0, 4.0])

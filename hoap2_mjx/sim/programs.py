@@ -15,8 +15,10 @@ program through the spec and the inputs), the jax, jaxlib and mujoco versions, t
 static description (a `RolloutSpec`'s repr), and the call's input tree and avals. The output
 tree is stored beside the program (pickled PyTreeDef). The plain jitted function runs instead
 when the cache is off (`enable(None)`, the default until the CLI enables the compilation cache),
-with more than one local device (an exported program here carries no sharding), or when the
-serialiser is missing; an unreadable program file is warned about and exported again.
+with more than one local device (an exported program here carries no sharding), when the
+serialiser is missing, or (with a warning) when the program cannot be exported; an unreadable
+program file is warned about and exported again. The fused kernels' Triton calls are exported
+without JAX's cross-version check: the key pins the versions that read the file.
 
 Host side and impure (files, a process-wide directory); the programs themselves are pure.
 """
@@ -102,6 +104,13 @@ def cached(fn, name: str, static: str):
     return call
 
 
+def _disabled_checks(export) -> list:
+    """The export checks a cached program may skip: the fused kernels' Triton custom calls
+    (controller.fused_levels, plant.fused_centroidal) carry no cross-version guarantee, and none
+    is needed here: the key holds the jax, jaxlib and backend versions that read the file."""
+    return [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+
+
 def _load_or_export(fn, name, static, in_tree, avals):
     try:
         from jax import export
@@ -125,7 +134,12 @@ def _load_or_export(fn, name, static, in_tree, avals):
         out_leaves, box["tree"] = jax.tree.flatten(out)
         return tuple(out_leaves)
 
-    exp = export.export(jax.jit(flat))(*avals)
+    try:
+        exp = export.export(jax.jit(flat), disabled_checks=_disabled_checks(export))(*avals)
+    except Exception as e:  # noqa: BLE001  (a program the serialiser cannot hold: run it traced)
+        warnings.warn(f"program cache: {name} not exported ({type(e).__name__}: {str(e)[:200]}); "
+                      "it is traced on every start")
+        return None
     for p, data in ((path, exp.serialize()), (tree_path, pickle.dumps(box["tree"]))):
         tmp = p.with_suffix(p.suffix + f".{os.getpid()}.tmp")
         tmp.write_bytes(data)
