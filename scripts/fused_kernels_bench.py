@@ -127,7 +127,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, action="append", default=None)
     ap.add_argument("--reps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--warps", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--warps", type=int, nargs="+", default=[1, 2, 4, 8])
     ap.add_argument("--out", type=Path, default=Path("out/fused_kernels.json"))
     ap.add_argument("--interpret", action="store_true", help="Pallas's interpreter (a CPU smoke run of this script)")
     ap.add_argument("--stage", choices=["levels", "centroidal"], action="append", default=None)

@@ -42,7 +42,7 @@ MP = 16  # rows of one level, padded (m_k ≤ 16; Triton's dots need ≥ 16)
 NP = 32  # unknowns, padded (n ≤ 32)
 RP = 16  # right-hand sides, padded (r ≤ 16)
 LP = 16  # levels' gates, padded (≤ 16 levels)
-NUM_WARPS = 2  # warps per program (one rollout): its tiles are 16 × 32 (measured: docs/performance.md)
+NUM_WARPS = 4  # warps per program (one rollout): no register spills from 2 up, 1 spills (ptxas for sm_90a: scripts/triton_ptxas.py)
 
 _HI = jax.lax.Precision.HIGHEST  # fp32 products (Triton's IEEE path, no TF32)
 
