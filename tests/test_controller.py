@@ -250,6 +250,15 @@ def test_crb_window_base_absorbs_the_damper_reaction(mj_model, idx, request, ker
 FUSED_TICK_RTOL = 1e-4
 
 
+def test_fused_options_off_a_gpu_are_the_xla_tick_bitwise(mx, idx, tables, commands_crb):
+    """On a CPU the fused options run the XLA stages: every output of the tick is the same."""
+    fused = _commands(mx, idx, tables, dataclasses.replace(OPTS_CRB, priority_kernel="fused",
+                                                           centroidal_kernel="fused"))[2]
+    for a, b in zip(fused, commands_crb[2]):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_array_equal(x, y)
+
+
 @pytest.mark.parametrize("case", range(len(CASES)))
 def test_fused_levels_tick_equals_the_xla_tick(commands_crb, commands_crb_fused, case):
     a, b = commands_crb[2][case], commands_crb_fused[2][case]
