@@ -7,7 +7,8 @@ states of the default robot (mjx.forward of each). `--batch` rollouts vmapped; `
 each call in one compiled loop (the next tick's input depends on this tick's output, so nothing
 is hoisted), best of `--repeats`; prints and writes ms per tick, their ratio, and the largest
 difference between the two (relative to each output's largest entry). The kernels' warps per
-program are swept (`--warps`).
+program are swept (`--warps`; one warp spills registers), and the levels' smallest tile
+(`--min-tiles`).
 
     python scripts/fused_kernels_bench.py --batch 8192 --batch 32768 --out out/fused_kernels.json
 """
@@ -104,21 +105,29 @@ def compare(stage: str, B: int, args, module, looped_fn, one_tick, data) -> dict
     c, t = best_time(looped_fn(False), data, args.repeats)
     row = {"stage": stage, "batch": B, "reps": args.reps, "xla_ms_per_tick": 1e3 * t / args.reps, "xla_compile_s": c}
     print(f"{stage}, batch {B}: xla {row['xla_ms_per_tick']:.4f} ms/tick (compile {c:.1f} s)", flush=True)
-    for w in args.warps:
+    saved = {k: getattr(module, k) for k in ("NUM_WARPS", "MIN_TILE") if hasattr(module, k)}
+    tiles = args.min_tiles if module is fused_levels else [None]
+    for w, tile in [(w, t) for t in tiles for w in args.warps]:
         module.NUM_WARPS = w
+        if tile is not None:
+            module.MIN_TILE = tile
+        name = f"w{w}" + ("" if tile is None else f"_t{tile}")
         try:
             got = jax.tree.leaves(one_tick(True))
             diff = max(float(jnp.max(jnp.abs(g_ - r_)) / jnp.maximum(jnp.max(jnp.abs(r_)), 1e-6))
                        for g_, r_ in zip(got, ref))
             c, t = best_time(looped_fn(True), data, args.repeats)
-            row |= {f"fused_w{w}_ms_per_tick": 1e3 * t / args.reps, f"fused_w{w}_compile_s": c,
-                    f"fused_w{w}_max_rel_diff": diff}
-            print(f"  fused, {w} warps: {1e3 * t / args.reps:.4f} ms/tick (compile {c:.1f} s), "
+            row |= {f"fused_{name}_ms_per_tick": 1e3 * t / args.reps, f"fused_{name}_compile_s": c,
+                    f"fused_{name}_max_rel_diff": diff}
+            print(f"  fused, {w} warps" + ("" if tile is None else f", tiles ≥ {tile}") +
+                  f": {1e3 * t / args.reps:.4f} ms/tick (compile {c:.1f} s), "
                   f"xla / fused {row['xla_ms_per_tick'] / (1e3 * t / args.reps):.2f}, max rel diff {diff:.2e}",
                   flush=True)
         except Exception as exc:  # noqa: BLE001  (report and go on to the next setting)
-            row[f"fused_w{w}_error"] = f"{type(exc).__name__}: {exc}"[:2000]
-            print(f"  fused, {w} warps: {row[f'fused_w{w}_error'][:500]}", flush=True)
+            row[f"fused_{name}_error"] = f"{type(exc).__name__}: {exc}"[:2000]
+            print(f"  fused, {name}: {row[f'fused_{name}_error'][:500]}", flush=True)
+    for k, v in saved.items():  # the module's defaults again
+        setattr(module, k, v)
     return row
 
 
@@ -127,7 +136,9 @@ def main() -> None:
     ap.add_argument("--batch", type=int, action="append", default=None)
     ap.add_argument("--reps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--warps", type=int, nargs="+", default=[1, 2, 4, 8])
+    ap.add_argument("--warps", type=int, nargs="+", default=[2, 4, 8])
+    ap.add_argument("--min-tiles", type=int, nargs="+", default=[16, 4],
+                    help="the levels' smallest tile (fused_levels.MIN_TILE) to try")
     ap.add_argument("--out", type=Path, default=Path("out/fused_kernels.json"))
     ap.add_argument("--interpret", action="store_true", help="Pallas's interpreter (a CPU smoke run of this script)")
     ap.add_argument("--stage", choices=["levels", "centroidal"], action="append", default=None)

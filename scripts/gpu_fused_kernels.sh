@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call, ready (docs/performance.md, "The fused kernels"): each fused stage alone,
-# XLA ops vs the fused Pallas kernels (1, 2, 4, 8 warps per program) at 8,192 and 32,768 rollouts,
+# XLA ops vs the fused Pallas kernels (2, 4, 8 warps per program; the levels also with tiles ≥ 4) at 8,192 and 32,768 rollouts,
 # with their largest difference; then the closed loop's bench at 32,768 with both fused kernels,
 # with none (the same bare step, cached after the first), with the fused levels only, and the
 # trace of the fused tick.

@@ -43,8 +43,10 @@ def _rel(a, b) -> float:
                                                             b.shape[0] == b.shape[1] else 0.0))
 
 
+@pytest.mark.parametrize("min_tile", [16, 4])
 @pytest.mark.parametrize("gate_mode", ["blend", "rows"])
-def test_fused_kernel_equals_the_xla_levels(gate_mode):
+def test_fused_kernel_equals_the_xla_levels(gate_mode, min_tile, monkeypatch):
+    monkeypatch.setattr(fused_levels, "MIN_TILE", min_tile)  # 4: the RAA's 1-column x, 3-row level unpadded
     motion, raa = _levels(0)
     X0, N0 = tasks.prioritized_levels(motion, gate_mode=gate_mode, solver="gauss_jordan")
     X1, N1 = fused_levels.prioritized_levels(motion, gate_mode=gate_mode, interpret=True)

@@ -14,7 +14,8 @@ a GPU, docs/performance.md); here one Triton program per rollout holds its J's, 
 registers through all levels of the call, and reads and writes the batch once.
 
 Layout: one rollout per program (vmap adds the grid axis: Pallas's batching rule), its matrices
-zero-padded to power-of-two tiles (rows MP, unknowns NP, right-hand sides RP; Triton's shapes).
+zero-padded to power-of-two tiles (Triton's shapes): the unknowns to NP, each level's rows and the
+right-hand sides to the power of two ≥ MIN_TILE that holds them.
 Zero rows and columns are exact: a padded row of J gives a zero row of A, so G's padded block is
 λ²I and the padded entries of y, x and N stay 0 (N's padded block keeps the identity).
 
@@ -38,9 +39,12 @@ from hoap2_mjx.plant.precision import on_gpu, triton_params
 
 Array = jax.Array
 
-MP = 16  # rows of one level, padded (m_k ≤ 16; Triton's dots need ≥ 16)
+MP = 16  # rows of one level at most (m_k ≤ 16)
 NP = 32  # unknowns, padded (n ≤ 32)
-RP = 16  # right-hand sides, padded (r ≤ 16)
+RP = 16  # right-hand sides at most (r ≤ 16)
+MIN_TILE = 16  # a level's rows and the right-hand sides are padded to a power of two ≥ this: 16,
+# the smallest dot Triton's language allows; 4 compiles too (pip Triton 3.5: 42-61 % fewer FMA
+# instructions, scripts/triton_ptxas.py), not yet with XLA's Triton
 LP = 16  # levels' gates, padded (≤ 16 levels)
 NUM_WARPS = 4  # warps per program (one rollout): no register spills from 2 up, 1 spills (ptxas for sm_90a: scripts/triton_ptxas.py)
 
@@ -100,7 +104,7 @@ def _levels_kernel(*refs, ms: tuple, lams: tuple, lam_abs: float, gate_mode: str
             A, r, w = g * A, g * r, 1.0
         else:
             w = g
-        Ginv = _gauss_jordan(_dot(A, A, tb=True) + lam_sq * _eye(MP), ms[k])
+        Ginv = _gauss_jordan(_dot(A, A, tb=True) + lam_sq * _eye(J.shape[0]), ms[k])
         y_r, y_A = _dot(Ginv, r), _dot(Ginv, A)
         for _ in range(refine):
             y_r, y_A = _dot(Ginv, r + lam_sq * y_r), _dot(Ginv, A + lam_sq * y_A)
@@ -127,17 +131,19 @@ def _kernel_levels(Js, bs, gs, x, N, *, lams, lam_abs, gate_mode, refine, interp
     vec = bs[0].ndim == 1
     r = 1 if vec else bs[0].shape[1]
     cols = lambda v: v[:, None] if vec else v
-    ins = [_pad(J.astype(jnp.float32), MP, NP) for J in Js]
-    ins += [_pad(cols(b).astype(jnp.float32), MP, RP) for b in bs]
+    tile = lambda k: max(MIN_TILE, 1 << (k - 1).bit_length())  # the power of two ≥ k, ≥ MIN_TILE
+    rp = tile(r)
+    ins = [_pad(J.astype(jnp.float32), tile(J.shape[0]), NP) for J in Js]
+    ins += [_pad(cols(b).astype(jnp.float32), tile(b.shape[0]), rp) for b in bs]
     ins.append(_pad(jnp.stack(gs).astype(jnp.float32), LP))
     if x is not None:
-        ins.append(_pad(cols(x).astype(jnp.float32), NP, RP))
+        ins.append(_pad(cols(x).astype(jnp.float32), NP, rp))
     if N is not None:
         ins.append(_pad(N.astype(jnp.float32), NP, NP))
     kernel = functools.partial(_levels_kernel, ms=tuple(J.shape[0] for J in Js), lams=lams, lam_abs=lam_abs,
                                gate_mode=gate_mode, refine=refine, has_x=x is not None, has_N=N is not None)
     params = {} if interpret else triton_params(NUM_WARPS)
-    out_shape = (jax.ShapeDtypeStruct((NP, RP), jnp.float32), jax.ShapeDtypeStruct((NP, NP), jnp.float32))
+    out_shape = (jax.ShapeDtypeStruct((NP, rp), jnp.float32), jax.ShapeDtypeStruct((NP, NP), jnp.float32))
     xo, No = pl.pallas_call(kernel, out_shape=out_shape, interpret=interpret, **params)(*ins)
     xo = xo[:n, :r]
     return (xo[:, 0] if vec else xo), No[:n, :n]
