@@ -1,9 +1,9 @@
 """The fused kernels' stages of one control tick, XLA ops vs the Pallas kernel, batched (GPU).
 
-levels: the priority levels in the controller's shapes (the default robot: 20 unknowns; contact
+Stages: levels, the priority levels in the controller's shapes (the default robot: 20 unknowns; contact
 12 rows and swing 6 rows with 4 right-hand sides, then the RAA level's 3 rows continuing from
-their (x, N)), random well-posed levels. centroidal: the centroidal stage on perturbed stand
-states of the default robot (mjx.forward of each). `--batch` rollouts vmapped; `--reps` ticks of
+their (x, N)), random well-posed levels; centroidal, the centroidal stage, and mixed, the sole
+frames and the mixed-coordinate EoM, on perturbed stand states of the default robot. `--batch` rollouts vmapped; `--reps` ticks of
 each call in one compiled loop (the next tick's input depends on this tick's output, so nothing
 is hoisted), best of `--repeats`; prints and writes ms per tick, their ratio, and the largest
 difference between the two (relative to each output's largest entry). The kernels' warps per
@@ -27,7 +27,7 @@ import numpy as np
 from mujoco import mjx
 
 from hoap2_mjx.controller import fused_levels, tasks
-from hoap2_mjx.plant import dynamics, fused_centroidal
+from hoap2_mjx.plant import dynamics, fused_centroidal, fused_mixed, mixed
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
 from hoap2_mjx.sim.engine import Engine
 
@@ -86,6 +86,21 @@ def looped_centroidal(eng, fn, reps: int):
     return run
 
 
+def looped_mixed(eng, fn, reps: int):
+    mx, idx, tables = eng.mx, eng.idx, eng.tables
+
+    @jax.jit
+    def run(d):
+        c = jax.vmap(lambda dd: dynamics.centroidal(mx, dd, idx, tables))(d)
+
+        def body(_, carry):
+            qb, acc = carry
+            ft, mm = jax.vmap(lambda dd, cc: fn(mx, dd, idx, tables, cc))(d.replace(qfrc_bias=qb), c)
+            return qb + 1e-7 * mm.c_thetaC[:, :1], acc + mm.M_M[:, 6, 6] + mm.h[:, 0, 0] + ft.bias[:, 1, 0]
+        return jax.lax.fori_loop(0, reps, body, (d.qfrc_bias, jnp.zeros(d.qvel.shape[0])))
+    return run
+
+
 def best_time(f, a, repeats: int) -> tuple[float, float]:
     t0 = time.perf_counter()
     jax.block_until_ready(f(a))
@@ -141,10 +156,10 @@ def main() -> None:
                     help="the levels' smallest tile (fused_levels.MIN_TILE) to try")
     ap.add_argument("--out", type=Path, default=Path("out/fused_kernels.json"))
     ap.add_argument("--interpret", action="store_true", help="Pallas's interpreter (a CPU smoke run of this script)")
-    ap.add_argument("--stage", choices=["levels", "centroidal"], action="append", default=None)
+    ap.add_argument("--stage", choices=["levels", "centroidal", "mixed"], action="append", default=None)
     args = ap.parse_args()
     rows = []
-    stages = args.stage or ["levels", "centroidal"]
+    stages = args.stage or ["levels", "centroidal", "mixed"]
     for B in (args.batch or [8192]) if "levels" in stages else []:
         a = inputs(B)
         levels = lambda fused: (
@@ -163,6 +178,21 @@ def main() -> None:
         one_tick = lambda fused: jax.jit(jax.vmap(lambda dd: stage(fused)(eng.mx, dd, eng.idx, eng.tables)))(d)
         rows.append(compare("centroidal", B, args, fused_centroidal,
                             lambda fused: looped_centroidal(eng, stage(fused), args.reps), one_tick, d))
+    for B in (args.batch or [8192]) if "mixed" in stages else []:
+        eng, d = centroidal_states(B)
+        c = jax.jit(jax.vmap(lambda dd: dynamics.centroidal(eng.mx, dd, eng.idx, eng.tables)))(d)
+
+        def stage(fused):
+            if fused:
+                return lambda m, dd, i, tb, cc: fused_mixed.feet_and_mixed(m, dd, i, tb, cc, interpret=args.interpret)
+
+            def xla(m, dd, i, tb, cc):
+                ft = mixed.feet(m, dd, i, tb)
+                return ft, mixed.mixed(m, dd, i, cc, ft)
+            return xla
+        one_tick = lambda fused: jax.jit(jax.vmap(lambda dd, cc: stage(fused)(eng.mx, dd, eng.idx, eng.tables, cc)))(d, c)
+        rows.append(compare("mixed", B, args, fused_mixed, lambda fused: looped_mixed(eng, stage(fused), args.reps),
+                            one_tick, d))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"rows": rows, "device": str(jax.devices()[0]),
                                     "jax": jax.__version__}, indent=1))

@@ -7,7 +7,7 @@ Two steps in two environments (Triton's pip wheel and jaxlib's Triton are separa
     /tmp/tvenv/bin/python scripts/triton_ptxas.py compile out/ttir --warps 1 2 4
 
 `dump` lowers the fused kernels (controller.fused_levels: the motion levels and the RAA level of
-one tick; plant.fused_centroidal) through Pallas's Triton lowering for a CUDA target (no GPU
+one tick; plant.fused_centroidal; plant.fused_mixed) through Pallas's Triton lowering for a CUDA target (no GPU
 needed) and writes each kernel's textual Triton IR. `compile` compiles each with the pip
 Triton to PTX for sm_90a and runs the wheel's ptxas -v: registers per thread, spill stores and
 loads, shared memory, per warp count; writes ptxas.json beside the IR. The pip Triton is not the
@@ -32,7 +32,7 @@ def dump(out: Path) -> None:
 
     from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
     from hoap2_mjx.controller import fused_levels
-    from hoap2_mjx.plant import dynamics, fused_centroidal, model
+    from hoap2_mjx.plant import dynamics, fused_centroidal, fused_mixed, model
     from hoap2_mjx.sim import programs
 
     modules = []
@@ -57,8 +57,10 @@ def dump(out: Path) -> None:
     mx, idx, tables = model.put(mj), model.index(mj), dynamics.body_tables(mj)
     d = jax.tree.map(lambda x: jax.ShapeDtypeStruct((4, *jnp.shape(x)), jnp.asarray(x).dtype), mjx.make_data(mx))
     cuda(jax.vmap(lambda d: fused_centroidal.centroidal(mx, d, idx, tables, interpret=False).A_ang), d)
+    c = jax.eval_shape(jax.vmap(lambda d: dynamics.centroidal(mx, d, idx, tables)), d)
+    cuda(jax.vmap(lambda d, c: fused_mixed.feet_and_mixed(mx, d, idx, tables, c, interpret=False)[1].M_M), d, c)
     out.mkdir(parents=True, exist_ok=True)
-    for name, m in zip(["levels_motion", "levels_raa", "centroidal"], modules):
+    for name, m in zip(["levels_motion", "levels_raa", "centroidal", "mixed"], modules):
         (out / f"{name}.ttir").write_text(str(m))
         print(f"wrote {out / name}.ttir")
 

@@ -32,6 +32,7 @@ WINDOW = 2  # the case inside the RAA damper window
 # plain DCM-GI (the identities are exact); the whole-body reading of the momentum reference
 OPTS = P.ControllerOptions(cop_margin=None, momentum_reference="whole_body")
 OPTS_CRB = dataclasses.replace(OPTS, momentum_reference="crb")  # the authors' (the default)
+FUSED = dataclasses.replace(OPTS_CRB, priority_kernel="fused", centroidal_kernel="fused", mixed_kernel="fused")
 
 
 def _commands(mx, idx, tables, opts):
@@ -64,11 +65,11 @@ def commands_crb(mx, idx, tables):
 
 @pytest.fixture(scope="module")
 def commands_crb_fused(mx, idx, tables):
-    """The authors' reading with the priority levels and the centroidal stage in their fused
-    kernels (options.priority_kernel, centroidal_kernel), their programs run through Pallas's
-    interpreter here (on a GPU Triton compiles the same ones)."""
+    """The authors' reading with the priority levels, the centroidal stage and the mixed EoM in
+    their fused kernels (options.priority_kernel, centroidal_kernel, mixed_kernel), their programs
+    run through Pallas's interpreter here (on a GPU Triton compiles the same ones)."""
     from hoap2_mjx.controller import fused_levels
-    from hoap2_mjx.plant import fused_centroidal
+    from hoap2_mjx.plant import fused_centroidal, fused_mixed
     calls = []
 
     def interpreted(kernel):
@@ -77,13 +78,14 @@ def commands_crb_fused(mx, idx, tables):
             return kernel(*a, **{**k, "interpret": True})
         return run
     with pytest.MonkeyPatch.context() as mp:
-        for mod, name in ((fused_levels, "_kernel_levels"), (fused_centroidal, "_kernel_centroidal")):
+        for mod, name in ((fused_levels, "_kernel_levels"), (fused_centroidal, "_kernel_centroidal"),
+                          (fused_mixed, "_kernel_stage")):
             mp.setattr(mod, "on_gpu", lambda: True)
             mp.setattr(mod, name, interpreted(getattr(mod, name)))
-        out = _commands(mx, idx, tables, dataclasses.replace(OPTS_CRB, priority_kernel="fused",
-                                                             centroidal_kernel="fused"))
-    # traced once: the motion levels, the RAA level and the centroidal stage, all in their kernels
-    assert sorted(calls) == ["_kernel_centroidal", "_kernel_levels", "_kernel_levels"]
+        out = _commands(mx, idx, tables, FUSED)
+    # traced once: the motion levels, the RAA level, the centroidal stage and the mixed EoM, all
+    # in their kernels
+    assert sorted(calls) == ["_kernel_centroidal", "_kernel_levels", "_kernel_levels", "_kernel_stage"]
     return out
 
 
@@ -252,8 +254,7 @@ FUSED_TICK_RTOL = 1e-4
 
 def test_fused_options_off_a_gpu_are_the_xla_tick_bitwise(mx, idx, tables, commands_crb):
     """On a CPU the fused options run the XLA stages: every output of the tick is the same."""
-    fused = _commands(mx, idx, tables, dataclasses.replace(OPTS_CRB, priority_kernel="fused",
-                                                           centroidal_kernel="fused"))[2]
+    fused = _commands(mx, idx, tables, FUSED)[2]
     for a, b in zip(fused, commands_crb[2]):
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
             np.testing.assert_array_equal(x, y)

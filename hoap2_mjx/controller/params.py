@@ -118,6 +118,9 @@ class ControllerOptions:
       İ_C, c_m, the bias accelerations) as one Pallas kernel per rollout on a GPU
       (plant.fused_centroidal: the same equations, equal to float32 rounding); off a GPU and
       under differentiation the XLA ops run.
+    mixed_kernel: "xla" (default) or "fused": the sole frames and the mixed-coordinate EoM (T,
+      M_M = TᵀMT, the feet's J T and bias) as one Pallas kernel per rollout on a GPU
+      (plant.fused_mixed); off a GPU and under differentiation the XLA ops run.
     controller_model: the body the controller's model has (centroidal inertia I_C, the mixed
       mass matrix, gravity and bias forces). "plant" (default): the simulated body, as in the
       authors' setup, where controller and simulator read one body file. "nominal": the default
@@ -154,6 +157,9 @@ class ControllerOptions:
     centroidal_kernel: str = documented("xla", '-',
         '"xla" (the centroidal quantities as XLA ops, default) or "fused" (one Pallas kernel '
         'per rollout on a GPU, the XLA ops elsewhere and under differentiation)')
+    mixed_kernel: str = documented("xla", '-',
+        '"xla" (the sole frames and the mixed-coordinate EoM as XLA ops, default) or "fused" (one '
+        'Pallas kernel per rollout on a GPU, the XLA ops elsewhere and under differentiation)')
     controller_model: str = documented("plant", '-',
         '"plant" (default: the controller knows the simulated body, as in the authors\' '
         'setup) or "nominal" (it keeps the default body model with an unscaled torso '
@@ -165,7 +171,7 @@ class ControllerOptions:
                               ("priority", ("hierarchical", "stacked")),
                               ("momentum_reference", ("crb", "whole_body")),
                               ("solver", SOLVERS), ("priority_kernel", ("xla", "fused")),
-                              ("centroidal_kernel", ("xla", "fused"))):
+                              ("centroidal_kernel", ("xla", "fused")), ("mixed_kernel", ("xla", "fused"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"controller option {name}={getattr(self, name)!r}: expected one of {allowed}")
         if self.priority_kernel == "fused" and (self.priority, self.solver) != ("hierarchical", "gauss_jordan"):

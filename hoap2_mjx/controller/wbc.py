@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from hoap2_mjx.plant import dynamics, fused_centroidal, mixed, precision
+from hoap2_mjx.plant import dynamics, fused_centroidal, fused_mixed, mixed, precision
 from hoap2_mjx.controller import dcm, fused_levels, schedule, swing, tasks, wrench
 from hoap2_mjx.controller.dcm import G
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
@@ -146,8 +146,11 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         else:
             c = dynamics.centroidal(m, d, idx, tables)
     with jax.named_scope("wbc_feet_mixed"):
-        ft = mixed.feet(m, d, idx, tables)
-        mm = mixed.mixed(m, d, idx, c, ft)
+        if opts.mixed_kernel == "fused":  # one fused kernel per rollout on a GPU
+            ft, mm = fused_mixed.feet_and_mixed(m, d, idx, tables, c)
+        else:
+            ft = mixed.feet(m, d, idx, tables)
+            mm = mixed.mixed(m, d, idx, c, ft)
     with jax.named_scope("wbc_commands"):
         gn = schedule.gains_at(params.schedule, t, jax.lax.stop_gradient(t_td), jax.lax.stop_gradient(v_td),
                                jax.lax.stop_gradient(dz_td))

@@ -84,23 +84,32 @@ class Mixed:
     qfrc_bias: Array
 
 
-def mixed(m: mjx.Model, d: mjx.Data, idx: ModelIndex, c: Centroidal, f: Feet) -> Mixed:
-    nv = m.nv
-    n = idx.joint_dadr.shape[0]
-    jd = idx.joint_dadr
-    T = jnp.zeros((nv, nv), d.qvel.dtype)
+def coordinate_map(c: Centroidal, nv: int, jd) -> Array:
+    """T (nv, nv) with qvel = T q̇_M (module docstring); jd: the joints' dof addresses."""
+    T = jnp.zeros((nv, nv), c.J_com.dtype)
     T = T.at[0:3, 0:3].set(jnp.eye(3))
     T = T.at[0:3, 3:6].set(-c.J_com[:, 3:6] @ c.R_B.T)
     T = T.at[0:3, jd].set(-c.J_com[:, jd])
     T = T.at[3:6, 3:6].set(c.R_B.T)
-    T = T.at[jd, jd].set(1.0)
-    M = mjx.full_m(m, d)
+    return T.at[jd, jd].set(1.0)
+
+
+def mixed_from(M: Array, qfrc_bias: Array, qvel: Array, idx: ModelIndex, c: Centroidal, f: Feet) -> Mixed:
+    """`mixed` from MuJoCo's dense joint-space inertia M (armature included) and bias forces."""
+    nv = M.shape[0]
+    n = idx.joint_dadr.shape[0]
+    jd = idx.joint_dadr
+    T = coordinate_map(c, nv, jd)
     M_M = T.T @ M @ T
-    Tdq = jnp.zeros(nv, d.qvel.dtype).at[0:3].set(-c.com_acc_bias)  # Ṫ q̇_M
-    c_M = T.T @ (d.qfrc_bias + M @ Tdq)
+    Tdq = jnp.zeros(nv, qvel.dtype).at[0:3].set(-c.com_acc_bias)  # Ṫ q̇_M
+    c_M = T.T @ (qfrc_bias + M @ Tdq)
     JT = f.J @ T  # (2, 6, nv)
-    qvel_M = jnp.concatenate([c.com_vel, c.omega_B, d.qvel[jd]])
+    qvel_M = jnp.concatenate([c.com_vel, c.omega_B, qvel[jd]])
     h = f.J @ Tdq + f.bias
     return Mixed(T=T, qvel_M=qvel_M, M_M=M_M, M_thetaC=M_M[6:, 6:][:n, :n],
                  c_thetaC=c_M[6:], J_cM=JT[:, :, 6:], C_T=JT[:, :, :6], h=h, M=M,
-                 qfrc_bias=d.qfrc_bias)
+                 qfrc_bias=qfrc_bias)
+
+
+def mixed(m: mjx.Model, d: mjx.Data, idx: ModelIndex, c: Centroidal, f: Feet) -> Mixed:
+    return mixed_from(mjx.full_m(m, d), d.qfrc_bias, d.qvel, idx, c, f)
