@@ -26,6 +26,7 @@ from types import SimpleNamespace
 import jax
 import jax.numpy as jnp
 import numpy as np
+from mujoco import mjx
 
 from hoap2_mjx.plant import mixed
 from hoap2_mjx.plant.dynamics import BodyTables, Centroidal
@@ -172,8 +173,6 @@ def feet_and_mixed(m, d, idx, tables: BodyTables, c: Centroidal,
     interpret: None = the kernel on a GPU backend (where `fits` takes the model and the state is
     float32), the XLA stage elsewhere; True = Pallas's interpreter; False = compiled (GPU only).
     Under differentiation: the XLA stage (module docstring)."""
-    from mujoco import mjx
-
     def xla():
         ft = mixed.feet(m, d, idx, tables)
         return ft, mixed.mixed(m, d, idx, c, ft)
