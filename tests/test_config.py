@@ -20,6 +20,8 @@ from hoap2_mjx.sim.rollout import RolloutSpec
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_CONFIGS = ("paper_flat", "paper_obstacle_nodamping", "paper_obstacle")
+# packaged run configs: the paper's three, and paper_obstacle with the fused GPU kernels
+PACKAGED_CONFIGS = PAPER_CONFIGS + ("paper_obstacle_fused",)
 
 
 def _nested(path: str, value):
@@ -148,7 +150,8 @@ def test_file_errors_are_one_line(tmp_path):
         load_config(typo)
     with pytest.raises(ConfigError, match="no such config file"):
         load_config(tmp_path / "missing.toml")
-    with pytest.raises(ConfigError, match=r"packaged: paper_flat, paper_obstacle, paper_obstacle_nodamping"):
+    with pytest.raises(ConfigError, match=r"packaged: paper_flat, paper_obstacle, paper_obstacle_fused, "
+                                          r"paper_obstacle_nodamping"):
         load_config("paper_stairs")
 
 
@@ -190,11 +193,19 @@ def test_cop_margin_none_and_raa_axes():
 
 
 def test_load_by_name_equals_load_by_path():
-    assert config.packaged_configs() == sorted(PAPER_CONFIGS)
-    for name in PAPER_CONFIGS:
+    assert config.packaged_configs() == sorted(PACKAGED_CONFIGS)
+    for name in PACKAGED_CONFIGS:
         assert load_config(name) == load_config(REPO / "configs" / f"{name}.toml")
     assert config.default_config().params == load_config("paper_obstacle").params
     assert config.default_config().scenario == load_config("paper_obstacle").scenario
+
+
+def test_the_fused_config_is_paper_obstacle_with_the_fused_kernels():
+    import dataclasses
+    fused, paper = load_config("paper_obstacle_fused"), load_config("paper_obstacle")
+    kernels = {"priority_kernel": "fused", "centroidal_kernel": "fused", "mixed_kernel": "fused"}
+    assert fused.options == dataclasses.replace(paper.options, **kernels)
+    assert dataclasses.replace(fused, name=paper.name, description=paper.description, options=paper.options) == paper
 
 
 @pytest.mark.parametrize("name", PAPER_CONFIGS)
