@@ -16,6 +16,7 @@ program are swept (`--warps`; one warp spills registers), and the levels' smalle
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -61,6 +62,7 @@ def looped(levels_fn, reps: int):
     return run
 
 
+@functools.lru_cache(maxsize=None)
 def centroidal_states(B: int, seed: int = 0):
     """(engine, batched mjx.Data): B perturbed stand states of the default robot after mjx.forward."""
     eng = Engine.get(DEFAULT_RUN_JOINTS)  # the default robot, as bench runs it
@@ -146,6 +148,16 @@ def compare(stage: str, B: int, args, module, looped_fn, one_tick, data) -> dict
     return row
 
 
+class _Rows(list):
+    def __init__(self, path: Path):
+        super().__init__()
+        self.path = path
+
+    def append(self, row: dict) -> None:
+        super().append(row)
+        save(self.path, self)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, action="append", default=None)
@@ -158,7 +170,7 @@ def main() -> None:
     ap.add_argument("--interpret", action="store_true", help="Pallas's interpreter (a CPU smoke run of this script)")
     ap.add_argument("--stage", choices=["levels", "centroidal", "mixed"], action="append", default=None)
     args = ap.parse_args()
-    rows = []
+    rows = _Rows(args.out)
     stages = args.stage or ["levels", "centroidal", "mixed"]
     for B in (args.batch or [8192]) if "levels" in stages else []:
         a = inputs(B)
@@ -193,10 +205,14 @@ def main() -> None:
         one_tick = lambda fused: jax.jit(jax.vmap(lambda dd, cc: stage(fused)(eng.mx, dd, eng.idx, eng.tables, cc)))(d, c)
         rows.append(compare("mixed", B, args, fused_mixed, lambda fused: looped_mixed(eng, stage(fused), args.reps),
                             one_tick, d))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"rows": rows, "device": str(jax.devices()[0]),
-                                    "jax": jax.__version__}, indent=1))
+    save(args.out, rows)
     print(f"wrote {args.out}")
+
+
+def save(path: Path, rows: list) -> None:
+    """The rows so far (written after every row: a call cut short keeps what it measured)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"rows": rows, "device": str(jax.devices()[0]), "jax": jax.__version__}, indent=1))
 
 
 if __name__ == "__main__":

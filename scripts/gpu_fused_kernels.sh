@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# One device call, ready (docs/performance.md, "The fused kernels"): each fused stage alone,
-# XLA ops vs the fused Pallas kernels (2, 4, 8 warps per program; the levels also with tiles ≥ 4) at 8,192 and 32,768 rollouts,
-# with their largest difference; then the closed loop's bench at 32,768 with the three fused kernels,
-# with none (the same bare step, cached after the first), with the fused levels only, and the
-# trace of the fused tick.
+# One device call, ready (docs/performance.md, "The fused kernels"), in order of what matters
+# (a step the call's time cannot hold is skipped): the closed loop's bench at 32,768 with the
+# three fused kernels, then with none (the same bare step, cached); each fused stage alone
+# against its XLA ops at 32,768 (2, 4, 8 warps per program; the levels also with tiles of 4),
+# with their largest difference; the bench with the fused levels only; the fused tick's trace.
 #
 #   run(command="bash scripts/gpu_fused_kernels.sh", carry=[".whl"])
 set -uo pipefail
@@ -21,11 +21,11 @@ step() {  # step NAME SECONDS_WANTED CMD...: run CMD unless the call's time is s
   timeout -k 10 -s INT "$t" "$@" 2>&1 | tr '\r' '\n' | grep -v "^ *$" | tail -40 | tee -a "$OUT/log.txt"
   echo "wall: $(( $(date +%s) - s )) s" | tee -a "$OUT/log.txt"
 }
-step stages 90 python3 scripts/fused_kernels_bench.py ${FL_ARGS:---batch 8192 --batch 32768} --out "$OUT/fused_kernels.json"
 B="bench --batch 32768 --steps 100 --repeats 2 --outputs survival"
 step bench_fused 150 python3 -m hoap2_mjx $B --priority-kernel fused --centroidal-kernel fused --mixed-kernel fused \
   --out "$OUT/bench_fused"
 step bench_xla 110 python3 -m hoap2_mjx $B --out "$OUT/bench_xla"
+step stages 90 python3 scripts/fused_kernels_bench.py ${FL_ARGS:---batch 32768} --out "$OUT/fused_kernels.json"
 step bench_fused_levels 110 python3 -m hoap2_mjx $B --priority-kernel fused --out "$OUT/bench_fused_levels"
 step trace_fused 100 python3 -m hoap2_mjx trace --batch 8192 --steps 20 --priority-kernel fused \
   --centroidal-kernel fused --mixed-kernel fused --out "$OUT/trace_fused"
