@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from hoap2_mjx.controller import tasks
-from hoap2_mjx.plant.precision import on_gpu, triton_params
+from hoap2_mjx.plant.fused import dot as _dot, on_gpu, pad, triton_params, with_reference_derivative
 
 Array = jax.Array
 
@@ -47,15 +47,6 @@ MIN_TILE = 16  # a level's rows and the right-hand sides are padded to a power o
 # instructions, scripts/triton_ptxas.py), not yet with XLA's Triton
 LP = 16  # levels' gates, padded (≤ 16 levels)
 NUM_WARPS = 4  # warps per program (one rollout): no register spills from 2 up, 1 spills (ptxas for sm_90a: scripts/triton_ptxas.py)
-
-_HI = jax.lax.Precision.HIGHEST  # fp32 products (Triton's IEEE path, no TF32)
-
-
-def _dot(a: Array, b: Array, ta: bool = False, tb: bool = False) -> Array:
-    """a·b, aᵀ·b (ta) or a·bᵀ (tb) of 2-D tiles, fp32."""
-    dims = (((0 if ta else 1,), (1 if tb else 0,)), ((), ()))
-    return jax.lax.dot_general(a, b, dims, precision=(_HI, _HI), preferred_element_type=jnp.float32)
-
 
 def _eye(k: int) -> Array:
     i = jax.lax.broadcasted_iota(jnp.int32, (k, k), 0)
@@ -117,12 +108,6 @@ def _levels_kernel(*refs, ms: tuple, lams: tuple, lam_abs: float, gate_mode: str
     N_out[...] = N
 
 
-def _pad(a: Array, rows: int, cols: int | None = None) -> Array:
-    if cols is None:
-        return jnp.pad(a, (0, rows - a.shape[0]))
-    return jnp.pad(a, ((0, rows - a.shape[0]), (0, cols - a.shape[1])))
-
-
 def _kernel_levels(Js, bs, gs, x, N, *, lams, lam_abs, gate_mode, refine, interpret):
     """The fused kernel on one rollout's (unpadded) levels: (x_K, N_K) as prioritized_levels."""
     from jax.experimental import pallas as pl
@@ -133,13 +118,13 @@ def _kernel_levels(Js, bs, gs, x, N, *, lams, lam_abs, gate_mode, refine, interp
     cols = lambda v: v[:, None] if vec else v
     tile = lambda k: max(MIN_TILE, 1 << (k - 1).bit_length())  # the power of two ≥ k, ≥ MIN_TILE
     rp = tile(r)
-    ins = [_pad(J.astype(jnp.float32), tile(J.shape[0]), NP) for J in Js]
-    ins += [_pad(cols(b).astype(jnp.float32), tile(b.shape[0]), rp) for b in bs]
-    ins.append(_pad(jnp.stack(gs).astype(jnp.float32), LP))
+    ins = [pad(J.astype(jnp.float32), tile(J.shape[0]), NP) for J in Js]
+    ins += [pad(cols(b).astype(jnp.float32), tile(b.shape[0]), rp) for b in bs]
+    ins.append(pad(jnp.stack(gs).astype(jnp.float32), LP))
     if x is not None:
-        ins.append(_pad(cols(x).astype(jnp.float32), NP, rp))
+        ins.append(pad(cols(x).astype(jnp.float32), NP, rp))
     if N is not None:
-        ins.append(_pad(N.astype(jnp.float32), NP, NP))
+        ins.append(pad(N.astype(jnp.float32), NP, NP))
     kernel = functools.partial(_levels_kernel, ms=tuple(J.shape[0] for J in Js), lams=lams, lam_abs=lam_abs,
                                gate_mode=gate_mode, refine=refine, has_x=x is not None, has_N=N is not None)
     params = {} if interpret else triton_params(NUM_WARPS)
@@ -197,13 +182,6 @@ def prioritized_levels(tasks_: Sequence[tasks.Task], x=None, N=None, lam_rel: fl
     elif (why := fits(tasks_, x, N)) is not None:
         raise ValueError(f"fused priority levels: {why}")
 
-    @jax.custom_jvp
-    def levels(Js, bs, gs, x, N):
-        return _kernel_levels(Js, bs, gs, x, N, lams=lams, lam_abs=float(lam_abs), gate_mode=gate_mode,
-                              refine=int(refine), interpret=interpret)
-
-    @levels.defjvp
-    def levels_jvp(primals, tangents):
-        return jax.jvp(reference, primals, tangents)
-
-    return levels(Js, bs, gs, x, N)
+    kernel = lambda Js, bs, gs, x, N: _kernel_levels(Js, bs, gs, x, N, lams=lams, lam_abs=float(lam_abs),
+                                                     gate_mode=gate_mode, refine=int(refine), interpret=interpret)
+    return with_reference_derivative(kernel, reference, Js, bs, gs, x, N)

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hoap2_mjx.plant import dynamics
-from hoap2_mjx.plant.precision import on_gpu, triton_params
+from hoap2_mjx.plant.fused import cross as _cross, on_gpu, pad, triton_params, with_reference_derivative
 
 Array = jax.Array
 
@@ -45,10 +45,6 @@ NUM_WARPS = 4  # warps per program: 255 registers at 2 (the limit), 168 at 4, 1 
 # packed scalar outputs: I_C (9), İ_C (9), c_m (3), ṙ_C (3), J̇_C q̇ (3), l_C (3), M (1)
 _S = {"I_C": (0, 9), "I_C_dot": (9, 9), "c_m": (18, 3), "com_vel": (21, 3), "com_acc_bias": (24, 3),
       "l_C": (27, 3), "mass": (30, 1)}
-
-
-def _cross(a, b):
-    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
 def _kernel(body_ref, dof_ref, anc_ref, own_ref, quat_ref, dof_out, s_out):
@@ -132,10 +128,6 @@ def _constants(tables: dynamics.BodyTables, nv: int) -> tuple[np.ndarray, np.nda
     return anc, own, quat
 
 
-def _pad(a: Array, rows: int, cols: int) -> Array:
-    return jnp.pad(a, ((0, rows - a.shape[0]), (0, cols - a.shape[1])))
-
-
 def fits(m, tables: dynamics.BodyTables) -> str | None:
     """Why the kernel cannot take this model (None: it can)."""
     nb, nv = tables.ancestor.shape[0] - 1, tables.ancestor.shape[1]
@@ -182,7 +174,7 @@ def _kernel_centroidal(m, tables, idx, fields: dict, interpret: bool) -> dynamic
     params = {} if interpret else triton_params(NUM_WARPS)
     out_shape = (jax.ShapeDtypeStruct((8, NV), jnp.float32), jax.ShapeDtypeStruct((32,), jnp.float32))
     dof_tile, s = pl.pallas_call(_kernel, out_shape=out_shape, interpret=interpret, **params)(
-        _pad(f32(body), NB, BODY_COLS), _pad(f32(dof), NV, DOF_COLS), jnp.asarray(anc), jnp.asarray(own),
+        pad(f32(body), NB, BODY_COLS), pad(f32(dof), NV, DOF_COLS), jnp.asarray(anc), jnp.asarray(own),
         jnp.asarray(quat))
     return _assemble(m, tables, idx, fields, dof_tile, s)
 
@@ -215,12 +207,5 @@ def centroidal(m, d, idx=None, tables: dynamics.BodyTables | None = None,
     elif (why := fits(m, tables)) is not None:
         raise ValueError(f"fused centroidal: {why}")
 
-    @jax.custom_jvp
-    def fused(fields):
-        return _kernel_centroidal(static, tables, idx, fields, interpret=interpret)
-
-    @fused.defjvp
-    def fused_jvp(primals, tangents):
-        return jax.jvp(reference, primals, tangents)
-
-    return fused(fields)
+    kernel = lambda fields: _kernel_centroidal(static, tables, idx, fields, interpret=interpret)
+    return with_reference_derivative(kernel, reference, fields)

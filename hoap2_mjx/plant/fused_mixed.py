@@ -30,25 +30,13 @@ from mujoco import mjx
 
 from hoap2_mjx.plant import mixed
 from hoap2_mjx.plant.dynamics import BodyTables, Centroidal
-from hoap2_mjx.plant.precision import on_gpu, triton_params
+from hoap2_mjx.plant.fused import cross as _cross, dot as _dot, on_gpu, pad, triton_params, with_reference_derivative
 
 Array = jax.Array
 
 NV = 32  # dofs, padded
 FEET_FIELDS = ("subtree_com", "site_xpos", "site_xmat", "cvel", "cdof", "cdof_dot", "qvel")  # what mixed.feet reads
 NUM_WARPS = 4  # warps per program: 205 registers, no spills (1 warp spills; ptxas for sm_90a: scripts/triton_ptxas.py)
-_HI = jax.lax.Precision.HIGHEST
-
-
-def _dot(a, b, ta=False):
-    dims = (((0 if ta else 1,), (0,)), ((), ()))
-    return jax.lax.dot_general(a, b, dims, precision=(_HI, _HI), preferred_element_type=jnp.float32)
-
-
-def _cross(a, b):
-    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-
-
 def _kernel(dof_ref, foot_ref, anc_ref, quat_ref, M_ref, qb_ref, jc_ref, cs_ref,
             J_out, JT_out, MM_out, cM_out, v_out):
     """dof (NV, 32): cdof 0-5, cdof_dot 6-11, q̇ 12, own body's cvel 13-18; foot (32,): per foot f
@@ -117,10 +105,6 @@ def _kernel(dof_ref, foot_ref, anc_ref, quat_ref, M_ref, qb_ref, jc_ref, cs_ref,
     v_out[...] = sum(jnp.where(vl == k, x, 0.0) for k, x in enumerate(twist + bias + h))
 
 
-def _pad(a: Array, *shape: int) -> Array:
-    return jnp.pad(a, [(0, s - n) for s, n in zip(shape, a.shape)])
-
-
 def fits(nv: int, idx) -> str | None:
     """Why the kernel cannot take this model (None: it can)."""
     if nv > NV:
@@ -150,9 +134,9 @@ def _kernel_stage(fields: dict, c: Centroidal, idx, tables: BodyTables, interpre
     params = {} if interpret else triton_params(NUM_WARPS)
     out_shape = tuple(jax.ShapeDtypeStruct(s, jnp.float32) for s in ((16, NV), (16, NV), (NV, NV), (NV,), (64,)))
     Jt, JTt, MMt, cM, v = pl.pallas_call(_kernel, out_shape=out_shape, interpret=interpret, **params)(
-        _pad(f32(dof), NV, 32), _pad(f32(fvec), 32), jnp.asarray(anc), jnp.asarray(quat),
-        _pad(f32(fields["M"]), NV, NV), _pad(f32(fields["qfrc_bias"]), NV), _pad(f32(c.J_com), 4, NV),
-        _pad(f32(cs), 16))
+        pad(f32(dof), NV, 32), pad(f32(fvec), 32), jnp.asarray(anc), jnp.asarray(quat),
+        pad(f32(fields["M"]), NV, NV), pad(f32(fields["qfrc_bias"]), NV), pad(f32(c.J_com), 4, NV),
+        pad(f32(cs), 16))
     n = idx.joint_dadr.shape[0]
     J = Jt[:12, :nv].reshape(2, 6, nv)
     JT = JTt[:12, :nv].reshape(2, 6, nv)
@@ -191,12 +175,5 @@ def feet_and_mixed(m, d, idx, tables: BodyTables, c: Centroidal,
         ft = mixed.feet(m, dd, idx, tables)
         return ft, mixed.mixed_from(fields["M"], fields["qfrc_bias"], fields["qvel"], idx, c, ft)
 
-    @jax.custom_jvp
-    def fused(fields, c):
-        return _kernel_stage(fields, c, idx, tables, interpret=interpret)
-
-    @fused.defjvp
-    def fused_jvp(primals, tangents):
-        return jax.jvp(reference, primals, tangents)
-
-    return fused(fields, c)
+    kernel = lambda fields, c: _kernel_stage(fields, c, idx, tables, interpret=interpret)
+    return with_reference_derivative(kernel, reference, fields, c)

@@ -20,17 +20,3 @@ def mm(a, b):
     """a @ b at the controller's precision."""
     return jax.numpy.matmul(a, b, precision=solve_precision())
 
-
-def on_gpu() -> bool:
-    """Whether JAX's default backend is a GPU: where the fused Pallas (Triton) kernels compile
-    (controller.fused_levels, plant.fused_centroidal)."""
-    return jax.default_backend() == "gpu"
-
-
-def triton_params(num_warps: int) -> dict:
-    """`pallas_call` keyword arguments for a Triton kernel of `num_warps` warps per program, one
-    pipeline stage (the fused kernels have no loads to pipeline). The class has been renamed across
-    JAX versions (CompilerParams, earlier TritonCompilerParams); none found: Pallas's defaults."""
-    from jax.experimental.pallas import triton as plgpu
-    cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams", None)
-    return {} if cls is None else {"compiler_params": cls(num_warps=num_warps, num_stages=1)}

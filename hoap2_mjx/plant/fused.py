@@ -1,0 +1,59 @@
+"""What the fused Pallas (Triton) kernels share: where they compile, their launch parameters, the
+small tile helpers, and the derivative they take from the XLA stage they replace.
+
+The kernels (controller.fused_levels, plant.fused_centroidal, plant.fused_mixed) run one Triton
+program per rollout on a GPU; off a GPU and under differentiation the XLA stage runs instead.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+_HI = jax.lax.Precision.HIGHEST  # fp32 products (Triton's IEEE path, no TF32)
+
+
+def on_gpu() -> bool:
+    """Whether JAX's default backend is a GPU: where the fused kernels compile."""
+    return jax.default_backend() == "gpu"
+
+
+def triton_params(num_warps: int) -> dict:
+    """`pallas_call` keyword arguments for a Triton kernel of `num_warps` warps per program, one
+    pipeline stage (the fused kernels have no loads to pipeline). The class has been renamed across
+    JAX versions (CompilerParams, earlier TritonCompilerParams); none found: Pallas's defaults."""
+    from jax.experimental.pallas import triton as plgpu
+    cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams", None)
+    return {} if cls is None else {"compiler_params": cls(num_warps=num_warps, num_stages=1)}
+
+
+def pad(a: Array, *shape: int) -> Array:
+    """`a` zero-padded at the end of each axis to `shape` (the kernels' power-of-two tiles)."""
+    return jnp.pad(a, [(0, s - n) for s, n in zip(shape, a.shape)])
+
+
+def dot(a: Array, b: Array, ta: bool = False, tb: bool = False) -> Array:
+    """a·b, aᵀ·b (ta) or a·bᵀ (tb) of 2-D tiles inside a kernel, fp32."""
+    dims = (((0 if ta else 1,), (1 if tb else 0,)), ((), ()))
+    return jax.lax.dot_general(a, b, dims, precision=(_HI, _HI), preferred_element_type=jnp.float32)
+
+
+def cross(a, b) -> list:
+    """a × b of 3-vectors given as 3 components each (scalars or vectors over a kernel's bodies)."""
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def with_reference_derivative(kernel, reference, *args):
+    """kernel(*args), whose JVP (and so its gradient) is the XLA reference's: jax.jvp(reference)
+    gives primal and tangent alike, so under differentiation the kernel does not run."""
+    @jax.custom_jvp
+    def fused(*a):
+        return kernel(*a)
+
+    @fused.defjvp
+    def fused_jvp(primals, tangents):
+        return jax.jvp(reference, primals, tangents)
+
+    return fused(*args)
