@@ -81,3 +81,38 @@ def test_a_program_that_cannot_be_exported_runs_traced(cache):
     with pytest.warns(UserWarning, match="not exported"):
         out = programs.cached(f, "callback", "none")(jnp.arange(3.0, dtype=jnp.float32))
     np.testing.assert_array_equal(np.asarray(out), [0.0, 2.0, 4.0])
+
+
+def test_the_directory_is_bounded_least_recently_used_first(tmp_path):
+    """Three programs of ~1 kB under a bound of two: saving the third removes the one used
+    longest ago (a load refreshes its use), never the one just saved."""
+    import os
+
+    import jax
+    import jax.numpy as jnp
+
+    before, before_max = programs.directory(), programs._MAX_BYTES
+    programs.enable(tmp_path)
+    try:
+        fs = {n: programs.cached(jax.jit(lambda x, k=k: x * k), f"f{n}", "none") for k, n in enumerate("abc")}
+        x = jnp.arange(256.0, dtype=jnp.float32)
+        for n in "ab":
+            fs[n](x)
+        sizes = [p.stat().st_size + p.with_suffix(".tree").stat().st_size for p in tmp_path.glob("*.jaxexport")]
+        old = {p.name[:2]: p for p in tmp_path.glob("*.jaxexport")}
+        os.utime(old["fa"], (1.0, 1.0))
+        os.utime(old["fb"], (2.0, 2.0))
+        programs.cached(_never_traced, "fa", "none")(x)  # loads fa (a fresh cached(), as a new process) → used now
+        assert old["fa"].stat().st_mtime > 2.0
+        programs.enable(tmp_path, max_bytes=int(2.5 * max(sizes)))
+        fs["c"](x)
+        left = sorted(p.name[:2] for p in tmp_path.glob("*.jaxexport"))
+        assert left == ["fa", "fc"], left
+        assert sorted(p.name[:2] for p in tmp_path.glob("*.tree")) == ["fa", "fc"]
+        programs.enable(tmp_path, max_bytes=1)  # nothing fits: all but the one just saved go
+        programs.cached(jax.jit(lambda x: x + 1), "fd", "none")(x)
+        assert sorted(p.name[:2] for p in tmp_path.glob("*.jaxexport")) == ["fd"]
+        with pytest.raises(ValueError, match="max_bytes must be positive"):
+            programs.enable(tmp_path, max_bytes=0)
+    finally:
+        programs.enable(before, before_max)

@@ -83,7 +83,7 @@ def main() -> None:
 
     Compiled functions are kept in a persistent cache (~/.cache/hoap2-mjx/jax; set
     HOAP2_MJX_CACHE to another folder, or to "off"), so a rerun of the same shapes skips the
-    compile.
+    compile; its traced programs are kept under HOAP2_MJX_PROGRAMS_MAX_MB (1024).
     """
     from hoap2_mjx.sim.engine import enable_compilation_cache
 

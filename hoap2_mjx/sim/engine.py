@@ -80,7 +80,9 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     A cache directory already configured (JAX_COMPILATION_CACHE_DIR, a test harness) is kept.
     With its own directory it also keeps the traced programs of the batched rollouts under
     `programs/` (sim.programs: a warm start without tracing; HOAP2_MJX_PROGRAMS=off keeps only
-    the compilation cache).
+    the compilation cache; HOAP2_MJX_PROGRAMS_MAX_MB bounds them, 1024 by default, least
+    recently used removed first). JAX's own cache is not bounded unless JAX is told to
+    (JAX_COMPILATION_CACHE_MAX_SIZE, in bytes; its eviction needs the `filelock` package).
     Returns the directory used, or None when disabled.
     """
     import os
@@ -98,7 +100,12 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     from hoap2_mjx.sim import programs
 
     if os.environ.get("HOAP2_MJX_PROGRAMS", "on").lower() != "off":
-        programs.enable(Path(path) / "programs")
+        mb = os.environ.get("HOAP2_MJX_PROGRAMS_MAX_MB", "")
+        try:
+            max_bytes = int(float(mb) * (1 << 20)) if mb else programs.DEFAULT_MAX_BYTES
+        except ValueError:
+            raise ValueError(f"HOAP2_MJX_PROGRAMS_MAX_MB must be a number of megabytes, got {mb!r}") from None
+        programs.enable(Path(path) / "programs", max_bytes)
     return path
 
 

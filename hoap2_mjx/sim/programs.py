@@ -20,6 +20,11 @@ serialiser is missing, or (with a warning) when the program cannot be exported; 
 program file is warned about and exported again. The fused kernels' Triton calls are exported
 without JAX's cross-version check: the key pins the versions that read the file.
 
+Size: the directory is kept under `max_bytes` (1 GiB unless `enable` is told otherwise,
+$HOAP2_MJX_PROGRAMS_MAX_MB through the CLI): after each save the least recently used programs
+(a load touches its file) are removed until the rest fit, never the one just saved. Every code
+change is a new key, so without a bound the directory would grow by one program per version.
+
 Host side and impure (files, a process-wide directory); the programs themselves are pure.
 """
 
@@ -36,12 +41,18 @@ import jax
 import jax.numpy as jnp
 
 _DIR: Path | None = None
+DEFAULT_MAX_BYTES = 1 << 30
+_MAX_BYTES = DEFAULT_MAX_BYTES
 
 
-def enable(path: str | os.PathLike | None) -> Path | None:
-    """Keep traced programs under `path` (None: off). Returns the directory."""
-    global _DIR
+def enable(path: str | os.PathLike | None, max_bytes: int = DEFAULT_MAX_BYTES) -> Path | None:
+    """Keep traced programs under `path` (None: off), at most `max_bytes` of them (least recently
+    used removed first). Returns the directory."""
+    global _DIR, _MAX_BYTES
+    if max_bytes <= 0:
+        raise ValueError(f"program cache: max_bytes must be positive, got {max_bytes}")
     _DIR = None if path is None else Path(path)
+    _MAX_BYTES = int(max_bytes)
     if _DIR is not None:
         _DIR.mkdir(parents=True, exist_ok=True)
     return _DIR
@@ -124,6 +135,7 @@ def _load_or_export(fn, name, static, in_tree, avals):
         try:
             exp = export.deserialize(bytearray(path.read_bytes()))
             out_tree = pickle.loads(tree_path.read_bytes())
+            os.utime(path)  # used now: the last to be evicted
             return jax.jit(exp.call), out_tree
         except Exception as e:  # noqa: BLE001  (a truncated or foreign file: export again)
             warnings.warn(f"program cache: {path.name} unreadable ({type(e).__name__}: {e}); exporting it again")
@@ -144,4 +156,34 @@ def _load_or_export(fn, name, static, in_tree, avals):
         tmp = p.with_suffix(p.suffix + f".{os.getpid()}.tmp")
         tmp.write_bytes(data)
         os.replace(tmp, p)  # atomic: a concurrent reader sees the old file or the whole new one
+    evict(keep=path)
     return jax.jit(exp.call), box["tree"]
+
+
+def evict(keep: Path | None = None) -> list[Path]:
+    """Remove the least recently used programs (file mtime) until the directory holds at most
+    the size bound; never `keep`. Returns the programs removed. A file another process removed
+    meanwhile is skipped."""
+    if _DIR is None:
+        return []
+    entries = []
+    for p in _DIR.glob("*.jaxexport"):
+        try:
+            st = p.stat()
+            tree = p.with_suffix(".tree")
+            size = st.st_size + (tree.stat().st_size if tree.exists() else 0)
+        except FileNotFoundError:
+            continue
+        entries.append((st.st_mtime, p, size))
+    total = sum(size for _, _, size in entries)
+    removed = []
+    for _, p, size in sorted(entries, key=lambda e: e[0]):
+        if total <= _MAX_BYTES:
+            break
+        if keep is not None and p == keep:
+            continue
+        for q in (p, p.with_suffix(".tree")):
+            q.unlink(missing_ok=True)
+        total -= size
+        removed.append(p)
+    return removed
