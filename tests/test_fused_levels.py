@@ -105,6 +105,24 @@ def test_fused_kernel_lowers_to_triton():
     assert exp.mlir_module().count("__gpu$xla.gpu.triton") == 2
 
 
+def test_compiling_a_kernel_silences_only_the_triton_deprecation():
+    """JAX ≥ 0.11 warns at every Triton lowering that the backend is deprecated; once a kernel is
+    compiled that one message is ignored, other deprecations still warn."""
+    import warnings
+
+    from hoap2_mjx.plant import fused
+
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")  # below what the kernel installs
+        fused._filter_triton_deprecation.cache_clear()  # once per process; pytest resets filters per test
+        fused.triton_params(fused_levels.NUM_WARPS)
+        warnings.warn("The Pallas Triton backend is deprecated and will be removed in a future JAX version.",
+                      DeprecationWarning)
+        warnings.warn("something else is deprecated", DeprecationWarning)
+    fused._filter_triton_deprecation.cache_clear()
+    assert [str(w.message) for w in seen] == ["something else is deprecated"]
+
+
 def test_fused_levels_refuse_what_the_kernel_cannot_hold():
     motion, _ = _levels(6, r=20)  # 20 right-hand sides > the kernel's 16
     with pytest.raises(ValueError, match="right-hand sides"):

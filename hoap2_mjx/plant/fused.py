@@ -7,6 +7,9 @@ program per rollout on a GPU; off a GPU and under differentiation the XLA stage 
 
 from __future__ import annotations
 
+import functools
+import warnings
+
 import jax
 import jax.numpy as jnp
 
@@ -20,10 +23,25 @@ def on_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
+# JAX 0.11 deprecates Pallas's Triton backend (Mosaic GPU is its successor) and warns at every
+# lowering of a Triton pallas_call; the kernels keep it (their programs are one rollout each, with
+# no tensor-core tiles for Mosaic's warpgroups) until JAX removes it. Filtered by its exact text.
+TRITON_DEPRECATION = r"The Pallas Triton backend is deprecated and will be removed in a future JAX version"
+
+
+@functools.cache
+def _filter_triton_deprecation() -> None:
+    """Ignore `TRITON_DEPRECATION` (that message, as a DeprecationWarning, for the process) once a
+    fused kernel is first compiled: JAX raises it when the jit around the whole rollout is
+    lowered, after the kernel's trace, so a filter scoped to the call site would not see it."""
+    warnings.filterwarnings("ignore", message=TRITON_DEPRECATION, category=DeprecationWarning)
+
+
 def triton_params(num_warps: int) -> dict:
     """`pallas_call` keyword arguments for a Triton kernel of `num_warps` warps per program, one
     pipeline stage (the fused kernels have no loads to pipeline). The class has been renamed across
     JAX versions (CompilerParams, earlier TritonCompilerParams); none found: Pallas's defaults."""
+    _filter_triton_deprecation()
     from jax.experimental.pallas import triton as plgpu
     cls = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams", None)
     return {} if cls is None else {"compiler_params": cls(num_warps=num_warps, num_stages=1)}
