@@ -28,7 +28,7 @@ import numpy as np
 from mujoco import mjx
 
 from hoap2_mjx.controller import fused_levels, tasks
-from hoap2_mjx.plant import dynamics, fused_centroidal, fused_mixed, mixed
+from hoap2_mjx.plant import dynamics, fused_centroidal, fused_mixed, mixed, precision
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
 from hoap2_mjx.sim.engine import Engine
 
@@ -37,15 +37,15 @@ def inputs(B: int, n: int = 20, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     f = lambda *s: jnp.asarray(rng.normal(size=(B, *s)), jnp.float32)
     return {"Jc": f(12, n), "bc": f(12, 4), "JR": f(6, n), "bR": f(6, 4), "Jr": f(3, n), "br": f(3),
-            "g": jnp.asarray(rng.uniform(size=B), jnp.float32)}
+            "g": jnp.asarray(rng.uniform(size=B), jnp.float32), "xi": f(n)}
 
 
 def tick(levels_fn):
-    """One rollout's levels as the controller's crb path calls them: motion levels, then the RAA."""
-    def one(Jc, bc, JR, bR, Jr, br, g):
+    """One rollout's levels as the controller's crb path calls them: the motion levels (x, N),
+    then the RAA level from them, x + N ξ (levels_fn(levels, x, N, xi) returns it)."""
+    def one(Jc, bc, JR, bR, Jr, br, g, xi):
         X, N = levels_fn([(Jc, bc, 1.0), (JR, bR, 1.0 - g)])
-        x, N = levels_fn([(Jr, br, g, 1e-3)], X[:, 0], N)
-        return x, N
+        return levels_fn([(Jr, br, g, 1e-3)], X[:, 0], N, xi)
     return jax.vmap(one)
 
 
@@ -56,8 +56,8 @@ def looped(levels_fn, reps: int):
     def run(a):
         def body(_, c):
             Jc, acc = c
-            x, N = f(Jc, a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"])
-            return Jc + 1e-7 * x[:, None, :], acc + N[:, 0, 0]
+            dd = f(Jc, a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"], a["xi"])
+            return Jc + 1e-7 * dd[:, None, :], acc + dd[:, 0]
         return jax.lax.fori_loop(0, reps, body, (a["Jc"], jnp.zeros(a["g"].shape)))
     return run
 
@@ -174,12 +174,16 @@ def main() -> None:
     stages = args.stage or ["levels", "centroidal", "mixed"]
     for B in (args.batch or [8192]) if "levels" in stages else []:
         a = inputs(B)
-        levels = lambda fused: (
-            (lambda lv, x=None, N=None: fused_levels.prioritized_levels(lv, x, N, gate_mode="blend",
-                                                                         interpret=args.interpret))
-            if fused else
-            (lambda lv, x=None, N=None: tasks.prioritized_levels(lv, x, N, gate_mode="blend", solver="gauss_jordan")))
-        one_tick = lambda fused: tick(levels(fused))(a["Jc"], a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"])
+        def levels(fused):
+            if fused:
+                return lambda lv, x=None, N=None, xi=None: fused_levels.prioritized_levels(
+                    lv, x, N, gate_mode="blend", interpret=args.interpret, xi=xi)
+
+            def xla(lv, x=None, N=None, xi=None):  # as the controller: x + N ξ after the levels
+                xK, NK = tasks.prioritized_levels(lv, x, N, gate_mode="blend", solver="gauss_jordan")
+                return (xK, NK) if xi is None else xK + precision.mm(NK, xi)
+            return xla
+        one_tick = lambda fused: tick(levels(fused))(a["Jc"], a["bc"], a["JR"], a["bR"], a["Jr"], a["br"], a["g"], a["xi"])
         rows.append(compare("levels", B, args, fused_levels, lambda fused: looped(levels(fused), args.reps),
                             one_tick, a))
     for B in (args.batch or [8192]) if "centroidal" in stages else []:

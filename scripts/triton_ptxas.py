@@ -47,12 +47,13 @@ def dump(out: Path) -> None:
                                            disabled_checks=programs._disabled_checks(export))(*specs)
     n = 20  # the default robot's joints
 
-    def tick(Jc, bc, JR, bR, g, Jr, br):
+    def tick(Jc, bc, JR, bR, g, Jr, br, xi):  # as the controller: the RAA call returns x + N ξ
         X, N = fused_levels.prioritized_levels([(Jc, bc, 1.0), (JR, bR, 1.0 - g)], gate_mode="blend",
                                                interpret=False)
-        return fused_levels.prioritized_levels([(Jr, br, g, 1e-3)], X[:, 0], N, gate_mode="blend", interpret=False)
+        return fused_levels.prioritized_levels([(Jr, br, g, 1e-3)], X[:, 0], N, gate_mode="blend", interpret=False,
+                                               xi=xi)
     cuda(jax.vmap(tick), *[jax.ShapeDtypeStruct((8, *s), jnp.float32)
-                           for s in [(12, n), (12, 4), (6, n), (6, 4), (), (3, n), (3,)]])
+                           for s in [(12, n), (12, 4), (6, n), (6, 4), (), (3, n), (3,), (n,)]])
     mj = model.load(DEFAULT_RUN_JOINTS)
     mx, idx, tables = model.put(mj), model.index(mj), dynamics.body_tables(mj)
     d = jax.tree.map(lambda x: jax.ShapeDtypeStruct((4, *jnp.shape(x)), jnp.asarray(x).dtype), mjx.make_data(mx))

@@ -63,11 +63,9 @@ def commands_crb(mx, idx, tables):
     return _commands(mx, idx, tables, OPTS_CRB)
 
 
-@pytest.fixture(scope="module")
-def commands_crb_fused(mx, idx, tables):
-    """The authors' reading with the priority levels, the centroidal stage and the mixed EoM in
-    their fused kernels (options.priority_kernel, centroidal_kernel, mixed_kernel), their programs
-    run through Pallas's interpreter here (on a GPU Triton compiles the same ones)."""
+def _commands_interpreted(mx, idx, tables, opts):
+    """_commands with the fused kernels' programs run through Pallas's interpreter (on a GPU
+    Triton compiles the same ones); also the names of the kernels traced."""
     from hoap2_mjx.controller import fused_levels
     from hoap2_mjx.plant import fused_centroidal, fused_mixed
     calls = []
@@ -82,10 +80,18 @@ def commands_crb_fused(mx, idx, tables):
                           (fused_mixed, "_kernel_stage")):
             mp.setattr(mod, "on_gpu", lambda: True)
             mp.setattr(mod, name, interpreted(getattr(mod, name)))
-        out = _commands(mx, idx, tables, FUSED)
+        out = _commands(mx, idx, tables, opts)
+    return out, sorted(calls)
+
+
+@pytest.fixture(scope="module")
+def commands_crb_fused(mx, idx, tables):
+    """The authors' reading with the priority levels, the centroidal stage and the mixed EoM in
+    their fused kernels (options.priority_kernel, centroidal_kernel, mixed_kernel)."""
+    out, calls = _commands_interpreted(mx, idx, tables, FUSED)
     # traced once: the motion levels, the RAA level, the centroidal stage and the mixed EoM, all
     # in their kernels
-    assert sorted(calls) == ["_kernel_centroidal", "_kernel_levels", "_kernel_levels", "_kernel_stage"]
+    assert calls == ["_kernel_centroidal", "_kernel_levels", "_kernel_levels", "_kernel_stage"]
     return out
 
 
@@ -266,6 +272,16 @@ def test_fused_levels_tick_equals_the_xla_tick(commands_crb, commands_crb_fused,
     for name in ("qacc_M", "tau_raw", "F"):
         x, y = getattr(b, name), getattr(a, name)
         assert np.abs(x - y).max() <= FUSED_TICK_RTOL * np.abs(y).max(), name
+
+
+def test_fused_levels_whole_body_tick_equals_the_xla_tick(mx, idx, tables, commands):
+    """The whole-body reading solves every level in one call, its x + N ξ in the kernel."""
+    (_, _, fused), calls = _commands_interpreted(mx, idx, tables, dataclasses.replace(OPTS, priority_kernel="fused"))
+    assert calls == ["_kernel_levels"]
+    for a, b in zip(commands[2], fused):
+        for name in ("qacc_M", "tau_raw", "F"):
+            x, y = getattr(b, name), getattr(a, name)
+            assert np.abs(x - y).max() <= FUSED_TICK_RTOL * np.abs(y).max(), name
 
 
 def test_crb_resolve_is_consistent_with_the_crb_wrench(mj_model, idx, commands_crb_no_raa):

@@ -61,6 +61,45 @@ def test_fused_kernel_equals_the_xla_levels(gate_mode, min_tile, monkeypatch):
     np.testing.assert_allclose(Jc @ X1, bc, atol=TASK_REL_TOL * float(jnp.abs(bc).max()))
 
 
+def _x_plus_N_xi(motion, raa, xi, gate_mode, dtype):
+    """The reference x_K + N_K ξ of the RAA call continuing from the motion levels, in `dtype`."""
+    cast = lambda lv: [tuple(jnp.asarray(a, dtype) if hasattr(a, "shape") else a for a in t) for t in lv]
+    X, N = tasks.prioritized_levels(cast(motion), gate_mode=gate_mode, solver="gauss_jordan")
+    x, M = tasks.prioritized_levels(cast(raa), X[:, 0], N, gate_mode=gate_mode, solver="gauss_jordan")
+    return X, N, x + M @ jnp.asarray(xi, dtype)
+
+
+@pytest.mark.parametrize("min_tile", [16, 4])
+@pytest.mark.parametrize("gate_mode", ["blend", "rows"])
+def test_fused_kernel_with_xi_equals_x_plus_N_xi(gate_mode, min_tile, monkeypatch):
+    """With ξ the kernel returns x_K + N_K ξ without the last level's N (x' = x_{K−1} + N_{K−1} ξ
+    solved from), continuing from (x, N) (the RAA call) and from nothing (the whole-body path's
+    one call). Against float64: as accurate as the float32 reference (the "rows" gate of these
+    random levels is ill-conditioned, both float32 answers ~5e-4 off); in the controller's
+    "blend" mode also equal to the float32 reference to FUSED_REL_TOL."""
+    monkeypatch.setattr(fused_levels, "MIN_TILE", min_tile)
+    motion, raa = _levels(7)
+    rng = np.random.default_rng(8)
+    xi = jnp.asarray(rng.normal(size=N_DOF), jnp.float32)
+    X0, N0, want32 = _x_plus_N_xi(motion, raa, xi, gate_mode, jnp.float32)
+    with jax.enable_x64(True):
+        want64 = np.asarray(_x_plus_N_xi(motion, raa, xi, gate_mode, jnp.float64)[2])
+    got = fused_levels.prioritized_levels(raa, X0[:, 0], N0, gate_mode=gate_mode, interpret=True, xi=xi)
+    assert got.shape == (N_DOF,)
+    err = lambda a: float(np.max(np.abs(np.asarray(a, np.float64) - want64)) / np.max(np.abs(want64)))
+    assert err(got) <= 2.0 * err(want32) + 0.1 * FUSED_REL_TOL, (err(got), err(want32))
+    if gate_mode == "blend":
+        assert _rel(got, want32) < FUSED_REL_TOL
+        x_alone = fused_levels.prioritized_levels(raa, X0[:, 0], N0, gate_mode=gate_mode, interpret=True)[0]
+        assert _rel(x_alone, want32) > 100 * FUSED_REL_TOL  # ξ moves the answer well past the tolerance
+    # the whole-body path: every level in one call, several right-hand sides
+    Xi = jnp.asarray(rng.normal(size=(N_DOF, 4)), jnp.float32)
+    got = fused_levels.prioritized_levels(motion, gate_mode=gate_mode, interpret=True, xi=Xi)
+    assert _rel(got, X0 + N0 @ Xi) < FUSED_REL_TOL
+    with pytest.raises(ValueError, match="ξ of shape"):
+        fused_levels.prioritized_levels(motion, gate_mode=gate_mode, interpret=True, xi=xi)
+
+
 def test_fused_kernel_under_vmap_equals_each_rollout():
     cases = [_levels(s) for s in (1, 2, 3)]
     stack = lambda i, j: jnp.stack([jnp.asarray(c[0][i][j]) for c in cases])

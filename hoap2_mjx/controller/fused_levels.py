@@ -7,7 +7,15 @@ each level k, with A = J_k N_{k−1}, r = b_k − J_k x_{k−1}, λ² = lam_rel�
     y = G⁻¹ [r, A],   y ← G⁻¹ ([r, A] + λ² y)   (`refine` times: iterated Tikhonov),
     x_k = x_{k−1} + w N_{k−1} Aᵀ y_r,   N_k = N_{k−1} − w N_{k−1} Aᵀ y_A,
 
-with the "rows" / "blend" gates of the tasks module (w = 1 with A, r gated, or w = g). What
+with the "rows" / "blend" gates of the tasks module (w = 1 with A, r gated, or w = g).
+
+With a null-space motion ξ the call returns x_K + N_K ξ alone, and its last level needs no N:
+the refined G⁻¹ is linear in its right-hand side, so N_K ξ = N_{K−1} ξ − w N_{K−1} Aᵀ G⁻¹ A ξ and
+
+    x_K + N_K ξ = x' + w N_{K−1} Aᵀ G⁻¹ (b_K − J_K x'),   x' = x_{K−1} + N_{K−1} ξ
+
+(in exact arithmetic; in float32 to rounding): the last level solves from x' for its one
+right-hand side, without y_A, the N update and N's write (a third of the RAA call's bytes). What
 differs is where it runs: XLA emits every product and every elimination step of every level as
 its own kernel, a pass over the whole batch's task matrices each (about 70 kernels per tick on
 a GPU, docs/performance.md); here one Triton program per rollout holds its J's, G⁻¹, x and N in
@@ -35,6 +43,7 @@ import jax
 import jax.numpy as jnp
 
 from hoap2_mjx.controller import tasks
+from hoap2_mjx.plant import precision
 from hoap2_mjx.plant.fused import dot as _dot, on_gpu, pad, triton_params, with_reference_derivative
 
 Array = jax.Array
@@ -74,18 +83,24 @@ def _gauss_jordan(G: Array, m: int) -> Array:
 
 
 def _levels_kernel(*refs, ms: tuple, lams: tuple, lam_abs: float, gate_mode: str, refine: int,
-                   has_x: bool, has_N: bool):
+                   has_x: bool, has_N: bool, has_xi: bool):
     """One rollout's levels: refs = J_1..J_K (MP, NP), b_1..b_K (MP, RP), gates (LP,),
-    [x (NP, RP)], [N (NP, NP)], then the outputs x (NP, RP), N (NP, NP)."""
+    [x (NP, RP)], [N (NP, NP)], [ξ (NP, RP)], then the outputs x (NP, RP) and N (NP, NP), or
+    with ξ the one output x_K + N_K ξ (NP, RP) (module docstring: the last level without N)."""
     K = len(ms)
     J_refs, b_refs, g_ref = refs[:K], refs[K:2 * K], refs[2 * K]
-    rest = refs[2 * K + 1:]
-    x = rest[0][...] if has_x else None
-    N = rest[int(has_x)][...] if has_N else None
-    x_out, N_out = rest[-2:]
+    ins = refs[2 * K + 1:]
+    x = ins[0][...] if has_x else None
+    N = ins[int(has_x)][...] if has_N else None
+    xi = ins[int(has_x) + int(has_N)][...] if has_xi else None
+    outs = ins[int(has_x) + int(has_N) + int(has_xi):]
     gates = g_ref[...]
     lev = jax.lax.broadcasted_iota(jnp.int32, (LP,), 0)
     for k in range(K):
+        last_with_xi = has_xi and k == K - 1
+        if last_with_xi:  # x' = x_{K−1} + N_{K−1} ξ: the last level solves from it, no N after
+            step = xi if N is None else _dot(N, xi)
+            x = step if x is None else x + step
         J, b = J_refs[k][...], b_refs[k][...]
         g = jnp.sum(jnp.where(lev == k, gates, 0.0))
         lam_sq = lams[k] ** 2 * jnp.sum(J * J) + lam_abs ** 2
@@ -96,20 +111,29 @@ def _levels_kernel(*refs, ms: tuple, lams: tuple, lam_abs: float, gate_mode: str
         else:
             w = g
         Ginv = _gauss_jordan(_dot(A, A, tb=True) + lam_sq * _eye(J.shape[0]), ms[k])
-        y_r, y_A = _dot(Ginv, r), _dot(Ginv, A)
+        y_r = _dot(Ginv, r)
         for _ in range(refine):
-            y_r, y_A = _dot(Ginv, r + lam_sq * y_r), _dot(Ginv, A + lam_sq * y_A)
-        dx, dN = _dot(A, y_r, ta=True), _dot(A, y_A, ta=True)  # Aᵀ y  (NP, RP), (NP, NP)
+            y_r = _dot(Ginv, r + lam_sq * y_r)
+        dx = _dot(A, y_r, ta=True)  # Aᵀ y_r  (NP, RP)
         if N is not None:
-            dx, dN = _dot(N, dx), _dot(N, dN)
+            dx = _dot(N, dx)
         x = w * dx if x is None else x + w * dx
-        N = (_eye(NP) if N is None else N) - w * dN
-    x_out[...] = x
-    N_out[...] = N
+        if not last_with_xi:
+            y_A = _dot(Ginv, A)
+            for _ in range(refine):
+                y_A = _dot(Ginv, A + lam_sq * y_A)
+            dN = _dot(A, y_A, ta=True)  # Aᵀ y_A  (NP, NP)
+            if N is not None:
+                dN = _dot(N, dN)
+            N = (_eye(NP) if N is None else N) - w * dN
+    outs[0][...] = x
+    if not has_xi:
+        outs[1][...] = N
 
 
-def _kernel_levels(Js, bs, gs, x, N, *, lams, lam_abs, gate_mode, refine, interpret):
-    """The fused kernel on one rollout's (unpadded) levels: (x_K, N_K) as prioritized_levels."""
+def _kernel_levels(Js, bs, gs, x, N, xi, *, lams, lam_abs, gate_mode, refine, interpret):
+    """The fused kernel on one rollout's (unpadded) levels: (x_K, N_K) as prioritized_levels, or
+    x_K + N_K ξ alone when ξ is given."""
     from jax.experimental import pallas as pl
 
     n = Js[0].shape[1]
@@ -125,21 +149,27 @@ def _kernel_levels(Js, bs, gs, x, N, *, lams, lam_abs, gate_mode, refine, interp
         ins.append(pad(cols(x).astype(jnp.float32), NP, rp))
     if N is not None:
         ins.append(pad(N.astype(jnp.float32), NP, NP))
+    if xi is not None:
+        ins.append(pad(cols(xi).astype(jnp.float32), NP, rp))
     kernel = functools.partial(_levels_kernel, ms=tuple(J.shape[0] for J in Js), lams=lams, lam_abs=lam_abs,
-                               gate_mode=gate_mode, refine=refine, has_x=x is not None, has_N=N is not None)
+                               gate_mode=gate_mode, refine=refine, has_x=x is not None, has_N=N is not None,
+                               has_xi=xi is not None)
     params = {} if interpret else triton_params(NUM_WARPS)
-    out_shape = (jax.ShapeDtypeStruct((NP, rp), jnp.float32), jax.ShapeDtypeStruct((NP, NP), jnp.float32))
-    xo, No = pl.pallas_call(kernel, out_shape=out_shape, interpret=interpret, **params)(*ins)
-    xo = xo[:n, :r]
-    return (xo[:, 0] if vec else xo), No[:n, :n]
+    out_shape = (jax.ShapeDtypeStruct((NP, rp), jnp.float32),)
+    if xi is None:
+        out_shape += (jax.ShapeDtypeStruct((NP, NP), jnp.float32),)
+    outs = pl.pallas_call(kernel, out_shape=out_shape, interpret=interpret, **params)(*ins)
+    xo = outs[0][:n, :r]
+    xo = xo[:, 0] if vec else xo
+    return xo if xi is not None else (xo, outs[1][:n, :n])
 
 
-def fits(tasks_: Sequence[tasks.Task], x=None, N=None) -> str | None:
+def fits(tasks_: Sequence[tasks.Task], x=None, N=None, xi=None) -> str | None:
     """Why the kernel cannot take these levels (None: it can): its tiles' sizes and float32."""
     n = jnp.asarray(tasks_[0][0]).shape[1]
     b0 = jnp.asarray(tasks_[0][1])
     r = 1 if b0.ndim == 1 else b0.shape[1]
-    dtypes = {jnp.asarray(t[0]).dtype for t in tasks_} | ({jnp.asarray(x).dtype} if x is not None else set())
+    dtypes = {jnp.asarray(t[0]).dtype for t in tasks_} | {jnp.asarray(v).dtype for v in (x, N, xi) if v is not None}
     if n > NP:
         return f"{n} unknowns > {NP}"
     if r > RP:
@@ -155,8 +185,11 @@ def fits(tasks_: Sequence[tasks.Task], x=None, N=None) -> str | None:
 
 def prioritized_levels(tasks_: Sequence[tasks.Task], x=None, N=None, lam_rel: float = tasks.LAM_REL,
                        lam_abs: float = tasks.LAM_ABS, gate_mode: str = "rows", refine: int = tasks.REFINE,
-                       interpret: bool | None = None) -> tuple[Array, Array]:
-    """`tasks.prioritized_levels` (solver "gauss_jordan"), its levels in one fused kernel on a GPU.
+                       interpret: bool | None = None, xi=None):
+    """`tasks.prioritized_levels` (solver "gauss_jordan"), its levels in one fused kernel on a GPU:
+    (x_K, N_K); with a null-space motion `xi` (the shape of x) only x_K + N_K ξ, which the kernel
+    computes without the last level's N (module docstring; the reference: x_K + mm(N_K, ξ) at the
+    controller's precision, as `tasks.prioritized_solve` and the controller compute it).
 
     interpret: None = the kernel on a GPU backend, the XLA reference elsewhere (or where `fits`
     refuses the shapes); True = the kernel through Pallas's interpreter (any backend: tests);
@@ -170,18 +203,23 @@ def prioritized_levels(tasks_: Sequence[tasks.Task], x=None, N=None, lam_rel: fl
     lams = tuple(float(t[3]) if len(t) > 3 else float(lam_rel) for t in tasks_)
     x = None if x is None else jnp.asarray(x)
     N = None if N is None else jnp.asarray(N)
+    xi = None if xi is None else jnp.asarray(xi)
+    if xi is not None and xi.shape != (want := (Js[0].shape[1], *bs[0].shape[1:])):
+        raise ValueError(f"fused priority levels: ξ of shape {xi.shape}, the solution's is {want}")
 
-    def reference(Js, bs, gs, x, N):
+    def reference(Js, bs, gs, x, N, xi):
         levels = [(J, b, g, lam) for J, b, g, lam in zip(Js, bs, gs, lams)]
-        return tasks.prioritized_levels(levels, x, N, lam_rel, lam_abs, gate_mode, refine, solver="gauss_jordan")
+        xK, NK = tasks.prioritized_levels(levels, x, N, lam_rel, lam_abs, gate_mode, refine, solver="gauss_jordan")
+        return (xK, NK) if xi is None else xK + precision.mm(NK, xi)
 
     if interpret is None:
-        if not on_gpu() or fits(tasks_, x, N) is not None:
-            return reference(Js, bs, gs, x, N)
+        if not on_gpu() or fits(tasks_, x, N, xi) is not None:
+            return reference(Js, bs, gs, x, N, xi)
         interpret = False
-    elif (why := fits(tasks_, x, N)) is not None:
+    elif (why := fits(tasks_, x, N, xi)) is not None:
         raise ValueError(f"fused priority levels: {why}")
 
-    kernel = lambda Js, bs, gs, x, N: _kernel_levels(Js, bs, gs, x, N, lams=lams, lam_abs=float(lam_abs),
-                                                     gate_mode=gate_mode, refine=int(refine), interpret=interpret)
-    return with_reference_derivative(kernel, reference, Js, bs, gs, x, N)
+    kernel = lambda Js, bs, gs, x, N, xi: _kernel_levels(Js, bs, gs, x, N, xi, lams=lams, lam_abs=float(lam_abs),
+                                                         gate_mode=gate_mode, refine=int(refine),
+                                                         interpret=interpret)
+    return with_reference_derivative(kernel, reference, Js, bs, gs, x, N, xi)

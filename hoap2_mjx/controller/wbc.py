@@ -205,6 +205,14 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         else:
             solve_levels = functools.partial(tasks.prioritized_levels, **kw)
 
+        def solve_last_levels(levels: list, x0=None, N0=None) -> Array:
+            """x_K + N_K ξ of the last levels (eq. 30's null-space motion ξ below them all); the
+            fused kernel computes it without the last level's N (controller.fused_levels)."""
+            if opts.priority_kernel == "fused":
+                return fused_levels.prioritized_levels(levels, x0, N0, gate_mode="blend", xi=xi)
+            x, N = solve_levels(levels, x0, N0)
+            return x + precision.mm(N, xi)
+
         def motion_levels(base_acc: Array, acc_S: Array, b_h: Array) -> list:
             """[hold] → contact → swing levels; base_acc (2, 6[, r]) is the feet's acceleration
             from V̇_M and q̇ (C_T V̇_M + h), acc_S (6[, r]) the swing command, b_h the hold PD: one
@@ -248,14 +256,12 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
             Vdot_M = jnp.concatenate([a_C, dw_B])
             if opts.priority == "hierarchical":
                 x_m = X[:, 0] + precision.mm(dth_dw, step)  # the levels' solution at the re-solved ω̇_B
-                x, N = solve_levels([raa_level], x_m, N_m)
-                ddtheta = x + precision.mm(N, xi)
+                ddtheta = solve_last_levels([raa_level], x_m, N_m)
             else:
                 base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot_M) + mm.h
                 ddtheta = tasks.stacked_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
         elif opts.priority == "hierarchical":
-            x, N = solve_levels(motion_levels(base_acc, acc_S, b_h) + [raa_level])
-            ddtheta = x + precision.mm(N, xi)  # = tasks.prioritized_solve(..., xi)
+            ddtheta = solve_last_levels(motion_levels(base_acc, acc_S, b_h) + [raa_level])  # = tasks.prioritized_solve(..., xi)
         else:
             ddtheta = tasks.stacked_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
     qacc_M = jnp.concatenate([Vdot_M, ddtheta])
