@@ -111,21 +111,18 @@ def _levels_kernel(*refs, ms: tuple, lams: tuple, lam_abs: float, gate_mode: str
         else:
             w = g
         Ginv = _gauss_jordan(_dot(A, A, tb=True) + lam_sq * _eye(J.shape[0]), ms[k])
-        y_r = _dot(Ginv, r)
-        for _ in range(refine):
-            y_r = _dot(Ginv, r + lam_sq * y_r)
-        dx = _dot(A, y_r, ta=True)  # Aᵀ y_r  (NP, RP)
-        if N is not None:
-            dx = _dot(N, dx)
+
+        def back(rhs, A=A, Ginv=Ginv, N=N, lam_sq=lam_sq):
+            """N_{k−1} Aᵀ y, y = G⁻¹ rhs refined (y ← G⁻¹ (rhs + λ² y)): (NP, columns of rhs)."""
+            y = _dot(Ginv, rhs)
+            for _ in range(refine):
+                y = _dot(Ginv, rhs + lam_sq * y)
+            d = _dot(A, y, ta=True)
+            return d if N is None else _dot(N, d)
+        dx = back(r)
         x = w * dx if x is None else x + w * dx
         if not last_with_xi:
-            y_A = _dot(Ginv, A)
-            for _ in range(refine):
-                y_A = _dot(Ginv, A + lam_sq * y_A)
-            dN = _dot(A, y_A, ta=True)  # Aᵀ y_A  (NP, NP)
-            if N is not None:
-                dN = _dot(N, dN)
-            N = (_eye(NP) if N is None else N) - w * dN
+            N = (_eye(NP) if N is None else N) - w * back(A)
     outs[0][...] = x
     if not has_xi:
         outs[1][...] = N
