@@ -90,10 +90,14 @@ def compile_all(out: Path, warps: list[int]) -> None:
             grab = lambda pat: int(m.group(1)) if (m := re.search(pat, text)) else None
             row |= {"registers": grab(r"Used (\d+) registers"), "spill_stores_bytes": grab(r"(\d+) bytes spill stores"),
                     "spill_loads_bytes": grab(r"(\d+) bytes spill loads"), "shared_bytes": k.metadata.shared,
-                    "fma_instructions": len(re.findall(r"\bfma\.rn\.f32", k.asm["ptx"]))}
+                    "fma_instructions": len(re.findall(r"\bfma\.rn\.f32", k.asm["ptx"])),
+                    # every fp32 add / mul / fma (a reduction's adds and products are not FMAs)
+                    "f32_arith_instructions": len(re.findall(r"\b(?:fma|mul|add|sub)\.(?:rn\.)?f32", k.asm["ptx"])),
+                    "shuffles": len(re.findall(r"\bshfl\.", k.asm["ptx"]))}
             rows.append(row)
             print(f"{ir.stem:14s} {w} warps: {row['registers']} registers, spills {row['spill_stores_bytes']} / "
-                  f"{row['spill_loads_bytes']} bytes, shared {row['shared_bytes']} B, {row['fma_instructions']} FMA")
+                  f"{row['spill_loads_bytes']} bytes, shared {row['shared_bytes']} B, {row['fma_instructions']} FMA, "
+                  f"{row['f32_arith_instructions']} fp32 add/mul/fma, {row['shuffles']} shuffles")
     (out / "ptxas.json").write_text(json.dumps(rows, indent=1))
     print(f"wrote {out / 'ptxas.json'}")
 

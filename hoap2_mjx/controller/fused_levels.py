@@ -23,7 +23,9 @@ registers through all levels of the call, and reads and writes the batch once.
 
 Layout: one rollout per program (vmap adds the grid axis: Pallas's batching rule), its matrices
 zero-padded to power-of-two tiles (Triton's shapes): the unknowns to NP, each level's rows and the
-right-hand sides to the power of two ≥ MIN_TILE that holds them.
+right-hand sides to the power of two ≥ MIN_TILE that holds them. One right-hand side (the RAA
+call) stays a vector: its products are broadcast multiplies and sums, not dots padded to 16
+columns.
 Zero rows and columns are exact: a padded row of J gives a zero row of A, so G's padded block is
 λ²I and the padded entries of y, x and N stay 0 (N's padded block keeps the identity).
 
@@ -82,11 +84,20 @@ def _gauss_jordan(G: Array, m: int) -> Array:
     return G
 
 
+def _apply(M: Array, v: Array, ta: bool = False) -> Array:
+    """M v (Mᵀ v with ta) for v a tile of right-hand sides (a dot) or one right-hand side (a
+    vector: a broadcast product and a sum, so it is not padded to a dot's 16 columns)."""
+    if v.ndim == 2:
+        return _dot(M, v, ta=ta)
+    return jnp.sum(M * v[:, None], axis=0) if ta else jnp.sum(M * v[None, :], axis=1)
+
+
 def _levels_kernel(*refs, ms: tuple, lams: tuple, lam_abs: float, gate_mode: str, refine: int,
                    has_x: bool, has_N: bool, has_xi: bool):
     """One rollout's levels: refs = J_1..J_K (MP, NP), b_1..b_K (MP, RP), gates (LP,),
     [x (NP, RP)], [N (NP, NP)], [ξ (NP, RP)], then the outputs x (NP, RP) and N (NP, NP), or
-    with ξ the one output x_K + N_K ξ (NP, RP) (module docstring: the last level without N)."""
+    with ξ the one output x_K + N_K ξ (NP, RP) (module docstring: the last level without N).
+    One right-hand side comes as vectors, b (MP,), x and ξ (NP,) (`_apply`)."""
     K = len(ms)
     J_refs, b_refs, g_ref = refs[:K], refs[K:2 * K], refs[2 * K]
     ins = refs[2 * K + 1:]
@@ -99,12 +110,12 @@ def _levels_kernel(*refs, ms: tuple, lams: tuple, lam_abs: float, gate_mode: str
     for k in range(K):
         last_with_xi = has_xi and k == K - 1
         if last_with_xi:  # x' = x_{K−1} + N_{K−1} ξ: the last level solves from it, no N after
-            step = xi if N is None else _dot(N, xi)
+            step = xi if N is None else _apply(N, xi)
             x = step if x is None else x + step
         J, b = J_refs[k][...], b_refs[k][...]
         g = jnp.sum(jnp.where(lev == k, gates, 0.0))
         lam_sq = lams[k] ** 2 * jnp.sum(J * J) + lam_abs ** 2
-        r = b if x is None else b - _dot(J, x)
+        r = b if x is None else b - _apply(J, x)
         A = J if N is None else _dot(J, N)
         if gate_mode == "rows":
             A, r, w = g * A, g * r, 1.0
@@ -114,11 +125,11 @@ def _levels_kernel(*refs, ms: tuple, lams: tuple, lam_abs: float, gate_mode: str
 
         def back(rhs, A=A, Ginv=Ginv, N=N, lam_sq=lam_sq):
             """N_{k−1} Aᵀ y, y = G⁻¹ rhs refined (y ← G⁻¹ (rhs + λ² y)): (NP, columns of rhs)."""
-            y = _dot(Ginv, rhs)
+            y = _apply(Ginv, rhs)
             for _ in range(refine):
-                y = _dot(Ginv, rhs + lam_sq * y)
-            d = _dot(A, y, ta=True)
-            return d if N is None else _dot(N, d)
+                y = _apply(Ginv, rhs + lam_sq * y)
+            d = _apply(A, y, ta=True)
+            return d if N is None else _apply(N, d)
         dx = back(r)
         x = w * dx if x is None else x + w * dx
         if not last_with_xi:
@@ -134,30 +145,29 @@ def _kernel_levels(Js, bs, gs, x, N, xi, *, lams, lam_abs, gate_mode, refine, in
     from jax.experimental import pallas as pl
 
     n = Js[0].shape[1]
-    vec = bs[0].ndim == 1
+    vec = bs[0].ndim == 1  # one right-hand side: vectors, not tiles (`_apply`)
     r = 1 if vec else bs[0].shape[1]
-    cols = lambda v: v[:, None] if vec else v
     tile = lambda k: max(MIN_TILE, 1 << (k - 1).bit_length())  # the power of two ≥ k, ≥ MIN_TILE
     rp = tile(r)
+    rhs = lambda v, rows: pad(v.astype(jnp.float32), rows) if vec else pad(v.astype(jnp.float32), rows, rp)
     ins = [pad(J.astype(jnp.float32), tile(J.shape[0]), NP) for J in Js]
-    ins += [pad(cols(b).astype(jnp.float32), tile(b.shape[0]), rp) for b in bs]
+    ins += [rhs(b, tile(b.shape[0])) for b in bs]
     ins.append(pad(jnp.stack(gs).astype(jnp.float32), LP))
     if x is not None:
-        ins.append(pad(cols(x).astype(jnp.float32), NP, rp))
+        ins.append(rhs(x, NP))
     if N is not None:
         ins.append(pad(N.astype(jnp.float32), NP, NP))
     if xi is not None:
-        ins.append(pad(cols(xi).astype(jnp.float32), NP, rp))
+        ins.append(rhs(xi, NP))
     kernel = functools.partial(_levels_kernel, ms=tuple(J.shape[0] for J in Js), lams=lams, lam_abs=lam_abs,
                                gate_mode=gate_mode, refine=refine, has_x=x is not None, has_N=N is not None,
                                has_xi=xi is not None)
     params = {} if interpret else triton_params(NUM_WARPS)
-    out_shape = (jax.ShapeDtypeStruct((NP, rp), jnp.float32),)
+    out_shape = (jax.ShapeDtypeStruct((NP,) if vec else (NP, rp), jnp.float32),)
     if xi is None:
         out_shape += (jax.ShapeDtypeStruct((NP, NP), jnp.float32),)
     outs = pl.pallas_call(kernel, out_shape=out_shape, interpret=interpret, **params)(*ins)
-    xo = outs[0][:n, :r]
-    xo = xo[:, 0] if vec else xo
+    xo = outs[0][:n] if vec else outs[0][:n, :r]
     return xo if xi is not None else (xo, outs[1][:n, :n])
 
 
