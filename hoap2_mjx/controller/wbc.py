@@ -261,7 +261,8 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
                 base_acc = jnp.einsum("kij,j->ki", mm.C_T, Vdot_M) + mm.h
                 ddtheta = tasks.stacked_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
         elif opts.priority == "hierarchical":
-            ddtheta = solve_last_levels(motion_levels(base_acc, acc_S, b_h) + [raa_level])  # = tasks.prioritized_solve(..., xi)
+            # = tasks.prioritized_solve(..., xi)
+            ddtheta = solve_last_levels(motion_levels(base_acc, acc_S, b_h) + [raa_level])
         else:
             ddtheta = tasks.stacked_solve(motion_levels(base_acc, acc_S, b_h) + [raa_level], xi, **kw)
     qacc_M = jnp.concatenate([Vdot_M, ddtheta])
