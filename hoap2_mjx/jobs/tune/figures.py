@@ -56,8 +56,9 @@ def plot_heldout_map(heldout: Mapping, path: str | Path, bins: tuple[int, int] =
     h = 1e3 * np.asarray(heldout["scenarios"]["obstacle_height"], float)
     # per case: the survival probability over its R replicas, the mean impact speed of them
     R = int(heldout["before"].get("replicas", 1))
-    with np.errstate(invalid="ignore"):
-        v = np.nanmean(np.asarray(heldout["before"]["impact_speed"], float).reshape(len(h), R), axis=1)
+    speeds = np.asarray(heldout["before"]["impact_speed"], float).reshape(len(h), R)
+    n_hit = np.isfinite(speeds).sum(axis=1)  # replicas with an impact (NaN: the foot never struck)
+    v = np.where(n_hit > 0, np.nansum(speeds, axis=1) / np.maximum(n_hit, 1), np.nan)  # NaN: none did
     prob = {k: np.asarray(heldout[k].get("probability", heldout[k]["survived"]), float) for k in ("before", "after")}
     ok = np.isfinite(v)
     he = np.linspace(h.min(), h.max() + 1e-9, bins[0] + 1)
