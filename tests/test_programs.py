@@ -116,3 +116,19 @@ def test_the_directory_is_bounded_least_recently_used_first(tmp_path):
             programs.enable(tmp_path, max_bytes=0)
     finally:
         programs.enable(before, before_max)
+
+
+@pytest.mark.parametrize("value", ["lots", "0", "-5", "nan", "inf"])
+def test_a_bad_size_bound_is_a_one_line_error(value):
+    """$HOAP2_MJX_PROGRAMS_MAX_MB that is not a positive number: a message naming it, exit 2
+    from the command line (checked whatever the caches), never a traceback."""
+    from click.testing import CliRunner
+
+    from hoap2_mjx.cli import main
+
+    with pytest.raises(ValueError, match="HOAP2_MJX_PROGRAMS_MAX_MB"):
+        programs.max_bytes_from_env(value)
+    res = CliRunner().invoke(main, ["model", "--help"], env={"HOAP2_MJX_PROGRAMS_MAX_MB": value})
+    assert res.exit_code == 2 and "HOAP2_MJX_PROGRAMS_MAX_MB" in res.output, res.output
+    assert programs.max_bytes_from_env("") == programs.DEFAULT_MAX_BYTES
+    assert programs.max_bytes_from_env("1.5") == 3 << 19

@@ -87,7 +87,10 @@ def main() -> None:
     """
     from hoap2_mjx.sim.engine import enable_compilation_cache
 
-    enable_compilation_cache()
+    try:
+        enable_compilation_cache()
+    except ValueError as exc:  # a bad cache setting in the environment
+        config_error(exc)
 
 
 @main.command("model")

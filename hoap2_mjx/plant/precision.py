@@ -19,4 +19,3 @@ def solve_precision():
 def mm(a, b):
     """a @ b at the controller's precision."""
     return jax.numpy.matmul(a, b, precision=solve_precision())
-

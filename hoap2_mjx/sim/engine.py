@@ -87,6 +87,10 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     """
     import os
 
+    from hoap2_mjx.sim import programs
+
+    # checked first, whatever the caches: a bad value is an error even where it has no effect
+    max_bytes = programs.max_bytes_from_env(os.environ.get("HOAP2_MJX_PROGRAMS_MAX_MB"))
     if jax.config.jax_compilation_cache_dir:
         return jax.config.jax_compilation_cache_dir
     path = os.environ.get("HOAP2_MJX_CACHE", "~/.cache/hoap2-mjx/jax") if path is None else path
@@ -97,14 +101,7 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from hoap2_mjx.sim import programs
-
     if os.environ.get("HOAP2_MJX_PROGRAMS", "on").lower() != "off":
-        mb = os.environ.get("HOAP2_MJX_PROGRAMS_MAX_MB", "")
-        try:
-            max_bytes = int(float(mb) * (1 << 20)) if mb else programs.DEFAULT_MAX_BYTES
-        except ValueError:
-            raise ValueError(f"HOAP2_MJX_PROGRAMS_MAX_MB must be a number of megabytes, got {mb!r}") from None
         programs.enable(Path(path) / "programs", max_bytes)
     return path
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import math
 import os
 import pickle
 import warnings
@@ -43,6 +44,20 @@ import jax.numpy as jnp
 _DIR: Path | None = None
 DEFAULT_MAX_BYTES = 1 << 30
 _MAX_BYTES = DEFAULT_MAX_BYTES
+
+
+def max_bytes_from_env(megabytes: str | None) -> int:
+    """The size bound from $HOAP2_MJX_PROGRAMS_MAX_MB (a positive number of MiB; unset or empty:
+    DEFAULT_MAX_BYTES), or a ValueError naming the variable."""
+    if not megabytes:
+        return DEFAULT_MAX_BYTES
+    try:
+        mb = float(megabytes)
+    except ValueError:
+        mb = math.nan
+    if not (math.isfinite(mb) and mb > 0):
+        raise ValueError(f"HOAP2_MJX_PROGRAMS_MAX_MB must be a positive number of megabytes, got {megabytes!r}")
+    return max(1, int(mb * (1 << 20)))
 
 
 def enable(path: str | os.PathLike | None, max_bytes: int = DEFAULT_MAX_BYTES) -> Path | None:
