@@ -32,7 +32,7 @@ import time
 import jax
 from mujoco import mjx
 
-from hoap2_mjx.controller import wbc
+from hoap2_mjx.controller import tasks, wbc
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.jobs import bench
 from hoap2_mjx.plant import physics
@@ -140,9 +140,13 @@ def main() -> None:
     ones = jax.numpy.ones((a.batch,), jax.numpy.float32)
     row("tick", jax.vmap(tick), q, v, params, ones, 0.765 * ones)
     row("tick_loop", jax.vmap(tick_loop), q, v, params, ones, 0.765 * ones)
+    # the rows only compile, never run: "xla" on a CPU (refused there, tasks.check_solver_backend:
+    # its batched LAPACK calls hang when run) compiles with the check off
+    compile_only = ((tasks, "check_solver_backend", lambda solver, backend=None: None),)
     for solver in a.solver:
         o = dataclasses.replace(opts, solver=solver)
-        row(f"tick_loop {solver}", jax.vmap(lambda *x, o=o: tick_loop(*x, opts=o)), q, v, params, ones, 0.765 * ones)
+        row(f"tick_loop {solver}", jax.vmap(lambda *x, o=o: tick_loop(*x, opts=o)), q, v, params, ones, 0.765 * ones,
+            patches=compile_only)
     row("loop", batched_rollout("survival"), params, scenario, patches=(no_summary, no_scenario, const_plan))
     row("+ scenario", batched_rollout("survival"), params, scenario, patches=(no_summary, const_plan))
     row("+ plan", batched_rollout("survival"), params, scenario, patches=(no_summary,))

@@ -820,3 +820,33 @@ def test_solver_is_a_static_option_and_both_solvers_agree():
     cfg = config.parse_config({"options": {"solver": "xla"}})
     assert cfg.options.solver == "xla" and cfg.spec().opts.solver == "xla"
     assert cfg.to_dict()["options"]["solver"] == "xla"
+
+
+def test_solver_xla_is_refused_on_a_cpu_when_the_controller_is_traced(tmp_path):
+    """Two batched LAPACK calls at once hang XLA's CPU thread pool (jaxlib 0.10.2; measured: the
+    bench at batch 64 with solver "xla", and two independent 26 × 26 Cholesky chains from a batch
+    of 128): `tasks.check_solver_backend` refuses "xla" on a CPU, the controller calls it when it
+    is traced, and the CLI ends with that one line and exit 2 before anything runs. The other
+    solvers run anywhere, "xla" on a GPU."""
+    from click.testing import CliRunner
+
+    from hoap2_mjx import cli
+    from hoap2_mjx.controller import tasks as ctrl_tasks
+
+    for solver in ctrl_tasks.SOLVERS:
+        ctrl_tasks.check_solver_backend(solver, "gpu")
+        if solver != "xla":
+            ctrl_tasks.check_solver_backend(solver, "cpu")
+    with pytest.raises(ctrl_tasks.SolverUnavailable, match='options.solver = "xla"'):
+        ctrl_tasks.check_solver_backend("xla", "cpu")
+    assert issubclass(ctrl_tasks.SolverUnavailable, ValueError)
+
+    cfg = tmp_path / "xla_solver.toml"
+    cfg.write_text('[options]\nsolver = "xla"\n[sim]\nduration = 0.01\n')
+    out = tmp_path / "out"
+    res = CliRunner().invoke(cli.main, ["simulate", str(cfg), "--no-compare", "--no-snapshots", "--out", str(out)])
+    if jax.default_backend() == "cpu":
+        assert res.exit_code == 2, res.output
+        assert 'options.solver = "xla" does not run on a CPU' in res.output
+        assert "Traceback" not in res.output
+        assert not (out / "summary.json").exists()

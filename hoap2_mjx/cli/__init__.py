@@ -76,7 +76,20 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Group(click.Group):
+    """The command group; a solver this backend cannot run, found when a command first traces
+    the controller, ends the command with its one-line message and exit 2 (bad input)."""
+
+    def invoke(self, ctx):
+        from hoap2_mjx.controller.tasks import SolverUnavailable
+
+        try:
+            return super().invoke(ctx)
+        except SolverUnavailable as exc:
+            config_error(exc)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="hoap2-mjx")
 def main() -> None:
     """HOAP-2 balance control after an unknown-obstacle impact, in MuJoCo MJX.

@@ -104,8 +104,10 @@ class ControllerOptions:
     solver: the small SPD solves of the controller (controller.tasks, the same maths):
       "gauss_jordan" (default: G⁻¹ by m static in-place Gauss-Jordan steps, each one fused
       kernel on a GPU, then products), "unrolled" (Cholesky as m static vector steps and two
-      substitutions) or "xla" (jax.scipy.linalg.cho_factor / cho_solve, a library call);
-      recorded with every result (options) like MJX's `impl`.
+      substitutions) or "xla" (jax.scipy.linalg.cho_factor / cho_solve, a library call; on a
+      GPU only: on a CPU two batched LAPACK calls at once hang XLA's thread pool, so the
+      controller refuses it when traced, tasks.check_solver_backend); recorded with every result
+      (options) like MJX's `impl`.
     cop_margin: None = plain DCM-GI (no unilateral limit); a float [m] = clip each foot's
       CoP into its sole rectangle shrunk by this margin (REFERENCE §3's CoP limiter). The
       clipped moment is what the torque then asks of the ground; the unrealised part of the
@@ -148,8 +150,8 @@ class ControllerOptions:
         'weights of the RAA rows about world x, y, z (1 = on, 0 = off)')
     solver: str = documented("gauss_jordan", '-',
         '"gauss_jordan" (in-place inverse by static fused steps, default), "unrolled" '
-        '(Cholesky as static vector steps) or "xla" (cho_factor / cho_solve): the small '
-        'SPD solves of the controller')
+        '(Cholesky as static vector steps) or "xla" (cho_factor / cho_solve; GPU only: on a '
+        'CPU its batched LAPACK calls hang, refused): the small SPD solves of the controller')
     priority_kernel: str = documented("xla", '-',
         '"xla" (every product and elimination step of the priority levels an XLA op, default) '
         'or "fused" (the levels of each call in one Pallas kernel per rollout on a GPU, the XLA '

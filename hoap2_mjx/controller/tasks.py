@@ -90,6 +90,27 @@ SOLVERS = ("unrolled", "xla", "gauss_jordan")
 DEFAULT_SOLVER = "gauss_jordan"  # = ControllerOptions.solver's default (fastest on the GPU: docs/performance.md)
 
 
+class SolverUnavailable(ValueError):
+    """The chosen solver cannot run on this backend (`check_solver_backend`)."""
+
+
+def check_solver_backend(solver: str, backend: str | None = None) -> None:
+    """Refuse solver "xla" on a CPU backend (trace time; `wbc.control` calls it).
+
+    jaxlib's LAPACK kernels split a large batch over XLA's CPU thread pool and block that pool's
+    thread until the parts are done (jaxlib 0.10.2). Two such calls that XLA runs at once (a
+    tick's independent level solves) each hold a pool thread waiting on work queued behind the
+    other: on 2 cores the process hangs, silently, from about 128 batched 26 × 26 factorisations
+    (the bench at batch 64 hung here; a single chain of calls, MJX's solve, never does). The
+    other two solvers are XLA ops and run anywhere."""
+    backend = backend or jax.default_backend()
+    if solver == "xla" and backend == "cpu":
+        raise SolverUnavailable(
+            'options.solver = "xla" does not run on a CPU: two batched LAPACK calls at once '
+            "deadlock XLA's CPU thread pool (the run would hang); use \"gauss_jordan\" (the "
+            'default) or "unrolled" on a CPU, "xla" on a GPU')
+
+
 def gauss_jordan_inverse(G: Array) -> Array:
     """G⁻¹ of SPD G (m, m) by in-place Gauss-Jordan: for k = 1 … m, with p = G_kk,
     r = G_k,: / p (r_k = 1/p) and c = G_:,k (c_k = 0): G ← G|col k = 0, row k = r − c rᵀ."""

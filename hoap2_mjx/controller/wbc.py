@@ -137,6 +137,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     schedule, schedule.damper_duration_at; only read when schedule.impact_gating > 0 or
     schedule.window_impact_gating > 0); dz_td: its latched contact height above the plan [m]
     (touchdown.contact_height: the contact-height gate, read only with height_gating > 0)."""
+    tasks.check_solver_backend(opts.solver)  # trace time: "xla" would hang a CPU run
     st, sw, hp = params.step, params.swing, params.hold
     t = d.time
     # named scopes "wbc_<stage>" label every op of the tick in the compiled HLO (jobs/gpu_trace)
