@@ -243,6 +243,156 @@ def _cut(carry: Carry) -> Carry:
                                terminal=carry.terminal)
 
 
+@dataclasses.dataclass(frozen=True)
+class _StepContext:
+    """What every step of one rollout reads, built once by `_simulate` (trace time): the plant
+    (the scenario applied), the controller's model (the plant, or the nominal body), the plan and
+    the constants of the bookkeeping. tau_lim: the plant's motor limits; masks: the damper
+    diagnostics' (dω, motor) group masks."""
+    plant: mjx.Model
+    ctrl: mjx.Model
+    idx: ModelIndex
+    tables: dynamics.BodyTables
+    params: ControllerParams
+    scenario: scen.Scenario
+    fall: metrics.FallCriteria
+    spec: RolloutSpec
+    plan: wbc.Plan
+    torso_z0: Array
+    dt: Array
+    joint_range: Array
+    tau_lim: Array
+    masks: tuple
+
+
+def _physics_and_control(ctx: _StepContext, d: mjx.Data, det: Detector):
+    """One physics pass with the controller inside (module docstring) -> (d, cmd, d1, d2): d the
+    state through the velocity stage (what the controller and the fall check read), d1 through
+    the constraint solve (the contact forces), d2 the next state (Euler)."""
+    plant, spec = ctx.plant, ctx.spec
+    d = mjx.fwd_position(plant, d)
+    d = mjx.fwd_velocity(plant, d)
+    # the controller, on its model (the plant's body, or the nominal body's inertial stages)
+    d_ctrl = d if ctx.ctrl is plant else scen.inertial_state(ctx.ctrl, d)
+    cmd = wbc.control(ctx.ctrl, d_ctrl, ctx.idx, ctx.tables, ctx.params, ctx.plan, det.touched, det.t_td, spec.opts,
+                      touchdown.impact_speed(det), touchdown.contact_height(det, ctx.plan.swing_goal[2]))
+    d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
+    d1 = physics.fwd_acceleration(plant, d1)  # mjx's stage less its xfrc_applied Jacobians (0)
+    with jax.named_scope("solve"):  # the name mjx.forward gives it (jobs/gpu_trace stages)
+        d1 = physics.solve(plant, d1, spec.solve_loop)  # mjx.solve, its iterations in a loop reverse mode differentiates
+    d2 = mjx.euler(plant, d1)
+    return d, cmd, d1, d2
+
+
+def _survival_bookkeeping(ctx: _StepContext, carry: Carry, d: mjx.Data, cmd: wbc.Command, d1: mjx.Data,
+                          d2: mjx.Data):
+    """The bookkeeping of every rollout: the touchdown detector (on the contact forces of d1) and
+    the fall check (on the state d at the start of the step; divergence on the result d2) ->
+    (contact forces, detector, metrics.MetricsAcc, ok: d2 finite, (finite, fall-site clearance,
+    torso height) for the full bookkeeping)."""
+    idx, fall, plan, scenario, dt = ctx.idx, ctx.fall, ctx.plan, ctx.scenario, ctx.dt
+    det = carry.det
+    # named scopes "rollout_<stage>": the per-step bookkeeping, apart in jobs/gpu_trace
+    with jax.named_scope("rollout_detector"):
+        cf = contacts.contact_forces(ctx.plant, d1, idx, cmd.feet.pos)
+        det_new = touchdown.update_detector(det, ctx.params, d2.time, dt, cf, idx, cmd.feet.twist[RIGHT, :3],
+                                            scenario.touchdown_force_offset, scenario.touchdown_latency,
+                                            z_sole=cmd.feet.pos[RIGHT, 2])
+
+    with jax.named_scope("rollout_fall"):
+        # fall check on the state at the start of this step; divergence on the step's result
+        ok = jnp.all(jnp.isfinite(d2.qpos)) & jnp.all(jnp.isfinite(d2.qvel))
+        finite = ok & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        site = d.site_xpos[idx.fall_site]
+        ground = scen.ground_height(scenario, plan.landing_heel_x, site[:, :2])
+        clear = site[:, 2] - ground - jnp.asarray(idx.fall_radius, dt.dtype)
+        torso_z = d.xpos[idx.torso_body, 2]
+        # a magnitude no physical robot reaches marks the state non-physical (Cause.BLOWUP)
+        blowup = metrics.blown_up(fall, joint_speed=d.qvel[idx.joint_dadr], torque=cmd.tau,
+                                  torso_z=torso_z)
+        cause = metrics.fall_cause(fall, torso_z, ctx.torso_z0, d.xmat[idx.torso_body, 2, 2], clear,
+                                   carry.acc.flight_time, finite, blowup)
+        swing_xy = d.site_xpos[idx.sole_site[RIGHT], :2]
+        acc = metrics.update_acc(
+            carry.acc, fall, t=d.time, dt=dt, cause_now=cause, touched=det.touched > 0.5,
+            foot_force=cf.foot_force, l_C_norm=jnp.linalg.norm(cmd.cent.l_C),
+            contact=det.first_contact,
+            off_obstacle=scen.has_obstacle(scenario)
+            & (scen.ground_height(scenario, plan.landing_heel_x, swing_xy) <= 0.0))
+    return cf, det_new, acc, ok, (finite, clear, torso_z)
+
+
+def _full_bookkeeping(ctx: _StepContext, carry: Carry, d: mjx.Data, cmd: wbc.Command, cf: contacts.ContactForces,
+                      acc: metrics.MetricsAcc, alive: Array, fs: tuple, t_end: Array, cuts: Array | None):
+    """outputs = "full": the CoP margin, the effort metrics, the damper diagnostics, the cost
+    integrals of tuning and the terminal terms of this step -> (the Carry fields, the CoP).
+    fs: (finite, fall-site clearance, torso height) of `_survival_bookkeeping`."""
+    idx, fall, plan, spec, dt, det = ctx.idx, ctx.fall, ctx.plan, ctx.spec, ctx.dt, carry.det
+    finite, clear, torso_z = fs
+    torso_z0, jr, tau_lim = ctx.torso_z0, ctx.joint_range, ctx.tau_lim
+    with jax.named_scope("rollout_full"):
+        loaded = cf.foot_force > fall.unloaded_force
+        cop = contacts.cop_on_plane(cf.force, cf.pos)
+        pts = support.support_points(cmd.feet.pos, cmd.feet.R, idx.sole_half_extent, loaded)
+        margin = support.hull_margin(cop, pts)
+        theta = d.qpos[idx.joint_qadr]
+        facc = metrics.update_full_acc(
+            carry.full, fall, alive=~carry.acc.fallen, t=d.time, touched=det.touched > 0.5,
+            t_td=det.t_td, foot_force=cf.foot_force, cop_margin=margin,
+            sat_frac=jnp.mean(jnp.abs(cmd.tau_raw) > tau_lim),
+            joint_speed=jnp.max(jnp.abs(d.qvel[idx.joint_dadr])),
+            range_violation=jnp.any((theta < jr[:, 0]) | (theta > jr[:, 1])),
+            swing_slip=jnp.where((det.touched > 0.5) & loaded[RIGHT],
+                                 jnp.linalg.norm(cmd.feet.twist[RIGHT, :2]), 0.0))
+        # the schedule's damper window [t_td + δ, t_td + δ + Δ), also when the damper is off, so
+        # that a run without the damper is measured over the same interval
+        in_window = schedule.damper_window(ctx.params.schedule, d.time, det.t_td, 0.0,
+                                           touchdown.impact_speed(det)) > 0.5
+        dom_masks, motor_masks = ctx.masks
+        diag = diagnostics.update_diag(
+            carry.diag, alive=alive, touched=det.touched > 0.5, in_window=in_window, dt=dt, cmd=cmd,
+            dtheta=d.qvel[idx.joint_dadr], cf=cf, dom_masks=dom_masks, motor_masks=motor_masks)
+        terms = metrics.smooth_terms(
+            fall, torso_z=torso_z, torso_z0=torso_z0, torso_Rzz=d.xmat[idx.torso_body, 2, 2],
+            touched=det.touched, l_C=cmd.cent.l_C, dcm_err=cmd.r_X - cmd.r_X_des,
+            cop_margin=margin, loaded=jnp.any(loaded), tau_raw=cmd.tau_raw,
+            tau_lim=tau_lim,
+            arm_dev=(theta - plan.theta0)[idx.arm_joints])
+        integrate = finite & (~carry.acc.fallen | spec.after_fall)
+        # the loss's horizon: T, or H = t_td + loss_cut (open while t < H; t_td is
+        # schedule.NO_TOUCHDOWN before the latch, so the cut is open before touchdown)
+        h_loss = det.t_td + spec.loss_cut if spec.loss_cut > 0 else t_end
+        open_loss = d.time < h_loss
+        cost = {k: carry.cost[k] + dt * jnp.where(integrate & open_loss, v, 0.0) for k, v in terms.items()}
+        # one terminal penalty at the fall: (H − t*)/H, t* the interpolated crossing time
+        fall_m = metrics.fall_margins(fall, torso_z=torso_z, torso_z0=torso_z0,
+                                      torso_Rzz=d.xmat[idx.torso_body, 2, 2], site_clear=clear)
+        new_fall = acc.fallen & ~carry.acc.fallen & (not spec.after_fall)
+        t_star = metrics.fall_time(acc.cause, carry.margin, fall_m, d.time, dt)
+        pen = jnp.where(t_star < h_loss, metrics.fall_penalty(t_star, h_loss), 0.0)
+        cost["fall"] = carry.cost["fall"] + jnp.where(new_fall, pen, 0.0)
+        # terminal viability: the state's terms until latched at H (or at a fall: 1 each)
+        dcm_margin = support.hull_margin(cmd.r_X[:2], pts)
+        now = metrics.terminal_terms(fall, dcm_margin=dcm_margin, l_C=cmd.cent.l_C,
+                                     torso_Rzz=d.xmat[idx.torso_body, 2, 2],
+                                     torso_omega_xy=d.cvel[idx.torso_body, :2])
+        fell = carry.acc.fallen & (not spec.after_fall)
+        now = {k: jnp.where(fell | ~finite | ~jnp.isfinite(v), 1.0, v) for k, v in now.items()}
+        terminal = {k: jnp.where(carry.terminal_read, carry.terminal[k], v) for k, v in now.items()}
+        terminal_read = carry.terminal_read | fell | (d.time >= h_loss)
+        cost_cut = None
+        if cuts is not None:  # the same integrals and penalty at the horizons H_k = t_td + c_k
+            h_k = det.t_td + cuts
+            open_k = d.time < h_k
+            cost_cut = {k: carry.cost_cut[k] + dt * jnp.where(integrate & open_k, v, 0.0)
+                        for k, v in terms.items()}
+            pen_k = jnp.where(t_star < h_k, metrics.fall_penalty(t_star, h_k), 0.0)
+            cost_cut["fall"] = carry.cost_cut["fall"] + jnp.where(new_fall, pen_k, 0.0)
+    fields = dict(full=facc, diag=diag, margin=fall_m, cost=cost, cost_cut=cost_cut, terminal=terminal,
+                  terminal_read=terminal_read)
+    return fields, cop
+
+
 def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start: Carry | None,
               length: int):
     """`length` steps from `start` (None: the stand keyframe at t = 0) -> (final carry, signals,
@@ -261,10 +411,11 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
     template = mjx.make_data(plant)
     torso_z0 = d_nom.xpos[idx.torso_body, 2]
     dt = plant.opt.timestep
-    half = idx.sole_half_extent
-    jr = jnp.asarray(idx.joint_range, dtype)
-    tau_lim = plant.actuator_ctrlrange[:, 1]  # the plant's motor limits (scenario)
-    dom_masks, motor_masks = diagnostics.group_masks(idx)
+    ctx = _StepContext(plant=plant, ctrl=ctrl, idx=idx, tables=tables, params=params, scenario=scenario,
+                       fall=fall, spec=spec, plan=plan, torso_z0=torso_z0, dt=dt,
+                       joint_range=jnp.asarray(idx.joint_range, dtype),
+                       tau_lim=plant.actuator_ctrlrange[:, 1],  # the plant's motor limits (scenario)
+                       masks=diagnostics.group_masks(idx))
     full = spec.outputs == "full"
 
     # the state a fallen rollout's (discarded) step is fed: the stand keyframe at rest
@@ -276,45 +427,8 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         if substitute:  # double where: no NaN of a fallen state reaches the backward pass
             q_in, v_in, w_in = step_input(carry.acc.fallen, (q_in, v_in, w_in), (safe_q, safe_v, safe_v))
         d = template.replace(qpos=q_in, qvel=v_in, qacc_warmstart=w_in, time=carry.time)
-        d = mjx.fwd_position(plant, d)
-        d = mjx.fwd_velocity(plant, d)
-        det = carry.det
-        # the controller, on its model (the plant's body, or the nominal body's inertial stages)
-        d_ctrl = d if ctrl is plant else scen.inertial_state(ctrl, d)
-        cmd = wbc.control(ctrl, d_ctrl, idx, tables, params, plan, det.touched, det.t_td, spec.opts,
-                          touchdown.impact_speed(det), touchdown.contact_height(det, plan.swing_goal[2]))
-        d1 = mjx.fwd_actuation(plant, d.replace(ctrl=cmd.tau))
-        d1 = physics.fwd_acceleration(plant, d1)  # mjx's stage less its xfrc_applied Jacobians (0)
-        with jax.named_scope("solve"):  # the name mjx.forward gives it (jobs/gpu_trace stages)
-            d1 = physics.solve(plant, d1, spec.solve_loop)  # mjx.solve, its iterations in a loop reverse mode differentiates
-        d2 = mjx.euler(plant, d1)
-        # named scopes "rollout_<stage>": the per-step bookkeeping, apart in jobs/gpu_trace
-        with jax.named_scope("rollout_detector"):
-            cf = contacts.contact_forces(plant, d1, idx, cmd.feet.pos)
-            det_new = touchdown.update_detector(det, params, d2.time, dt, cf, idx, cmd.feet.twist[RIGHT, :3],
-                                                scenario.touchdown_force_offset, scenario.touchdown_latency,
-                                                z_sole=cmd.feet.pos[RIGHT, 2])
-
-        with jax.named_scope("rollout_fall"):
-            # fall check on the state at the start of this step; divergence on the step's result
-            ok = jnp.all(jnp.isfinite(d2.qpos)) & jnp.all(jnp.isfinite(d2.qvel))
-            finite = ok & jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-            site = d.site_xpos[idx.fall_site]
-            ground = scen.ground_height(scenario, plan.landing_heel_x, site[:, :2])
-            clear = site[:, 2] - ground - jnp.asarray(idx.fall_radius, dtype)
-            torso_z = d.xpos[idx.torso_body, 2]
-            # a magnitude no physical robot reaches marks the state non-physical (Cause.BLOWUP)
-            blowup = metrics.blown_up(fall, joint_speed=d.qvel[idx.joint_dadr], torque=cmd.tau,
-                                      torso_z=torso_z)
-            cause = metrics.fall_cause(fall, torso_z, torso_z0, d.xmat[idx.torso_body, 2, 2], clear,
-                                       carry.acc.flight_time, finite, blowup)
-            swing_xy = d.site_xpos[idx.sole_site[RIGHT], :2]
-            acc = metrics.update_acc(
-                carry.acc, fall, t=d.time, dt=dt, cause_now=cause, touched=det.touched > 0.5,
-                foot_force=cf.foot_force, l_C_norm=jnp.linalg.norm(cmd.cent.l_C),
-                contact=det.first_contact,
-                off_obstacle=scen.has_obstacle(scenario)
-                & (scen.ground_height(scenario, plan.landing_heel_x, swing_xy) <= 0.0))
+        d, cmd, d1, d2 = _physics_and_control(ctx, d, carry.det)
+        cf, det_new, acc, ok, fs = _survival_bookkeeping(ctx, carry, d, cmd, d1, d2)
 
         # The rollout ends at a fall (or divergence): from the step that detected it the state,
         # the detector and every cost integrand are frozen at their values there, so nothing
@@ -324,72 +438,13 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         keep = lambda new, old: jnp.where(ok & live, new, old)
         new = Carry(qpos=keep(d2.qpos, carry.qpos), qvel=keep(d2.qvel, carry.qvel),
                     qacc_warmstart=keep(d2.qacc_warmstart, carry.qacc_warmstart),
-                    time=d2.time, det=jax.tree.map(keep, det_new, det), acc=acc,
+                    time=d2.time, det=jax.tree.map(keep, det_new, carry.det), acc=acc,
                     full=None, diag=None, margin=None, cost=None)
         if not full:
             return new, None
-
-        # outputs = "full": the CoP margin, the effort metrics, the diagnostics, the costs
-        with jax.named_scope("rollout_full"):
-            loaded = cf.foot_force > fall.unloaded_force
-            cop = contacts.cop_on_plane(cf.force, cf.pos)
-            pts = support.support_points(cmd.feet.pos, cmd.feet.R, half, loaded)
-            margin = support.hull_margin(cop, pts)
-            theta = d.qpos[idx.joint_qadr]
-            facc = metrics.update_full_acc(
-                carry.full, fall, alive=~carry.acc.fallen, t=d.time, touched=det.touched > 0.5,
-                t_td=det.t_td, foot_force=cf.foot_force, cop_margin=margin,
-                sat_frac=jnp.mean(jnp.abs(cmd.tau_raw) > tau_lim),
-                joint_speed=jnp.max(jnp.abs(d.qvel[idx.joint_dadr])),
-                range_violation=jnp.any((theta < jr[:, 0]) | (theta > jr[:, 1])),
-                swing_slip=jnp.where((det.touched > 0.5) & loaded[RIGHT],
-                                     jnp.linalg.norm(cmd.feet.twist[RIGHT, :2]), 0.0))
-            # the schedule's damper window [t_td + δ, t_td + δ + Δ), also when the damper is off, so
-            # that a run without the damper is measured over the same interval
-            in_window = schedule.damper_window(params.schedule, d.time, det.t_td, 0.0,
-                                               touchdown.impact_speed(det)) > 0.5
-            diag = diagnostics.update_diag(
-                carry.diag, alive=alive, touched=det.touched > 0.5, in_window=in_window, dt=dt, cmd=cmd,
-                dtheta=d.qvel[idx.joint_dadr], cf=cf, dom_masks=dom_masks, motor_masks=motor_masks)
-            terms = metrics.smooth_terms(
-                fall, torso_z=torso_z, torso_z0=torso_z0, torso_Rzz=d.xmat[idx.torso_body, 2, 2],
-                touched=det.touched, l_C=cmd.cent.l_C, dcm_err=cmd.r_X - cmd.r_X_des,
-                cop_margin=margin, loaded=jnp.any(loaded), tau_raw=cmd.tau_raw,
-                tau_lim=tau_lim,
-                arm_dev=(theta - plan.theta0)[idx.arm_joints])
-            integrate = finite & (~carry.acc.fallen | spec.after_fall)
-            # the loss's horizon: T, or H = t_td + loss_cut (open while t < H; t_td is
-            # schedule.NO_TOUCHDOWN before the latch, so the cut is open before touchdown)
-            h_loss = det.t_td + spec.loss_cut if spec.loss_cut > 0 else t_end
-            open_loss = d.time < h_loss
-            cost = {k: carry.cost[k] + dt * jnp.where(integrate & open_loss, v, 0.0) for k, v in terms.items()}
-            # one terminal penalty at the fall: (H − t*)/H, t* the interpolated crossing time
-            fall_m = metrics.fall_margins(fall, torso_z=torso_z, torso_z0=torso_z0,
-                                          torso_Rzz=d.xmat[idx.torso_body, 2, 2], site_clear=clear)
-            new_fall = acc.fallen & ~carry.acc.fallen & (not spec.after_fall)
-            t_star = metrics.fall_time(acc.cause, carry.margin, fall_m, d.time, dt)
-            pen = jnp.where(t_star < h_loss, metrics.fall_penalty(t_star, h_loss), 0.0)
-            cost["fall"] = carry.cost["fall"] + jnp.where(new_fall, pen, 0.0)
-            # terminal viability: the state's terms until latched at H (or at a fall: 1 each)
-            dcm_margin = support.hull_margin(cmd.r_X[:2], pts)
-            now = metrics.terminal_terms(fall, dcm_margin=dcm_margin, l_C=cmd.cent.l_C,
-                                         torso_Rzz=d.xmat[idx.torso_body, 2, 2],
-                                         torso_omega_xy=d.cvel[idx.torso_body, :2])
-            fell = carry.acc.fallen & (not spec.after_fall)
-            now = {k: jnp.where(fell | ~finite | ~jnp.isfinite(v), 1.0, v) for k, v in now.items()}
-            terminal = {k: jnp.where(carry.terminal_read, carry.terminal[k], v) for k, v in now.items()}
-            terminal_read = carry.terminal_read | fell | (d.time >= h_loss)
-            cost_cut = None
-            if cuts is not None:  # the same integrals and penalty at the horizons H_k = t_td + c_k
-                h_k = det.t_td + cuts
-                open_k = d.time < h_k
-                cost_cut = {k: carry.cost_cut[k] + dt * jnp.where(integrate & open_k, v, 0.0)
-                            for k, v in terms.items()}
-                pen_k = jnp.where(t_star < h_k, metrics.fall_penalty(t_star, h_k), 0.0)
-                cost_cut["fall"] = carry.cost_cut["fall"] + jnp.where(new_fall, pen_k, 0.0)
-        new = dataclasses.replace(new, full=facc, diag=diag, margin=fall_m, cost=cost, cost_cut=cost_cut,
-                                  terminal=terminal, terminal_read=terminal_read)
-        sig = _signals(d, cmd, cf, det, cop) if spec.record_every else None
+        fields, cop = _full_bookkeeping(ctx, carry, d, cmd, cf, acc, alive, fs, t_end, cuts)
+        new = dataclasses.replace(new, **fields)
+        sig = _signals(d, cmd, cf, carry.det, cop) if spec.record_every else None
         return new, sig
 
     body = jax.checkpoint(step) if spec.remat else step
