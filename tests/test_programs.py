@@ -83,6 +83,29 @@ def test_a_program_that_cannot_be_exported_runs_traced(cache):
     np.testing.assert_array_equal(np.asarray(out), [0.0, 2.0, 4.0])
 
 
+def test_the_functions_own_error_is_raised_once_not_taken_for_an_export_failure(cache):
+    """An error the traced function raises (bad input: a solver this backend cannot run) is the
+    function's, not the serialiser's: it reaches the caller as it is, without the "not exported"
+    warning and without a second trace, and no program is written."""
+    import warnings
+
+    import jax.numpy as jnp
+
+    calls = []
+
+    def refuses(x):
+        calls.append(1)
+        raise ValueError("bad input: refused when traced")
+
+    before = set(cache.iterdir())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a "not exported" warning would fail the test
+        with pytest.raises(ValueError, match="refused when traced"):
+            programs.cached(refuses, "refuses", "none")(jnp.arange(3.0))
+    assert len(calls) == 1
+    assert set(cache.iterdir()) == before
+
+
 def test_the_directory_is_bounded_least_recently_used_first(tmp_path):
     """Three programs of ~1 kB under a bound of two: saving the third removes the one used
     longest ago (a load refreshes its use), never the one just saved."""

@@ -157,13 +157,19 @@ def _load_or_export(fn, name, static, in_tree, avals):
     box = {}
 
     def flat(*ls):
-        out = fn(*jax.tree.unflatten(in_tree, ls))
+        try:
+            out = fn(*jax.tree.unflatten(in_tree, ls))
+        except Exception:
+            box["traced_fn_raised"] = True  # the function's own error (bad input): not the serialiser's
+            raise
         out_leaves, box["tree"] = jax.tree.flatten(out)
         return tuple(out_leaves)
 
     try:
         exp = export.export(jax.jit(flat), disabled_checks=_disabled_checks(export))(*avals)
     except Exception as e:  # noqa: BLE001  (a program the serialiser cannot hold: run it traced)
+        if box.get("traced_fn_raised"):
+            raise  # tracing it without the cache would raise the same: say it once, as it is
         warnings.warn(f"program cache: {name} not exported ({type(e).__name__}: {str(e)[:200]}); "
                       "it is traced on every start")
         return None
