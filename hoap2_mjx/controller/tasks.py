@@ -101,8 +101,9 @@ def check_solver_backend(solver: str, backend: str | None = None) -> None:
     thread until the parts are done (jaxlib 0.10.2). Two such calls that XLA runs at once (a
     tick's independent level solves) each hold a pool thread waiting on work queued behind the
     other: on 2 cores the process hangs, silently, from about 128 batched 26 × 26 factorisations
-    (the bench at batch 64 hung here; a single chain of calls, MJX's solve, never does). The
-    other two solvers are XLA ops and run anywhere."""
+    (the bench at batch 64 hung here; a single chain of calls, MJX's solve, never does;
+    `scripts/lapack_deadlock.py` says whether an installed jaxlib still hangs). The other two
+    solvers are XLA ops and run anywhere."""
     backend = backend or jax.default_backend()
     if solver == "xla" and backend == "cpu":
         raise SolverUnavailable(
