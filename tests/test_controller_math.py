@@ -822,7 +822,7 @@ def test_solver_is_a_static_option_and_both_solvers_agree():
     assert cfg.to_dict()["options"]["solver"] == "xla"
 
 
-def test_solver_xla_is_refused_on_a_cpu_when_the_controller_is_traced(tmp_path):
+def test_solver_xla_is_refused_on_a_cpu_when_the_controller_is_traced(tmp_path, monkeypatch):
     """Two batched LAPACK calls at once hang XLA's CPU thread pool (jaxlib 0.10.2; measured: the
     bench at batch 64 with solver "xla", and two independent 26 × 26 Cholesky chains from a batch
     of 128): `tasks.check_solver_backend` refuses "xla" on a CPU, the controller calls it when it
@@ -850,3 +850,13 @@ def test_solver_xla_is_refused_on_a_cpu_when_the_controller_is_traced(tmp_path):
         assert 'options.solver = "xla" does not run on a CPU' in res.output
         assert "Traceback" not in res.output
         assert not (out / "summary.json").exists()
+        # the bench refuses it before compiling anything (its bare step first)
+        from hoap2_mjx.jobs import bench
+
+        def no_compile(*_, **__):
+            raise AssertionError("the bench compiled before refusing the solver")
+        monkeypatch.setattr(bench, "bare_step_fn", no_compile)
+        res = CliRunner().invoke(cli.main, ["bench", "--solver", "xla", "--steps", "2", "--repeats", "1",
+                                            "--out", str(tmp_path / "bench")])
+        assert res.exit_code == 2, res.output
+        assert 'options.solver = "xla" does not run on a CPU' in res.output

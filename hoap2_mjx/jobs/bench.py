@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from hoap2_mjx.controller import tasks
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
 from hoap2_mjx.plant import physics
@@ -124,6 +125,7 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
     run `iterations` Newton iterations of the constraint solve (default: the rollouts'); the
     closed loop's solve in `solve_loop`, the bare step's in `bare_loop` (physics.SOLVE_LOOPS;
     the defaults: a forward rollout's while loop, as sweeps run it, against mjx.step itself)."""
+    tasks.check_solver_backend(opts.solver)  # before the bare step's compile, not after it
     eng = Engine.get(joints)  # the run default's joint structure unless asked otherwise
     rows = []
     for B in batch_sizes:

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 
 from hoap2_mjx import xla_flags
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
+from hoap2_mjx.controller import tasks
 from hoap2_mjx.controller.params import ControllerOptions
 from hoap2_mjx.jobs.bench import bare_step_fn, default_batch, stand_batch
 from hoap2_mjx.sim.engine import Engine, provenance
@@ -245,6 +246,7 @@ def run_trace(batch: int = 8192, steps: int = 50, opts: ControllerOptions = Cont
     joints: the joint structure (the run default unless asked); bare: also trace `bench`'s bare
     mjx.step (joint PD hold) at the same batch and steps, its stages named by MJX's scopes, so
     that the closed loop's physics stages can be set beside the bare step's."""
+    tasks.check_solver_backend(opts.solver)  # before any compile
     eng = Engine.get(joints)
     spec = RolloutSpec(horizon=steps, opts=opts, outputs=outputs, joints=joints, solve_loop="while")  # a sweep's
     prm, sc = default_batch(batch)
