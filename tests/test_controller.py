@@ -266,6 +266,61 @@ def test_fused_options_off_a_gpu_are_the_xla_tick_bitwise(mx, idx, tables, comma
             np.testing.assert_array_equal(x, y)
 
 
+XLA_KERNELS = dict(priority_kernel="xla", centroidal_kernel="xla", mixed_kernel="xla")
+
+
+def _tick_jaxpr(mx, idx, tables, opts) -> str:
+    """The traced tick (no compile) at the window case."""
+    prm = P.ControllerParams()
+    d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, jnp.float32)))
+    plan = wbc.make_plan(mx, d, idx, prm, tables)
+    return str(jax.make_jaxpr(lambda d: wbc.control(mx, d, idx, tables, prm, plan, 1.0, 0.765, opts))(d))
+
+
+def test_auto_kernels_are_the_xla_ops_off_a_gpu(mx, idx, tables):
+    """"auto", the default, traces the XLA stages themselves on a CPU (so every CPU result is the
+    "xla" one, bitwise); the "fused" options' reference path is another program (custom JVPs)."""
+    assert (P.ControllerOptions().priority_kernel, P.ControllerOptions().centroidal_kernel,
+            P.ControllerOptions().mixed_kernel) == ("auto", "auto", "auto")
+    auto = _tick_jaxpr(mx, idx, tables, OPTS_CRB)
+    assert auto == _tick_jaxpr(mx, idx, tables, dataclasses.replace(OPTS_CRB, **XLA_KERNELS))
+    assert auto != _tick_jaxpr(mx, idx, tables, FUSED)
+
+
+def test_auto_kernels_are_the_fused_kernels_with_one_gpu(mx, idx, tables, monkeypatch):
+    """With one GPU "auto" traces the four kernel calls of "fused" (Pallas's interpreter stands in
+    for Triton here); with two devices, with the stacked priority, or asked "xla", none or fewer."""
+    from hoap2_mjx.plant import fused
+    monkeypatch.setattr(fused, "on_gpu", lambda: True)
+    monkeypatch.setattr(jax, "local_device_count", lambda *a, **k: 1)
+    assert fused.chosen("auto") and fused.chosen("fused") and not fused.chosen("xla")
+    assert not fused.chosen("auto", applicable=False)
+    with pytest.raises(ValueError, match="'triton'.*auto"):
+        fused.chosen("triton")
+    from hoap2_mjx.controller import fused_levels
+    from hoap2_mjx.plant import fused_centroidal, fused_mixed
+    calls = []
+
+    def counted(kernel):
+        def run(*a, **k):
+            calls.append(kernel.__name__)
+            return kernel(*a, **{**k, "interpret": True})
+        return run
+    for mod, name in ((fused_levels, "_kernel_levels"), (fused_centroidal, "_kernel_centroidal"),
+                      (fused_mixed, "_kernel_stage")):
+        monkeypatch.setattr(mod, "on_gpu", lambda: True)
+        monkeypatch.setattr(mod, name, counted(getattr(mod, name)))
+    _tick_jaxpr(mx, idx, tables, OPTS_CRB)
+    assert sorted(calls) == ["_kernel_centroidal", "_kernel_levels", "_kernel_levels", "_kernel_stage"]
+    calls.clear()
+    _tick_jaxpr(mx, idx, tables, dataclasses.replace(OPTS_CRB, priority="stacked"))
+    assert sorted(calls) == ["_kernel_centroidal", "_kernel_stage"]  # the stacked solve has no levels
+    calls.clear()
+    monkeypatch.setattr(jax, "local_device_count", lambda *a, **k: 2)
+    _tick_jaxpr(mx, idx, tables, OPTS_CRB)
+    assert calls == []
+
+
 @pytest.mark.parametrize("case", range(len(CASES)))
 def test_fused_levels_tick_equals_the_xla_tick(commands_crb, commands_crb_fused, case):
     a, b = commands_crb[2][case], commands_crb_fused[2][case]

@@ -33,7 +33,7 @@ from hoap2_mjx.outputs import render  # noqa: I001  (first: sets MUJOCO_GL)
 from hoap2_mjx.outputs.json_io import write_json
 from hoap2_mjx.cli.exits import EXIT_BAD_INPUT, EXIT_RENDER_UNAVAILABLE, config_error  # noqa: F401
 from hoap2_mjx.config.run import DEFAULT_RUN_JOINTS
-from hoap2_mjx.plant import model as model_lib
+from hoap2_mjx.plant import fused, model as model_lib
 
 _LABELS = {
     "model": "model",
@@ -287,16 +287,20 @@ _joints_option = click.option(
 
 
 # the fused GPU kernels (options.priority_kernel, centroidal_kernel, mixed_kernel), for bench and trace
+_KERNEL_HELP = " \"auto\": fused in a process with one GPU, else XLA (plant.fused.chosen)."
+
+
 def _kernel_options(f):
-    f = click.option("--mixed-kernel", type=click.Choice(["xla", "fused"]), default="xla", show_default=True,
+    choice = dict(type=click.Choice(list(fused.KERNEL_CHOICES)), default="auto", show_default=True)
+    f = click.option("--mixed-kernel", **choice,
                      help="The sole frames and the mixed-coordinate EoM as XLA ops, or one fused Pallas kernel "
-                          "per rollout on a GPU (options.mixed_kernel).")(f)
-    f = click.option("--centroidal-kernel", type=click.Choice(["xla", "fused"]), default="xla", show_default=True,
+                          "per rollout on a GPU (options.mixed_kernel)." + _KERNEL_HELP)(f)
+    f = click.option("--centroidal-kernel", **choice,
                      help="The centroidal quantities as XLA ops, or one fused Pallas kernel per rollout on a "
-                          "GPU (options.centroidal_kernel).")(f)
-    return click.option("--priority-kernel", type=click.Choice(["xla", "fused"]), default="xla", show_default=True,
+                          "GPU (options.centroidal_kernel)." + _KERNEL_HELP)(f)
+    return click.option("--priority-kernel", **choice,
                         help="The priority levels as XLA ops, or one fused Pallas kernel per call on a GPU "
-                             "(options.priority_kernel).")(f)
+                             "(options.priority_kernel)." + _KERNEL_HELP)(f)
 
 
 @main.command("bench")

@@ -9,6 +9,7 @@ import jax
 from hoap2_mjx.fields import documented
 from hoap2_mjx.controller.schedule import GainSchedule
 from hoap2_mjx.controller.tasks import SOLVERS
+from hoap2_mjx.plant.fused import KERNEL_CHOICES
 
 
 def _pytree(cls):
@@ -112,17 +113,21 @@ class ControllerOptions:
       CoP into its sole rectangle shrunk by this margin (REFERENCE §3's CoP limiter). The
       clipped moment is what the torque then asks of the ground; the unrealised part of the
       commanded motion shows up as base rotation, which the compliant base gains allow.
-    priority_kernel: "xla" (default) or "fused": the priority levels of each call as one Pallas
-      kernel per rollout on a GPU (controller.fused_levels: the same maths as the gauss_jordan
-      solver, equal to float32 rounding, not bitwise); off a GPU and under differentiation the
-      XLA ops run. Needs priority "hierarchical" and solver "gauss_jordan".
-    centroidal_kernel: "xla" (default) or "fused": the tick's centroidal quantities (I_C, A_ang,
+    priority_kernel: "fused": the priority levels of each call as one Pallas kernel per rollout
+      on a GPU (controller.fused_levels: the same maths as the gauss_jordan solver, equal to
+      float32 rounding, not bitwise); off a GPU and under differentiation the XLA ops run. Needs
+      priority "hierarchical" and solver "gauss_jordan". "xla": the XLA ops everywhere. "auto"
+      (default): "fused" in a process with one GPU where those two options hold, else "xla"
+      (plant.fused.chosen); off a GPU it is "xla", bitwise.
+    centroidal_kernel: the same three choices for the tick's centroidal quantities (I_C, A_ang,
       İ_C, c_m, the bias accelerations) as one Pallas kernel per rollout on a GPU
-      (plant.fused_centroidal: the same equations, equal to float32 rounding); off a GPU and
-      under differentiation the XLA ops run.
-    mixed_kernel: "xla" (default) or "fused": the sole frames and the mixed-coordinate EoM (T,
+      (plant.fused_centroidal: the same equations, equal to float32 rounding).
+    mixed_kernel: the same three choices for the sole frames and the mixed-coordinate EoM (T,
       M_M = TᵀMT, the feet's J T and bias) as one Pallas kernel per rollout on a GPU
-      (plant.fused_mixed); off a GPU and under differentiation the XLA ops run.
+      (plant.fused_mixed).
+      On one H200 at batch 32,768 the three kernels together run the closed loop 7 % faster than
+      the XLA ops (docs/performance.md); a GPU map made with them differs from one made without
+      them at knife-edge cells (rounding), so compare maps made at the same setting.
     controller_model: the body the controller's model has (centroidal inertia I_C, the mixed
       mass matrix, gravity and bias forces). "plant" (default): the simulated body, as in the
       authors' setup, where controller and simulator read one body file. "nominal": the default
@@ -152,16 +157,20 @@ class ControllerOptions:
         '"gauss_jordan" (in-place inverse by static fused steps, default), "unrolled" '
         '(Cholesky as static vector steps) or "xla" (cho_factor / cho_solve; GPU only: on a '
         'CPU its batched LAPACK calls hang, refused): the small SPD solves of the controller')
-    priority_kernel: str = documented("xla", '-',
-        '"xla" (every product and elimination step of the priority levels an XLA op, default) '
-        'or "fused" (the levels of each call in one Pallas kernel per rollout on a GPU, the XLA '
-        'ops elsewhere and under differentiation; hierarchical priority, gauss_jordan solver)')
-    centroidal_kernel: str = documented("xla", '-',
-        '"xla" (the centroidal quantities as XLA ops, default) or "fused" (one Pallas kernel '
-        'per rollout on a GPU, the XLA ops elsewhere and under differentiation)')
-    mixed_kernel: str = documented("xla", '-',
-        '"xla" (the sole frames and the mixed-coordinate EoM as XLA ops, default) or "fused" (one '
-        'Pallas kernel per rollout on a GPU, the XLA ops elsewhere and under differentiation)')
+    priority_kernel: str = documented("auto", '-',
+        '"auto" (default: "fused" in a process with one GPU, with hierarchical priority and the '
+        'gauss_jordan solver; else "xla"), "xla" (every product and elimination step of the '
+        'priority levels an XLA op) or "fused" (the levels of each call in one Pallas kernel per '
+        'rollout on a GPU, the XLA ops elsewhere and under differentiation; hierarchical '
+        'priority, gauss_jordan solver)')
+    centroidal_kernel: str = documented("auto", '-',
+        '"auto" (default: "fused" in a process with one GPU, else "xla"), "xla" (the centroidal '
+        'quantities as XLA ops) or "fused" (one Pallas kernel per rollout on a GPU, the XLA ops '
+        'elsewhere and under differentiation)')
+    mixed_kernel: str = documented("auto", '-',
+        '"auto" (default: "fused" in a process with one GPU, else "xla"), "xla" (the sole frames '
+        'and the mixed-coordinate EoM as XLA ops) or "fused" (one Pallas kernel per rollout on a '
+        'GPU, the XLA ops elsewhere and under differentiation)')
     controller_model: str = documented("plant", '-',
         '"plant" (default: the controller knows the simulated body, as in the authors\' '
         'setup) or "nominal" (it keeps the default body model with an unscaled torso '
@@ -172,8 +181,8 @@ class ControllerOptions:
                               ("controller_model", ("plant", "nominal")),
                               ("priority", ("hierarchical", "stacked")),
                               ("momentum_reference", ("crb", "whole_body")),
-                              ("solver", SOLVERS), ("priority_kernel", ("xla", "fused")),
-                              ("centroidal_kernel", ("xla", "fused")), ("mixed_kernel", ("xla", "fused"))):
+                              ("solver", SOLVERS), ("priority_kernel", KERNEL_CHOICES),
+                              ("centroidal_kernel", KERNEL_CHOICES), ("mixed_kernel", KERNEL_CHOICES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"controller option {name}={getattr(self, name)!r}: expected one of {allowed}")
         if self.priority_kernel == "fused" and (self.priority, self.solver) != ("hierarchical", "gauss_jordan"):

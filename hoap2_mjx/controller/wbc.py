@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from hoap2_mjx.plant import dynamics, fused_centroidal, fused_mixed, mixed, precision
+from hoap2_mjx.plant import dynamics, fused, fused_centroidal, fused_mixed, mixed, precision
 from hoap2_mjx.controller import dcm, fused_levels, schedule, swing, tasks, wrench
 from hoap2_mjx.controller.dcm import G
 from hoap2_mjx.controller.params import ControllerOptions, ControllerParams
@@ -140,14 +140,19 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
     tasks.check_solver_backend(opts.solver)  # trace time: "xla" would hang a CPU run
     st, sw, hp = params.step, params.swing, params.hold
     t = d.time
+    # the stages' kernels (trace time, plant.fused.chosen: "auto" is the fused kernels with one GPU)
+    fused_centroidal_on = fused.chosen(opts.centroidal_kernel)
+    fused_mixed_on = fused.chosen(opts.mixed_kernel)
+    fused_levels_on = fused.chosen(opts.priority_kernel,
+                                   (opts.priority, opts.solver) == ("hierarchical", "gauss_jordan"))
     # named scopes "wbc_<stage>" label every op of the tick in the compiled HLO (jobs/gpu_trace)
     with jax.named_scope("wbc_centroidal"):
-        if opts.centroidal_kernel == "fused":  # one fused kernel per rollout on a GPU
+        if fused_centroidal_on:  # one fused kernel per rollout on a GPU
             c = fused_centroidal.centroidal(m, d, idx, tables)
         else:
             c = dynamics.centroidal(m, d, idx, tables)
     with jax.named_scope("wbc_feet_mixed"):
-        if opts.mixed_kernel == "fused":  # one fused kernel per rollout on a GPU
+        if fused_mixed_on:  # one fused kernel per rollout on a GPU
             ft, mm = fused_mixed.feet_and_mixed(m, d, idx, tables, c)
         else:
             ft = mixed.feet(m, d, idx, tables)
@@ -201,7 +206,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         if opts.priority == "hierarchical":
             kw["gate_mode"] = "blend"
         # the hierarchical levels: XLA ops, or one fused kernel per call (opts.priority_kernel)
-        if opts.priority_kernel == "fused":
+        if fused_levels_on:
             solve_levels = functools.partial(fused_levels.prioritized_levels, gate_mode="blend")
         else:
             solve_levels = functools.partial(tasks.prioritized_levels, **kw)
@@ -209,7 +214,7 @@ def control(m: mjx.Model, d: mjx.Data, idx: ModelIndex, tables: dynamics.BodyTab
         def solve_last_levels(levels: list, x0=None, N0=None) -> Array:
             """x_K + N_K ξ of the last levels (eq. 30's null-space motion ξ below them all); the
             fused kernel computes it without the last level's N (controller.fused_levels)."""
-            if opts.priority_kernel == "fused":
+            if fused_levels_on:
                 return fused_levels.prioritized_levels(levels, x0, N0, gate_mode="blend", xi=xi)
             x, N = solve_levels(levels, x0, N0)
             return x + precision.mm(N, xi)

@@ -23,6 +23,33 @@ def on_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
+KERNEL_CHOICES = ("auto", "xla", "fused")  # ControllerOptions.{priority,centroidal,mixed}_kernel
+
+
+def chosen(choice: str, applicable: bool = True) -> bool:
+    """Whether a stage runs its fused kernel (trace time): "fused" yes, "xla" no, "auto" where it
+    is measured faster, a process with one GPU (docs/performance.md: at batch 32,768 on an H200
+    the three kernels run the closed loop 7 % faster than XLA's ops). Not with several local
+    devices: the sweeps shard the batch by jit's automatic partitioning, which has no rule for a
+    Pallas custom call, so it could run every rollout on every device. Not where the stage's
+    options do not apply (`applicable`) or Pallas's Triton backend is gone (JAX deprecates it).
+    Off a GPU "auto" is "xla" exactly: the same ops, bitwise."""
+    if choice not in KERNEL_CHOICES:
+        raise ValueError(f"fused kernel choice {choice!r}: expected one of {KERNEL_CHOICES}")
+    if choice != "auto":
+        return choice == "fused"
+    return applicable and on_gpu() and jax.local_device_count() == 1 and _triton_available()
+
+
+@functools.cache
+def _triton_available() -> bool:
+    try:
+        from jax.experimental.pallas import triton  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 # JAX 0.11 deprecates Pallas's Triton backend (Mosaic GPU is its successor) and warns at every
 # lowering of a Triton pallas_call; the kernels keep it (their programs are one rollout each, with
 # no tensor-core tiles for Mosaic's warpgroups) until JAX removes it. Filtered by its exact text.

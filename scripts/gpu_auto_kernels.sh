@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# One device call, ready (docs/performance.md, "The fused kernels by default"): the default
+# kernels ("auto": the three fused kernels on one GPU) against the XLA ops in the same call:
+# the bench at 32,768 both ways, the bench at the map's chunk of 5,120, `sweep gpu_map_bodies`
+# cold and warm (its rate against that bench), then the R = 8 replica map at the device's
+# default chunk. Needs flatbuffers among the wheels.
+#
+#   run(command="bash scripts/gpu_auto_kernels.sh", carry=[".whl"])
+set -uo pipefail
+B="bench --steps 100 --outputs survival"
+XLA="--priority-kernel xla --centroidal-kernel xla --mixed-kernel xla"
+LIMIT=${LIMIT:-580} bash scripts/perf_call.sh \
+  "after|$B --batch 32768 --repeats 2 --out out/a_b32768_auto" \
+  "after|$B --batch 32768 --repeats 2 $XLA --out out/a_b32768_xla" \
+  "after|$B --batch 5120 --repeats 3 --out out/a_b5120_auto" \
+  "after|sweep gpu_map_bodies --out out/a_map_cold --no-plot" \
+  "after|sweep gpu_map_bodies --out out/a_map_warm --no-plot" \
+  "after|sweep gpu_map_replicas --out out/a_replicas --no-plot"
+# the device returns few files: the JSONs in one archive beside the log
+OUT=${OUT:-out/gpu}; (cd "$OUT" && tar czf results.tgz out_*.json 2>/dev/null && rm -f out_*.json; ls -la)
