@@ -63,9 +63,10 @@ def commands_crb(mx, idx, tables):
     return _commands(mx, idx, tables, OPTS_CRB)
 
 
-def _commands_interpreted(mx, idx, tables, opts):
-    """_commands with the fused kernels' programs run through Pallas's interpreter (on a GPU
-    Triton compiles the same ones); also the names of the kernels traced."""
+def _interpreted_kernels(mp: pytest.MonkeyPatch) -> list:
+    """Patch the fused kernels' modules as on a GPU, their programs run through Pallas's
+    interpreter (on a GPU Triton compiles the same ones); returns the list the names of the
+    kernels traced are appended to."""
     from hoap2_mjx.controller import fused_levels
     from hoap2_mjx.plant import fused_centroidal, fused_mixed
     calls = []
@@ -75,11 +76,18 @@ def _commands_interpreted(mx, idx, tables, opts):
             calls.append(kernel.__name__)
             return kernel(*a, **{**k, "interpret": True})
         return run
+    for mod, name in ((fused_levels, "_kernel_levels"), (fused_centroidal, "_kernel_centroidal"),
+                      (fused_mixed, "_kernel_stage")):
+        mp.setattr(mod, "on_gpu", lambda: True)
+        mp.setattr(mod, name, interpreted(getattr(mod, name)))
+    return calls
+
+
+def _commands_interpreted(mx, idx, tables, opts):
+    """_commands with the fused kernels interpreted (_interpreted_kernels); also the names of the
+    kernels traced."""
     with pytest.MonkeyPatch.context() as mp:
-        for mod, name in ((fused_levels, "_kernel_levels"), (fused_centroidal, "_kernel_centroidal"),
-                          (fused_mixed, "_kernel_stage")):
-            mp.setattr(mod, "on_gpu", lambda: True)
-            mp.setattr(mod, name, interpreted(getattr(mod, name)))
+        calls = _interpreted_kernels(mp)
         out = _commands(mx, idx, tables, opts)
     return out, sorted(calls)
 
@@ -297,19 +305,7 @@ def test_auto_kernels_are_the_fused_kernels_with_one_gpu(mx, idx, tables, monkey
     assert not fused.chosen("auto", applicable=False)
     with pytest.raises(ValueError, match="'triton'.*auto"):
         fused.chosen("triton")
-    from hoap2_mjx.controller import fused_levels
-    from hoap2_mjx.plant import fused_centroidal, fused_mixed
-    calls = []
-
-    def counted(kernel):
-        def run(*a, **k):
-            calls.append(kernel.__name__)
-            return kernel(*a, **{**k, "interpret": True})
-        return run
-    for mod, name in ((fused_levels, "_kernel_levels"), (fused_centroidal, "_kernel_centroidal"),
-                      (fused_mixed, "_kernel_stage")):
-        monkeypatch.setattr(mod, "on_gpu", lambda: True)
-        monkeypatch.setattr(mod, name, counted(getattr(mod, name)))
+    calls = _interpreted_kernels(monkeypatch)
     _tick_jaxpr(mx, idx, tables, OPTS_CRB)
     assert sorted(calls) == ["_kernel_centroidal", "_kernel_levels", "_kernel_levels", "_kernel_stage"]
     calls.clear()
