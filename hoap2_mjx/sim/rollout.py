@@ -147,9 +147,13 @@ class EndState:
     sole_R: Array
 
 
-def _end_state(ctx: "_StepContext", d: mjx.Data) -> EndState:
-    """EndState of d (through the velocity stage, on the plant)."""
-    c = dynamics.centroidal(ctx.plant, d, ctx.idx, ctx.tables)
+def _end_state(ctx: "_StepContext", d: mjx.Data, cent: dynamics.Centroidal) -> EndState:
+    """EndState of d (through the velocity stage, on the plant). Where the controller's model is
+    the plant, its centroidal quantities `cent` are the same function of the same d, so they are
+    taken as they are (on a GPU the fused kernel's: XLA would not merge a second, XLA
+    computation with it); a nominal controller model's are of another body, and the plant's own
+    are computed."""
+    c = cent if ctx.ctrl is ctx.plant else dynamics.centroidal(ctx.plant, d, ctx.idx, ctx.tables)
     s = ctx.idx.sole_site
     return EndState(com=c.com, com_vel=c.com_vel, sole_pos=d.site_xpos[s], sole_R=d.site_xmat[s])
 
@@ -466,7 +470,7 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
         keep = lambda new, old: jnp.where(ok & live, new, old)
         new = Carry(qpos=keep(d2.qpos, carry.qpos), qvel=keep(d2.qvel, carry.qvel),
                     qacc_warmstart=keep(d2.qacc_warmstart, carry.qacc_warmstart),
-                    time=hold(d2.time, carry.time), n=carry.n + 1, end=_end_state(ctx, d),
+                    time=hold(d2.time, carry.time), n=carry.n + 1, end=_end_state(ctx, d, cmd.cent),
                     det=jax.tree.map(keep, det_new, carry.det), acc=acc,
                     full=None, diag=None, margin=None, cost=None)
         if not full:
