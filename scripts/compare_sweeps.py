@@ -1,9 +1,9 @@
 """Two finished sweeps of the same cells, cell by cell: how many outcomes differ?
 
-    python scripts/compare_sweeps.py out/gpu_map_bodies out/gpu_map_bodies_fused [--json OUT]
+    python scripts/compare_sweeps.py out/gpu_map_bodies out/gpu_map_bodies_xla [--json OUT]
 
-For sweeps that differ only in how they compute (e.g. gpu_map_bodies and gpu_map_bodies_fused:
-the XLA stages against the fused GPU kernels), per schedule: the survival rate of each, the
+For sweeps that differ only in how they compute (e.g. gpu_map_bodies and gpu_map_bodies_xla on
+one GPU: the fused GPU kernels, the default there, against the XLA stages), per schedule: the survival rate of each, the
 cells whose survival differs (and which way), and the largest differences of the touchdown time
 and impact speed. Rounding differences grow after contact, so a cell near a boundary may end
 differently; the rates and the count say whether that is all. Host side.

@@ -20,8 +20,8 @@ from hoap2_mjx.sim.rollout import RolloutSpec
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_CONFIGS = ("paper_flat", "paper_obstacle_nodamping", "paper_obstacle")
-# packaged run configs: the paper's three, and paper_obstacle with the fused GPU kernels
-PACKAGED_CONFIGS = PAPER_CONFIGS + ("paper_obstacle_fused",)
+# packaged run configs: the paper's three, and paper_obstacle with the fused GPU kernels / XLA's ops
+PACKAGED_CONFIGS = PAPER_CONFIGS + ("paper_obstacle_fused", "paper_obstacle_xla")
 
 
 def _nested(path: str, value):
@@ -151,7 +151,7 @@ def test_file_errors_are_one_line(tmp_path):
     with pytest.raises(ConfigError, match="no such config file"):
         load_config(tmp_path / "missing.toml")
     with pytest.raises(ConfigError, match=r"packaged: paper_flat, paper_obstacle, paper_obstacle_fused, "
-                                          r"paper_obstacle_nodamping"):
+                                          r"paper_obstacle_nodamping, paper_obstacle_xla"):
         load_config("paper_stairs")
 
 
@@ -200,12 +200,14 @@ def test_load_by_name_equals_load_by_path():
     assert config.default_config().scenario == load_config("paper_obstacle").scenario
 
 
-def test_the_fused_config_is_paper_obstacle_with_the_fused_kernels():
+@pytest.mark.parametrize("kernel", ["fused", "xla"])
+def test_the_kernel_configs_are_paper_obstacle_with_their_kernels(kernel):
     import dataclasses
-    fused, paper = load_config("paper_obstacle_fused"), load_config("paper_obstacle")
-    kernels = {"priority_kernel": "fused", "centroidal_kernel": "fused", "mixed_kernel": "fused"}
-    assert fused.options == dataclasses.replace(paper.options, **kernels)
-    assert dataclasses.replace(fused, name=paper.name, description=paper.description, options=paper.options) == paper
+    other, paper = load_config(f"paper_obstacle_{kernel}"), load_config("paper_obstacle")
+    assert paper.options.priority_kernel == "auto"
+    kernels = {"priority_kernel": kernel, "centroidal_kernel": kernel, "mixed_kernel": kernel}
+    assert other.options == dataclasses.replace(paper.options, **kernels)
+    assert dataclasses.replace(other, name=paper.name, description=paper.description, options=paper.options) == paper
 
 
 @pytest.mark.parametrize("name", PAPER_CONFIGS)
