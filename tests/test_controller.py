@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from fused_interpreted import interpreted_kernels
+
 from hoap2_mjx.plant import model
 from hoap2_mjx.controller import params as P
 from hoap2_mjx.controller import wbc, wrench
@@ -63,31 +65,11 @@ def commands_crb(mx, idx, tables):
     return _commands(mx, idx, tables, OPTS_CRB)
 
 
-def _interpreted_kernels(mp: pytest.MonkeyPatch) -> list:
-    """Patch the fused kernels' modules as on a GPU, their programs run through Pallas's
-    interpreter (on a GPU Triton compiles the same ones); returns the list the names of the
-    kernels traced are appended to."""
-    from hoap2_mjx.controller import fused_levels
-    from hoap2_mjx.plant import fused_centroidal, fused_mixed
-    calls = []
-
-    def interpreted(kernel):
-        def run(*a, **k):
-            calls.append(kernel.__name__)
-            return kernel(*a, **{**k, "interpret": True})
-        return run
-    for mod, name in ((fused_levels, "_kernel_levels"), (fused_centroidal, "_kernel_centroidal"),
-                      (fused_mixed, "_kernel_stage")):
-        mp.setattr(mod, "on_gpu", lambda: True)
-        mp.setattr(mod, name, interpreted(getattr(mod, name)))
-    return calls
-
-
 def _commands_interpreted(mx, idx, tables, opts):
-    """_commands with the fused kernels interpreted (_interpreted_kernels); also the names of the
+    """_commands with the fused kernels interpreted (fused_interpreted); also the names of the
     kernels traced."""
     with pytest.MonkeyPatch.context() as mp:
-        calls = _interpreted_kernels(mp)
+        calls = interpreted_kernels(mp)
         out = _commands(mx, idx, tables, opts)
     return out, sorted(calls)
 
@@ -299,13 +281,11 @@ def test_auto_kernels_are_the_fused_kernels_with_one_gpu(mx, idx, tables, monkey
     """With one GPU "auto" traces the four kernel calls of "fused" (Pallas's interpreter stands in
     for Triton here); with two devices, with the stacked priority, or asked "xla", none or fewer."""
     from hoap2_mjx.plant import fused
-    monkeypatch.setattr(fused, "on_gpu", lambda: True)
-    monkeypatch.setattr(jax, "local_device_count", lambda *a, **k: 1)
+    calls = interpreted_kernels(monkeypatch, one_gpu=True)
     assert fused.chosen("auto") and fused.chosen("fused") and not fused.chosen("xla")
     assert not fused.chosen("auto", applicable=False)
     with pytest.raises(ValueError, match="'triton'.*auto"):
         fused.chosen("triton")
-    calls = _interpreted_kernels(monkeypatch)
     _tick_jaxpr(mx, idx, tables, OPTS_CRB)
     assert sorted(calls) == ["_kernel_centroidal", "_kernel_levels", "_kernel_levels", "_kernel_stage"]
     calls.clear()

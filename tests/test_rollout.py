@@ -7,11 +7,14 @@ friction), shared with test_rollout_outputs.
 
 from __future__ import annotations
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fused_interpreted import interpreted_kernels
 from paper_batch import FLAT, HORIZON, NO_DAMPING, PAPER, POISONED, WEAK
 
 from hoap2_mjx.sim import metrics as Mt
@@ -168,3 +171,45 @@ def test_nominal_state_is_what_forward_gives_for_every_field_the_start_reads(mx,
         np.testing.assert_allclose(np.asarray(getattr(short, name)), np.asarray(getattr(full, name)),
                                    rtol=0, atol=NOMINAL_TOL, err_msg=name)
     assert not np.any(np.asarray(full.qacc_warmstart)) and not np.any(np.asarray(full.qvel))
+
+
+# the fused kernels' rollout against XLA's, 60 steps of the paper's step (double support, the
+# body moving): float32 rounding of other summation orders (the priority levels' commanded
+# accelerations 2.3e-4 apart relative, test_fused_levels), integrated for 60 ms: 3.6e-7 in qpos
+# and 3.2e-5 rad/s in one joint speed measured
+AUTO_ATOL = {"qpos": 1e-5, "qvel": 1e-4, "com": 1e-5, "com_vel": 1e-4}  # rad, m; rad/s, m/s
+
+
+def test_auto_kernels_run_inside_the_batched_rollout_with_one_gpu(mx, idx, tables, monkeypatch):
+    """With one GPU (emulated: Pallas's interpreter for Triton) the default options put the three
+    fused kernels inside the vmapped scan, read step included; the state and the recorded end
+    state are the XLA rollout's to rounding, and the end state is the fused kernel's own (not a
+    second XLA computation)."""
+    spec = R.RolloutSpec(horizon=60, joints=idx.joints, outputs="survival")
+    params, scen = P.ControllerParams(schedule=Sch.paper_obstacle()), S.Scenario(obstacle_height=0.02)
+    two = lambda t: jax.tree.map(lambda a: jnp.stack([a, a]), t)
+
+    def final():
+        f = jax.vmap(lambda p, s: R._simulate(mx, idx, tables, p, s, Mt.FallCriteria(), spec, None, spec.horizon,
+                                              read_end=True)[0])
+        return jax.tree.map(np.asarray, jax.jit(f)(two(params), two(scen)))
+    xla = final()
+    calls = interpreted_kernels(monkeypatch, one_gpu=True)
+    from hoap2_mjx.plant import dynamics
+    xla_centroidal, callers = dynamics.centroidal, []
+
+    def spied(*a, **k):
+        callers.append(sys._getframe(1).f_code.co_name)
+        return xla_centroidal(*a, **k)
+    monkeypatch.setattr(dynamics, "centroidal", spied)
+    fused = final()
+    assert sorted(set(calls)) == ["_kernel_centroidal", "_kernel_levels", "_kernel_stage"]
+    # the step computes its centroidal quantities once, in the kernel: the XLA stage is traced only
+    # for the plan (not by the controller, not for the recorded end state)
+    assert callers and set(callers) <= {"make_plan"}, callers
+    assert not fused.acc.fallen.any() and np.abs(xla.qvel).max() > 0.01
+    for name in ("qpos", "qvel"):
+        np.testing.assert_allclose(getattr(fused, name), getattr(xla, name), rtol=0, atol=AUTO_ATOL[name], err_msg=name)
+    for name in ("com", "com_vel"):
+        np.testing.assert_allclose(getattr(fused.end, name), getattr(xla.end, name), rtol=0, atol=AUTO_ATOL[name],
+                                   err_msg=name)
