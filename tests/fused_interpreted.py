@@ -18,6 +18,7 @@ def interpreted_kernels(mp: pytest.MonkeyPatch, one_gpu: bool = False) -> list:
     calls = []
     if one_gpu:
         mp.setattr(fused, "on_gpu", lambda: True)
+        mp.setattr(fused, "compute_capability", lambda: 9.0)  # an H100's
         mp.setattr(jax, "local_device_count", lambda *a, **k: 1)
 
     def interpreted(kernel):

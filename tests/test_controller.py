@@ -284,6 +284,9 @@ def test_auto_kernels_are_the_fused_kernels_with_one_gpu(mx, idx, tables, monkey
     calls = interpreted_kernels(monkeypatch, one_gpu=True)
     assert fused.chosen("auto") and fused.chosen("fused") and not fused.chosen("xla")
     assert not fused.chosen("auto", applicable=False)
+    monkeypatch.setattr(fused, "compute_capability", lambda: 8.0)  # an A100: not timed, XLA's ops
+    assert not fused.chosen("auto") and fused.chosen("fused")
+    monkeypatch.setattr(fused, "compute_capability", lambda: 9.0)
     with pytest.raises(ValueError, match="'triton'.*auto"):
         fused.chosen("triton")
     _tick_jaxpr(mx, idx, tables, OPTS_CRB)

@@ -287,7 +287,7 @@ _joints_option = click.option(
 
 
 # the fused GPU kernels (options.priority_kernel, centroidal_kernel, mixed_kernel), for bench and trace
-_KERNEL_HELP = " \"auto\": fused in a process with one GPU, else XLA (plant.fused.chosen)."
+_KERNEL_HELP = " \"auto\": fused in a process with one GPU of compute capability >= 9.0, else XLA (plant.fused.chosen)."
 
 
 def _kernel_options(f):

@@ -117,8 +117,9 @@ class ControllerOptions:
       on a GPU (controller.fused_levels: the same maths as the gauss_jordan solver, equal to
       float32 rounding, not bitwise); off a GPU and under differentiation the XLA ops run. Needs
       priority "hierarchical" and solver "gauss_jordan". "xla": the XLA ops everywhere. "auto"
-      (default): "fused" in a process with one GPU where those two options hold, else "xla"
-      (plant.fused.chosen); off a GPU it is "xla", bitwise.
+      (default): "fused" in a process with one NVIDIA GPU of compute capability ≥ 9.0 (where the
+      kernels were timed) where those two options hold, else "xla" (plant.fused.chosen); off a
+      GPU it is "xla", bitwise.
     centroidal_kernel: the same three choices for the tick's centroidal quantities (I_C, A_ang,
       İ_C, c_m, the bias accelerations) as one Pallas kernel per rollout on a GPU
       (plant.fused_centroidal: the same equations, equal to float32 rounding).
@@ -158,17 +159,17 @@ class ControllerOptions:
         '(Cholesky as static vector steps) or "xla" (cho_factor / cho_solve; GPU only: on a '
         'CPU its batched LAPACK calls hang, refused): the small SPD solves of the controller')
     priority_kernel: str = documented("auto", '-',
-        '"auto" (default: "fused" in a process with one GPU, with hierarchical priority and the '
+        '"auto" (default: "fused" in a process with one GPU of compute capability ≥ 9.0, with hierarchical priority and the '
         'gauss_jordan solver; else "xla"), "xla" (every product and elimination step of the '
         'priority levels an XLA op) or "fused" (the levels of each call in one Pallas kernel per '
         'rollout on a GPU, the XLA ops elsewhere and under differentiation; hierarchical '
         'priority, gauss_jordan solver)')
     centroidal_kernel: str = documented("auto", '-',
-        '"auto" (default: "fused" in a process with one GPU, else "xla"), "xla" (the centroidal '
+        '"auto" (default: "fused" in a process with one GPU of compute capability ≥ 9.0, else "xla"), "xla" (the centroidal '
         'quantities as XLA ops) or "fused" (one Pallas kernel per rollout on a GPU, the XLA ops '
         'elsewhere and under differentiation)')
     mixed_kernel: str = documented("auto", '-',
-        '"auto" (default: "fused" in a process with one GPU, else "xla"), "xla" (the sole frames '
+        '"auto" (default: "fused" in a process with one GPU of compute capability ≥ 9.0, else "xla"), "xla" (the sole frames '
         'and the mixed-coordinate EoM as XLA ops) or "fused" (one Pallas kernel per rollout on a '
         'GPU, the XLA ops elsewhere and under differentiation)')
     controller_model: str = documented("plant", '-',

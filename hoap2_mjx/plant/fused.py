@@ -26,10 +26,14 @@ def on_gpu() -> bool:
 KERNEL_CHOICES = ("auto", "xla", "fused")  # ControllerOptions.{priority,centroidal,mixed}_kernel
 
 
+MEASURED_COMPUTE_CAPABILITY = 9.0  # "auto" runs the kernels from here up: Hopper, the H100 / H200 they were timed on
+
+
 def chosen(choice: str, applicable: bool = True) -> bool:
     """Whether a stage runs its fused kernel (trace time): "fused" yes, "xla" no, "auto" where it
-    is measured faster, a process with one GPU (docs/performance.md: at batch 32,768 on an H200
-    the three kernels run the closed loop 7 % faster than XLA's ops). Not with several local
+    is measured faster, a process with one NVIDIA GPU of compute capability ≥ 9.0
+    (docs/performance.md: at batch 32,768 on an H200 the three kernels run the closed loop 7 %
+    faster than XLA's ops; older cards and other vendors' were not timed). Not with several local
     devices: the sweeps shard the batch by jit's automatic partitioning, which has no rule for a
     Pallas custom call, so it could run every rollout on every device. Not where the stage's
     options do not apply (`applicable`) or Pallas's Triton backend is gone (JAX deprecates it).
@@ -38,7 +42,17 @@ def chosen(choice: str, applicable: bool = True) -> bool:
         raise ValueError(f"fused kernel choice {choice!r}: expected one of {KERNEL_CHOICES}")
     if choice != "auto":
         return choice == "fused"
-    return applicable and on_gpu() and jax.local_device_count() == 1 and _triton_available()
+    return (applicable and on_gpu() and jax.local_device_count() == 1
+            and compute_capability() >= MEASURED_COMPUTE_CAPABILITY and _triton_available())
+
+
+def compute_capability() -> float:
+    """The first local device's CUDA compute capability (9.0 for an H100), 0 where it has none
+    (a CPU, a ROCm GPU)."""
+    try:
+        return float(getattr(jax.local_devices()[0], "compute_capability", ""))
+    except ValueError:
+        return 0.0
 
 
 @functools.cache
