@@ -10,8 +10,10 @@
 set -uo pipefail
 source scripts/device_steps.sh
 B="bench --batch 32768 --steps 100 --repeats 2 --outputs survival"
-step bench_fused_levels 150 python3 -m hoap2_mjx $B --priority-kernel fused --out "$OUT/bench_fused_levels"
-step bench_xla 110 python3 -m hoap2_mjx $B --out "$OUT/bench_xla"
+step bench_fused_levels 150 python3 -m hoap2_mjx $B --priority-kernel fused --centroidal-kernel xla --mixed-kernel xla \
+  --out "$OUT/bench_fused_levels"
+step bench_xla 110 python3 -m hoap2_mjx $B --priority-kernel xla --centroidal-kernel xla --mixed-kernel xla \
+  --out "$OUT/bench_xla"
 step bench_fused 120 python3 -m hoap2_mjx $B --priority-kernel fused --centroidal-kernel fused --mixed-kernel fused \
   --out "$OUT/bench_fused"
 step stages 90 python3 scripts/fused_kernels_bench.py ${FL_ARGS:---batch 32768} --out "$OUT/fused_kernels.json"
