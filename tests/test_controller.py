@@ -272,6 +272,8 @@ def test_auto_kernels_are_the_xla_ops_off_a_gpu(mx, idx, tables):
     "xla" one, bitwise); the "fused" options' reference path is another program (custom JVPs)."""
     assert (P.ControllerOptions().priority_kernel, P.ControllerOptions().centroidal_kernel,
             P.ControllerOptions().mixed_kernel) == ("auto", "auto", "auto")
+    from hoap2_mjx.sim.engine import provenance
+    assert provenance()["auto_kernels"] == "xla"  # what every result records
     auto = _tick_jaxpr(mx, idx, tables, OPTS_CRB)
     assert auto == _tick_jaxpr(mx, idx, tables, dataclasses.replace(OPTS_CRB, **XLA_KERNELS))
     assert auto != _tick_jaxpr(mx, idx, tables, FUSED)
@@ -281,8 +283,10 @@ def test_auto_kernels_are_the_fused_kernels_with_one_gpu(mx, idx, tables, monkey
     """With one GPU "auto" traces the four kernel calls of "fused" (Pallas's interpreter stands in
     for Triton here); with two devices, with the stacked priority, or asked "xla", none or fewer."""
     from hoap2_mjx.plant import fused
+    from hoap2_mjx.sim.engine import provenance
     calls = interpreted_kernels(monkeypatch, one_gpu=True)
     assert fused.chosen("auto") and fused.chosen("fused") and not fused.chosen("xla")
+    assert provenance()["auto_kernels"] == "fused"
     assert not fused.chosen("auto", applicable=False)
     monkeypatch.setattr(fused, "compute_capability", lambda: 8.0)  # an A100: not timed, XLA's ops
     assert not fused.chosen("auto") and fused.chosen("fused")

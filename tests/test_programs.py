@@ -49,6 +49,15 @@ def test_another_signature_or_static_description_is_another_program(cache):
     assert k != programs.program_key("other", repr(SPEC), "tree", [])
 
 
+def test_what_auto_kernels_run_is_part_of_the_key(cache, monkeypatch):
+    """A cache shared by a card where the options' "auto" runs the fused kernels and one where it
+    runs XLA's ops keeps a program for each."""
+    from hoap2_mjx.plant import fused
+    k = programs.program_key("rollout_batched", repr(SPEC), "tree", [])
+    monkeypatch.setattr(fused, "chosen", lambda choice, applicable=True: choice != "xla")
+    assert k != programs.program_key("rollout_batched", repr(SPEC), "tree", [])
+
+
 def test_an_unreadable_program_is_exported_again(cache):
     for p in cache.glob("*.jaxexport"):
         p.write_bytes(b"not a program")

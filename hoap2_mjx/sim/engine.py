@@ -116,9 +116,13 @@ def to_numpy(tree):
 
 
 def provenance() -> dict:
-    """Versions, git revision and device: written next to every result."""
+    """Versions, git revision and device: written next to every result. `auto_kernels`: what
+    the controller options' "auto" kernels run in this process ("fused" or "xla",
+    plant.fused.chosen), so that a result made with the default says which programs made it."""
     import mujoco
     import optax
+
+    from hoap2_mjx.plant import fused
 
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
@@ -132,4 +136,4 @@ def provenance() -> dict:
             "mujoco": mujoco.__version__, "optax": optax.__version__, "numpy": np.__version__,
             "python": platform.python_version(), "device": f"{dev.platform}:{dev.device_kind}",
             "device_count": jax.device_count(), "process_count": jax.process_count(),
-            "xla_flags": xla_flags.in_force()}
+            "xla_flags": xla_flags.in_force(), "auto_kernels": "fused" if fused.chosen("auto") else "xla"}

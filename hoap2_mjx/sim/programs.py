@@ -90,11 +90,17 @@ def package_digest() -> str:
 
 
 def _versions() -> str:
+    """What besides the package's files and the call decides the traced program: the versions,
+    the backend, x64, and what the options' "auto" kernels run here (plant.fused.chosen: a cache
+    shared by two kinds of card keeps one program for each)."""
     import jaxlib
     import mujoco
 
+    from hoap2_mjx.plant import fused
+
     return f"jax {jax.__version__} jaxlib {jaxlib.__version__} mujoco {mujoco.__version__} " \
-           f"backend {jax.default_backend()} x64 {jax.config.jax_enable_x64}"
+           f"backend {jax.default_backend()} x64 {jax.config.jax_enable_x64} " \
+           f"auto_kernels {'fused' if fused.chosen('auto') else 'xla'}"
 
 
 def program_key(name: str, static: str, in_tree, avals) -> str:
