@@ -259,27 +259,38 @@ def test_fused_options_off_a_gpu_are_the_xla_tick_bitwise(mx, idx, tables, comma
 XLA_KERNELS = dict(priority_kernel="xla", centroidal_kernel="xla", mixed_kernel="xla")
 
 
-def _tick_jaxpr(mx, idx, tables, opts) -> str:
-    """The traced tick (no compile) at the window case."""
+@pytest.fixture(scope="module")
+def stand(mx, idx, tables):
+    """(state, plan) at the stand keyframe, computed once (compiled: op by op they cost a minute)."""
     prm = P.ControllerParams()
-    d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=jnp.asarray(idx.stand_qpos, jnp.float32)))
-    plan = wbc.make_plan(mx, d, idx, prm, tables)
+
+    @jax.jit
+    def f(qpos):
+        d = mjx.forward(mx, mjx.make_data(mx).replace(qpos=qpos))
+        return d, wbc.make_plan(mx, d, idx, prm, tables)
+    return f(jnp.asarray(idx.stand_qpos, jnp.float32))
+
+
+def _tick_jaxpr(mx, idx, tables, opts, stand) -> str:
+    """The traced tick (no compile) at the stand state after touchdown."""
+    d, plan = stand
+    prm = P.ControllerParams()
     return str(jax.make_jaxpr(lambda d: wbc.control(mx, d, idx, tables, prm, plan, 1.0, 0.765, opts))(d))
 
 
-def test_auto_kernels_are_the_xla_ops_off_a_gpu(mx, idx, tables):
+def test_auto_kernels_are_the_xla_ops_off_a_gpu(mx, idx, tables, stand):
     """"auto", the default, traces the XLA stages themselves on a CPU (so every CPU result is the
     "xla" one, bitwise); the "fused" options' reference path is another program (custom JVPs)."""
     assert (P.ControllerOptions().priority_kernel, P.ControllerOptions().centroidal_kernel,
             P.ControllerOptions().mixed_kernel) == ("auto", "auto", "auto")
     from hoap2_mjx.sim.engine import provenance
     assert provenance()["auto_kernels"] == "xla"  # what every result records
-    auto = _tick_jaxpr(mx, idx, tables, OPTS_CRB)
-    assert auto == _tick_jaxpr(mx, idx, tables, dataclasses.replace(OPTS_CRB, **XLA_KERNELS))
-    assert auto != _tick_jaxpr(mx, idx, tables, FUSED)
+    auto = _tick_jaxpr(mx, idx, tables, OPTS_CRB, stand)
+    assert auto == _tick_jaxpr(mx, idx, tables, dataclasses.replace(OPTS_CRB, **XLA_KERNELS), stand)
+    assert auto != _tick_jaxpr(mx, idx, tables, FUSED, stand)
 
 
-def test_auto_kernels_are_the_fused_kernels_with_one_gpu(mx, idx, tables, monkeypatch):
+def test_auto_kernels_are_the_fused_kernels_with_one_gpu(mx, idx, tables, stand, monkeypatch):
     """With one GPU "auto" traces the four kernel calls of "fused" (Pallas's interpreter stands in
     for Triton here); with two devices, with the stacked priority, or asked "xla", none or fewer."""
     from hoap2_mjx.plant import fused
@@ -293,14 +304,14 @@ def test_auto_kernels_are_the_fused_kernels_with_one_gpu(mx, idx, tables, monkey
     monkeypatch.setattr(fused, "compute_capability", lambda: 9.0)
     with pytest.raises(ValueError, match="'triton'.*auto"):
         fused.chosen("triton")
-    _tick_jaxpr(mx, idx, tables, OPTS_CRB)
+    _tick_jaxpr(mx, idx, tables, OPTS_CRB, stand)
     assert sorted(calls) == ["_kernel_centroidal", "_kernel_levels", "_kernel_levels", "_kernel_stage"]
     calls.clear()
-    _tick_jaxpr(mx, idx, tables, dataclasses.replace(OPTS_CRB, priority="stacked"))
+    _tick_jaxpr(mx, idx, tables, dataclasses.replace(OPTS_CRB, priority="stacked"), stand)
     assert sorted(calls) == ["_kernel_centroidal", "_kernel_stage"]  # the stacked solve has no levels
     calls.clear()
     monkeypatch.setattr(jax, "local_device_count", lambda *a, **k: 2)
-    _tick_jaxpr(mx, idx, tables, OPTS_CRB)
+    _tick_jaxpr(mx, idx, tables, OPTS_CRB, stand)
     assert calls == []
 
 
