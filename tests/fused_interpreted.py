@@ -14,7 +14,7 @@ def interpreted_kernels(mp: pytest.MonkeyPatch, one_gpu: bool = False) -> list:
     import jax
 
     from hoap2_mjx.controller import fused_levels
-    from hoap2_mjx.plant import fused, fused_centroidal, fused_mixed
+    from hoap2_mjx.plant import fused, fused_centroidal, fused_cholesky, fused_mixed, physics
     calls = []
     if one_gpu:
         mp.setattr(fused, "on_gpu", lambda: True)
@@ -30,4 +30,6 @@ def interpreted_kernels(mp: pytest.MonkeyPatch, one_gpu: bool = False) -> list:
                       (fused_mixed, "_kernel_stage")):
         mp.setattr(mod, "on_gpu", lambda: True)
         mp.setattr(mod, name, interpreted(getattr(mod, name)))
+    mp.setattr(physics, "_INTERPRET", True)  # the physics step's SPD solves (chosen by the rollout)
+    mp.setattr(fused_cholesky, "_kernel_solve", interpreted(fused_cholesky._kernel_solve))
     return calls

@@ -205,7 +205,8 @@ def test_the_kernel_configs_are_paper_obstacle_with_their_kernels(kernel):
     import dataclasses
     other, paper = load_config(f"paper_obstacle_{kernel}"), load_config("paper_obstacle")
     assert paper.options.priority_kernel == "auto"
-    kernels = {"priority_kernel": kernel, "centroidal_kernel": kernel, "mixed_kernel": kernel}
+    kernels = {"priority_kernel": kernel, "centroidal_kernel": kernel, "mixed_kernel": kernel,
+               "cholesky_kernel": kernel}
     assert other.options == dataclasses.replace(paper.options, **kernels)
     assert dataclasses.replace(other, name=paper.name, description=paper.description, options=paper.options) == paper
 

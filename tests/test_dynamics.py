@@ -308,3 +308,104 @@ def test_solve_reverse_mode_matches_finite_differences(mx, idx):
     # If this stops raising, MJX differentiates its solve and physics.solve can go.
     with pytest.raises(ValueError, match="while_loop"):
         jax.grad(lambda vz: mjx.solve(m, _pre_solve(mx, q[0], v[0].at[2].set(vz))).qacc[2])(-1.0)
+
+
+# plant.fused_cholesky: the physics step's SPD solves as one kernel per rollout (its program
+# through Pallas's interpreter here; Triton compiles the same one on a GPU). The same Cholesky
+# algorithm as cho_factor / cho_solve in another rounding order: against float64 a few float32
+# ulps times the condition (seen: 3e-7 relative on random systems and the model's M; 3e-6 to
+# 1.1e-5 on the contact Hessians H, condition 6e4-1e5, where XLA's cho_solve gives 1.5e-6 to 6.6e-6).
+SPD_RTOL = 2e-6  # relative to max |x|: well-conditioned random systems and the model's own M
+SPD_VS_XLA = 3.0  # on the contact Hessians: the kernel's worst error at most this times XLA's
+FUSED_SOLVE_RTOL = 5e-5  # the fused step's qacc against mjx.solve's, relative to max |qacc| (seen:
+# 1.1e-5 after one Newton iteration, whose H⁻¹ step carries the solve's rounding at condition 1e5)
+
+
+def test_fused_spd_solve_matches_float64(mx, idx):
+    from hoap2_mjx.plant import fused_cholesky as fc
+
+    rng = np.random.default_rng(3)
+    n = mx.nv
+    X = rng.normal(size=(4, n, n))
+    A = np.einsum("bij,bkj->bik", X, X) + n * np.eye(n)
+    q, v = _contact_states(mx, idx, n=2)
+    d = jax.jit(jax.vmap(lambda q, v: _pre_solve(mx, q, v)))(q, v)
+    A = np.concatenate([A, np.asarray(jax.vmap(lambda d: mjx.full_m(mx, d))(d), np.float64)])  # M of two states
+    b = rng.normal(size=(len(A), n))
+    x = np.asarray(jax.jit(jax.vmap(lambda A, b: fc.spd_solve(A, b, interpret=True)))(
+        jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32)))
+    x64 = np.linalg.solve(A, b[..., None])[..., 0]
+    err = np.abs(x - x64).max(1) / np.abs(x64).max(1)
+    assert err.max() <= SPD_RTOL, err
+    # a non-positive pivot is NaN, as cho_factor's; a wrong shape is refused by name
+    # the Newton solver's H = M + Jᵀ diag(D·active) J at the contact states, from the smooth start
+    from mujoco.mjx._src import solver as S, support
+
+    def hessian(d):
+        ctx = S.Context.create(mx, d.replace(qacc=d.qacc_smooth), grad=False)
+        h = support.full_m(mx, d) + (d._impl.efc_J.T * d._impl.efc_D * ctx.active) @ d._impl.efc_J
+        return (h + h.T) * 0.5, ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint
+
+    q, v = _contact_states(mx, idx)
+    H, g = jax.jit(jax.vmap(hessian))(jax.jit(jax.vmap(lambda q, v: _pre_solve(mx, q, v)))(q, v))
+    x64 = np.linalg.solve(np.asarray(H, np.float64), np.asarray(g, np.float64)[..., None])[..., 0]
+    rel = lambda x: np.abs(np.asarray(x) - x64).max(1) / np.abs(x64).max(1)
+    kernel = rel(jax.jit(jax.vmap(lambda A, b: fc.spd_solve(A, b, interpret=True)))(H, g))
+    xla = rel(jax.jit(jax.vmap(fc.reference_solve))(H, g))
+    assert kernel.max() <= SPD_VS_XLA * xla.max(), (kernel, xla)
+    A_bad = jnp.asarray(A[0], jnp.float32).at[3, 3].set(-5.0)
+    assert np.isnan(np.asarray(fc.spd_solve(A_bad, jnp.ones(n), interpret=True))).all()
+    with pytest.raises(ValueError, match="not one n × n system"):
+        fc.spd_solve(jnp.eye(3), jnp.ones(4), interpret=True)
+    with pytest.raises(ValueError, match="33 unknowns"):
+        fc.spd_solve(jnp.eye(33), jnp.ones(33), interpret=True)
+
+
+def test_fused_solves_step_matches_mjx(mx, idx, monkeypatch):
+    from hoap2_mjx.plant import physics
+
+    monkeypatch.setattr(physics, "_INTERPRET", True)
+    assert physics.fused_solves_fit(mx) is None
+    q, v = _contact_states(mx, idx)
+
+    def pre(q, v, fused):
+        d = mjx.make_data(mx).replace(qpos=q, qvel=v)
+        d = mjx.fwd_actuation(mx, mjx.fwd_velocity(mx, physics.fwd_position(mx, d, fused)))
+        return physics.fwd_acceleration(mx, d, fused)
+
+    d_ref = jax.jit(jax.vmap(lambda q, v: pre(q, v, False)))(q, v)
+    d_fus = jax.jit(jax.vmap(lambda q, v: pre(q, v, True)))(q, v)
+    # fwd_position without factor_m: every field the same bitwise but the factor, left as it was
+    for path, a in jax.tree_util.tree_leaves_with_path(d_fus):
+        name = jax.tree_util.keystr(path)
+        b = dict(jax.tree_util.tree_leaves_with_path(d_ref))[path]
+        if name.endswith(".qLD"):
+            assert not np.array_equal(np.asarray(a), np.asarray(b))  # factor_m did not run
+        elif "qacc_smooth" in name:
+            np.testing.assert_allclose(a, b, rtol=0, atol=SPD_RTOL * np.abs(b).max())
+        else:
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+    for it, loop in ((1, "while"), (4, "while"), (4, "scan")):
+        m = mx.replace(opt=mx.opt.replace(iterations=it))
+        ours = jax.jit(jax.vmap(lambda d: physics.solve(m, d, loop, fused_solves=True)))(d_fus)
+        theirs = jax.jit(jax.vmap(lambda d: mjx.solve(m, d)))(d_ref)
+        for field in ("qacc", "qfrc_constraint"):
+            a, b = np.asarray(getattr(ours, field)), np.asarray(getattr(theirs, field))
+            np.testing.assert_allclose(a, b, rtol=0, atol=FUSED_SOLVE_RTOL * np.abs(b).max(), err_msg=(it, loop, field))
+    # under differentiation the kernel does not run: the gradient is the XLA step's, bitwise
+    m = mx.replace(opt=mx.opt.replace(iterations=4))
+    f = lambda vz, fused: physics.solve(m, pre(q[0], v[0].at[2].set(vz), fused), "scan", fused).qacc[2]
+    g = [float(jax.jit(jax.grad(lambda vz: f(vz, fused)))(-1.0)) for fused in (False, True)]
+    assert g[0] == g[1], g
+
+
+def test_fused_solves_fit_names_what_does_not_fit(mx):
+    from mujoco.mjx._src.types import ConeType, SolverType
+
+    from hoap2_mjx.plant import physics
+
+    cg = mx.replace(opt=mx.opt.replace(solver=SolverType.CG))
+    assert "not Newton" in physics.fused_solves_fit(cg)
+    assert "not pyramidal" in physics.fused_solves_fit(mx.replace(opt=mx.opt.replace(cone=ConeType.ELLIPTIC)))
+    with pytest.raises(ValueError, match="not Newton"):
+        physics.solve(cg, mjx.make_data(mx), fused_solves=True)

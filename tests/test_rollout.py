@@ -203,7 +203,7 @@ def test_auto_kernels_run_inside_the_batched_rollout_with_one_gpu(mx, idx, table
         return xla_centroidal(*a, **k)
     monkeypatch.setattr(dynamics, "centroidal", spied)
     fused = final()
-    assert sorted(set(calls)) == ["_kernel_centroidal", "_kernel_levels", "_kernel_stage"]
+    assert sorted(set(calls)) == ["_kernel_centroidal", "_kernel_levels", "_kernel_solve", "_kernel_stage"]
     # the step computes its centroidal quantities once, in the kernel: the XLA stage is traced only
     # for the plan (not by the controller, not for the recorded end state)
     assert callers and set(callers) <= {"make_plan"}, callers

@@ -286,12 +286,16 @@ _joints_option = click.option(
     show_default=True, help="Joint structure (sim.joints): the authors' 20 joints or the MJCF's 25.")
 
 
-# the fused GPU kernels (options.priority_kernel, centroidal_kernel, mixed_kernel), for bench and trace
+# the fused GPU kernels (options.priority_kernel, centroidal_kernel, mixed_kernel, cholesky_kernel), for bench and trace
 _KERNEL_HELP = " \"auto\": fused in a process with one GPU of compute capability >= 9.0, else XLA (plant.fused.chosen)."
 
 
 def _kernel_options(f):
     choice = dict(type=click.Choice(list(fused.KERNEL_CHOICES)), default="auto", show_default=True)
+    f = click.option("--cholesky-kernel", **choice,
+                     help="The closed loop's physics SPD solves (M⁻¹, the Newton direction) by MJX's "
+                          "cho_factor / cho_solve, or one fused Pallas kernel per rollout on a GPU "
+                          "(options.cholesky_kernel; the bare step keeps MJX's)." + _KERNEL_HELP)(f)
     f = click.option("--mixed-kernel", **choice,
                      help="The sole frames and the mixed-coordinate EoM as XLA ops, or one fused Pallas kernel "
                           "per rollout on a GPU (options.mixed_kernel)." + _KERNEL_HELP)(f)
@@ -328,15 +332,16 @@ def _kernel_options(f):
               help="The bare step's solver iterations: mjx.step's while loop, or the closed loop's scan.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
-def bench_cmd(batches, steps, repeats, solver, priority, priority_kernel, centroidal_kernel, mixed_kernel, outputs,
-              joints, iterations, solve_loop, bare_loop, out_dir) -> None:
+def bench_cmd(batches, steps, repeats, solver, priority, priority_kernel, centroidal_kernel, mixed_kernel,
+              cholesky_kernel, outputs, joints, iterations, solve_loop, bare_loop, out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
 
     res = bench.run_bench(batches, steps, repeats, log=click.echo,
                           opts=ControllerOptions(solver=solver, priority=priority, priority_kernel=priority_kernel,
-                                                 centroidal_kernel=centroidal_kernel, mixed_kernel=mixed_kernel),
+                                                 centroidal_kernel=centroidal_kernel, mixed_kernel=mixed_kernel,
+                                                 cholesky_kernel=cholesky_kernel),
                           outputs=outputs,
                           joints=joints, solve_loop=solve_loop, bare_loop=bare_loop,
                           **({"iterations": iterations} if iterations else {}))
@@ -365,7 +370,7 @@ def _save_result(res: dict, path: Path) -> None:
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/trace"), show_default=True)
 def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, bare, priority_kernel, centroidal_kernel,
-              mixed_kernel, out_dir) -> None:
+              mixed_kernel, cholesky_kernel, out_dir) -> None:
     """Device time per stage of a closed-loop step from a profiler trace; gpu_trace.json."""
     from hoap2_mjx import xla_flags
     from hoap2_mjx.jobs import gpu_trace
@@ -378,7 +383,8 @@ def trace_cmd(batch, steps, grad_batch, grad_steps, outputs, joints, bare, prior
 
     res = gpu_trace.run_trace(batch, steps, opts=ControllerOptions(priority_kernel=priority_kernel,
                                                                      centroidal_kernel=centroidal_kernel,
-                                                                     mixed_kernel=mixed_kernel),
+                                                                     mixed_kernel=mixed_kernel,
+                                                                     cholesky_kernel=cholesky_kernel),
                               grad_batch=grad_batch, grad_steps=grad_steps,
                               outputs=outputs, joints=joints, bare=bare, log=click.echo)
     _save_result(res, out_dir / "gpu_trace.json")

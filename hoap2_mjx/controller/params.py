@@ -129,6 +129,12 @@ class ControllerOptions:
       On one H200 at batch 32,768 the three kernels together run the closed loop 7 % faster than
       the XLA ops (docs/performance.md); a GPU map made with them differs from one made without
       them at knife-edge cells (rounding), so compare maps made at the same setting.
+    cholesky_kernel: the same three choices for the physics step's two dense SPD solves
+      (qacc_smooth = M⁻¹ qfrc_smooth and the Newton solver's H⁻¹ grad, MJX's cho_factor /
+      cho_solve: cuSOLVER and cuBLAS on a GPU) as one Pallas kernel per rollout
+      (plant.fused_cholesky, plant.physics); the closed loop's physics only: `bench`'s bare
+      `mjx.step` keeps MJX's. "auto" needs a dense Jacobian, the Newton solver and a pyramidal
+      cone (the default model's), else "xla".
     controller_model: the body the controller's model has (centroidal inertia I_C, the mixed
       mass matrix, gravity and bias forces). "plant" (default): the simulated body, as in the
       authors' setup, where controller and simulator read one body file. "nominal": the default
@@ -172,6 +178,11 @@ class ControllerOptions:
         '"auto" (default: "fused" in a process with one GPU of compute capability ≥ 9.0, else "xla"), "xla" (the sole frames '
         'and the mixed-coordinate EoM as XLA ops) or "fused" (one Pallas kernel per rollout on a '
         'GPU, the XLA ops elsewhere and under differentiation)')
+    cholesky_kernel: str = documented("auto", '-',
+        '"auto" (default: "fused" in a process with one GPU of compute capability ≥ 9.0, for a model with a dense '
+        'Jacobian, the Newton solver and a pyramidal cone; else "xla"), "xla" (the physics step\'s SPD solves by '
+        'MJX\'s cho_factor / cho_solve) or "fused" (one Pallas kernel per rollout on a GPU, the XLA ops elsewhere '
+        'and under differentiation)')
     controller_model: str = documented("plant", '-',
         '"plant" (default: the controller knows the simulated body, as in the authors\' '
         'setup) or "nominal" (it keeps the default body model with an unscaled torso '
@@ -183,7 +194,8 @@ class ControllerOptions:
                               ("priority", ("hierarchical", "stacked")),
                               ("momentum_reference", ("crb", "whole_body")),
                               ("solver", SOLVERS), ("priority_kernel", KERNEL_CHOICES),
-                              ("centroidal_kernel", KERNEL_CHOICES), ("mixed_kernel", KERNEL_CHOICES)):
+                              ("centroidal_kernel", KERNEL_CHOICES), ("mixed_kernel", KERNEL_CHOICES),
+                              ("cholesky_kernel", KERNEL_CHOICES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"controller option {name}={getattr(self, name)!r}: expected one of {allowed}")
         if self.priority_kernel == "fused" and (self.priority, self.solver) != ("hierarchical", "gauss_jordan"):

@@ -1,6 +1,16 @@
 """MJX forward stages in the forms the closed loop runs them: `fwd_acceleration` without the
 zero Cartesian forces, `solve`, the constraint solve with a loop that reverse mode can
-differentiate, and `inertial_frames`, the part of `mjx.kinematics` a body model changes.
+differentiate, `fwd_position` and all three with the SPD solves of a fused kernel where asked
+(`fused_solves`), and `inertial_frames`, the part of `mjx.kinematics` a body model changes.
+
+`fused_solves` (options.cholesky_kernel, `fused_solves_fit`): the step's two dense SPD solves,
+qacc_smooth = M⁻¹ qfrc_smooth and the Newton direction H⁻¹ grad, by plant.fused_cholesky's
+kernel (one Triton program per rollout on a GPU) instead of cuSOLVER / cuBLAS. Then
+`fwd_position` is MJX's stage list without `factor_m` (its factor qLD is read only by `solve_m`,
+which the step no longer calls; qLD keeps its input value), `fwd_acceleration` solves M itself,
+and `solve` runs MJX's Newton iterations with `_update_gradient`'s solve replaced (the same H,
+symmetrised as MJX does). Equal to float32 rounding, not bitwise; False (and off a GPU): MJX's
+own calls, bitwise as before.
 
 `fwd_acceleration`: MJX's stage of the same name adds the Cartesian forces `d.xfrc_applied` to
 `qfrc_applied` through one point Jacobian per body (`mjx.xfrc_accumulate`: nbody Jacobians, a
@@ -59,11 +69,14 @@ import jax
 import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
+from mujoco.mjx._src import collision_driver, constraint, smooth, support  # private: see the module docstring
 from mujoco.mjx._src import math as mjx_math  # private: see the module docstring
 from mujoco.mjx._src import solver as mjx_solver  # private: see the module docstring
-from mujoco.mjx._src.types import DisableBit, SolverType
+from mujoco.mjx._src.types import ConeType, DisableBit, JacobianType, SolverType
 from mujoco.mjx._src.smooth import solve_m  # private: see the module docstring
 from mujoco.mjx._src.support import local_to_global  # private: see the module docstring
+
+from hoap2_mjx.plant import fused_cholesky
 
 
 # Newton iterations of the constraint solve in every rollout by default (the MJCF's, the run
@@ -83,11 +96,49 @@ SOLVER_ITERATIONS = 4
 SOLVE_LOOPS = ("scan", "while")
 
 
-def fwd_acceleration(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """`mjx.fwd_acceleration` for a state with no applied Cartesian forces (d.xfrc_applied = 0)."""
+def fused_solves_fit(m: mjx.Model) -> str | None:
+    """Why the fused SPD solves cannot run this model's step (None: they can): they replace the
+    dense Cholesky solves of MJX's Newton solver on a pyramidal cone."""
+    if support.is_sparse(m) or m.opt.jacobian == JacobianType.SPARSE:
+        return "the model's jacobian is sparse"
+    if m.opt.solver != SolverType.NEWTON:
+        return "the solver is not Newton"
+    if m.opt.cone != ConeType.PYRAMIDAL:
+        return "the friction cone is not pyramidal"
+    return fused_cholesky.fits(m.nv)
+
+
+def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
+    """A⁻¹ b by the fused kernel, one program per rollout (the caller has vmapped over the batch)."""
+    return fused_cholesky.spd_solve(A, b, interpret=_INTERPRET)
+
+
+_INTERPRET = False  # the tests run the fused solves through Pallas's interpreter on a CPU
+
+
+def fwd_position(m: mjx.Model, d: mjx.Data, fused_solves: bool = False) -> mjx.Data:
+    """`mjx.fwd_position`; with fused_solves its stages without `factor_m` (module docstring)."""
+    if not fused_solves:
+        return mjx.fwd_position(m, d)
+    with jax.named_scope("fwd_position"):  # MJX's stage list (forward.fwd_position), factor_m left out
+        d = smooth.kinematics(m, d)
+        d = smooth.com_pos(m, d)
+        d = smooth.camlight(m, d)
+        d = smooth.tendon(m, d)
+        d = smooth.crb(m, d)
+        d = smooth.tendon_armature(m, d)
+        d = collision_driver.collision(m, d)
+        d = constraint.make_constraint(m, d)
+        return smooth.transmission(m, d)
+
+
+def fwd_acceleration(m: mjx.Model, d: mjx.Data, fused_solves: bool = False) -> mjx.Data:
+    """`mjx.fwd_acceleration` for a state with no applied Cartesian forces (d.xfrc_applied = 0);
+    fused_solves: M⁻¹ by the fused kernel (M itself, no factor of fwd_position)."""
     with jax.named_scope("fwd_acceleration"):
         qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied
-        return d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=solve_m(m, d, qfrc_smooth))
+        qacc_smooth = _spd_solve(mjx.full_m(m, d), qfrc_smooth) if fused_solves else solve_m(m, d, qfrc_smooth)
+        return d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=qacc_smooth)
 
 
 def inertial_frames(m: mjx.Model, d: mjx.Data) -> mjx.Data:
@@ -100,15 +151,27 @@ def inertial_frames(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     return d.replace(xipos=xipos, ximat=ximat)
 
 
-def solve(m: mjx.Model, d: mjx.Data, loop: str = "scan") -> mjx.Data:
+def _newton_gradient(m: mjx.Model, d: mjx.Data, ctx):
+    """`solver._update_gradient` (Newton, pyramidal cone) with H⁻¹ grad by the fused kernel:
+    grad = Ma − qfrc_smooth − qfrc_constraint, H = M + Jᵀ diag(D·active) J, symmetrised."""
+    grad = ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint
+    h = support.full_m(m, d) + (d._impl.efc_J.T * d._impl.efc_D * ctx.active) @ d._impl.efc_J
+    return ctx.replace(grad=grad, Mgrad=_spd_solve((h + h.T) * 0.5, grad))
+
+
+def solve(m: mjx.Model, d: mjx.Data, loop: str = "scan", fused_solves: bool = False) -> mjx.Data:
     """`mjx.solve` with a reverse-differentiable iteration loop (module docstring): qacc,
     qfrc_constraint and efc_force of the constraint solve, at most m.opt.iterations iterations.
-    loop = "while": `mjx.solve` itself (SOLVE_LOOPS; forward only)."""
+    loop = "while": `mjx.solve` itself (SOLVE_LOOPS; forward only). fused_solves: the Newton
+    direction by the fused kernel, in either loop (module docstring; `fused_solves_fit`)."""
     if loop not in SOLVE_LOOPS:
         raise ValueError(f"solve loop {loop!r} must be one of {SOLVE_LOOPS}")
-    if m.opt.iterations == 1 or loop == "while":
+    if fused_solves and (why := fused_solves_fit(m)) is not None:
+        raise ValueError(f"fused SPD solves: {why}")
+    if not fused_solves and (m.opt.iterations == 1 or loop == "while"):
         return mjx.solve(m, d)
     S = mjx_solver
+    update_gradient = _newton_gradient if fused_solves else S._update_gradient
 
     def cond(ctx: S.Context) -> jax.Array:
         improvement = S._rescale(m, d, ctx.prev_cost - ctx.cost)
@@ -122,7 +185,7 @@ def solve(m: mjx.Model, d: mjx.Data, loop: str = "scan") -> mjx.Data:
         ctx = S._linesearch(m, d, ctx)
         prev_grad, prev_Mgrad = ctx.grad, ctx.Mgrad
         ctx = S._update_constraint(m, d, ctx)
-        ctx = S._update_gradient(m, d, ctx)
+        ctx = update_gradient(m, d, ctx)
         if m.opt.solver == SolverType.NEWTON:
             search = -ctx.Mgrad
         else:  # conjugate gradient, Polak-Ribiere
@@ -137,6 +200,14 @@ def solve(m: mjx.Model, d: mjx.Data, loop: str = "scan") -> mjx.Data:
         smth = S.Context.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
         qacc = jnp.where(warm.cost < smth.cost, d.qacc_warmstart, d.qacc_smooth)
     d = d.replace(qacc=qacc)
-    ctx = S._while_loop_scan(cond, body, S.Context.create(m, d), m.opt.iterations)
+    ctx = S.Context.create(m, d, grad=False)
+    ctx = update_gradient(m, d, ctx)
+    ctx = ctx.replace(search=-ctx.Mgrad)  # start with the preconditioned gradient (Context.create)
+    if m.opt.iterations == 1:  # mjx.solve: one step, no stopping test
+        ctx = body(ctx)
+    elif loop == "while":
+        ctx = jax.lax.while_loop(cond, body, ctx)
+    else:
+        ctx = S._while_loop_scan(cond, body, ctx, m.opt.iterations)
     return d.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc,
                            "_impl.efc_force": ctx.efc_force})
