@@ -355,6 +355,10 @@ def test_fused_spd_solve_matches_float64(mx, idx):
     assert kernel.max() <= SPD_VS_XLA * xla.max(), (kernel, xla)
     A_bad = jnp.asarray(A[0], jnp.float32).at[3, 3].set(-5.0)
     assert np.isnan(np.asarray(fc.spd_solve(A_bad, jnp.ones(n), interpret=True))).all()
+    # under differentiation the kernel does not run: its derivative is cho_solve's, bitwise
+    A0, b0 = jnp.asarray(A[0], jnp.float32), jnp.asarray(b[0], jnp.float32)
+    grads = [jax.jit(jax.grad(lambda A: f(A, b0)[2]))(A0) for f in (fc.reference_solve, fc.spd_solve)]
+    np.testing.assert_array_equal(grads[0], grads[1])
     with pytest.raises(ValueError, match="not one n × n system"):
         fc.spd_solve(jnp.eye(3), jnp.ones(4), interpret=True)
     with pytest.raises(ValueError, match="33 unknowns"):
@@ -392,11 +396,6 @@ def test_fused_solves_step_matches_mjx(mx, idx, monkeypatch):
         for field in ("qacc", "qfrc_constraint"):
             a, b = np.asarray(getattr(ours, field)), np.asarray(getattr(theirs, field))
             np.testing.assert_allclose(a, b, rtol=0, atol=FUSED_SOLVE_RTOL * np.abs(b).max(), err_msg=(it, loop, field))
-    # under differentiation the kernel does not run: the gradient is the XLA step's, bitwise
-    m = mx.replace(opt=mx.opt.replace(iterations=4))
-    f = lambda vz, fused: physics.solve(m, pre(q[0], v[0].at[2].set(vz), fused), "scan", fused).qacc[2]
-    g = [float(jax.jit(jax.grad(lambda vz: f(vz, fused)))(-1.0)) for fused in (False, True)]
-    assert g[0] == g[1], g
 
 
 def test_fused_solves_fit_names_what_does_not_fit(mx):
