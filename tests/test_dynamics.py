@@ -398,6 +398,21 @@ def test_fused_solves_step_matches_mjx(mx, idx, monkeypatch):
             np.testing.assert_allclose(a, b, rtol=0, atol=FUSED_SOLVE_RTOL * np.abs(b).max(), err_msg=(it, loop, field))
 
 
+def test_bench_bare_step_with_fused_solves_is_mjx_step(mx, idx, monkeypatch):
+    """bench's bare step on the closed loop's physics (its fused solves) is mjx.step to rounding."""
+    from hoap2_mjx.jobs import bench
+    from hoap2_mjx.plant import physics
+
+    monkeypatch.setattr(physics, "_INTERPRET", True)
+    q, v = _contact_states(mx, idx, n=3)
+    d = jax.vmap(lambda q, v: mjx.make_data(mx).replace(qpos=q, qvel=v))(q, v)
+    ours = jax.jit(jax.vmap(lambda d: bench.bare_step(mx, d, "while", fused_solves=True)))(d)
+    theirs = jax.jit(jax.vmap(lambda d: mjx.step(mx, d)))(d)
+    for field in ("qvel", "qacc"):
+        a, b = np.asarray(getattr(ours, field)), np.asarray(getattr(theirs, field))
+        np.testing.assert_allclose(a, b, rtol=0, atol=FUSED_SOLVE_RTOL * np.abs(b).max(), err_msg=field)
+
+
 def test_fused_solves_fit_names_what_does_not_fit(mx):
     from mujoco.mjx._src.types import ConeType, SolverType
 

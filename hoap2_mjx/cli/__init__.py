@@ -330,10 +330,15 @@ def _kernel_options(f):
                    "scan that reverse mode needs (tuning's gradient).")
 @click.option("--bare-loop", type=click.Choice(["scan", "while"]), default="while", show_default=True,
               help="The bare step's solver iterations: mjx.step's while loop, or the closed loop's scan.")
+@click.option("--bare-cholesky-kernel", type=click.Choice(list(fused.KERNEL_CHOICES)), default="xla",
+              show_default=True,
+              help="The bare step's SPD solves: \"xla\" is mjx.step itself; \"auto\" / \"fused\" the closed loop's "
+                   "physics with its fused solves (what the controller costs on top of the physics it runs).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/bench"), show_default=True)
 def bench_cmd(batches, steps, repeats, solver, priority, priority_kernel, centroidal_kernel, mixed_kernel,
-              cholesky_kernel, outputs, joints, iterations, solve_loop, bare_loop, out_dir) -> None:
+              cholesky_kernel, outputs, joints, iterations, solve_loop, bare_loop, bare_cholesky_kernel,
+              out_dir) -> None:
     """Closed-loop steps/s vs bare mjx.step of the same model, compile time, peak memory."""
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.controller.params import ControllerOptions
@@ -344,6 +349,7 @@ def bench_cmd(batches, steps, repeats, solver, priority, priority_kernel, centro
                                                  cholesky_kernel=cholesky_kernel),
                           outputs=outputs,
                           joints=joints, solve_loop=solve_loop, bare_loop=bare_loop,
+                          bare_cholesky_kernel=bare_cholesky_kernel,
                           **({"iterations": iterations} if iterations else {}))
     _save_result(res, out_dir / "bench.json")
 

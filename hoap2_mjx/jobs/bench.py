@@ -26,7 +26,7 @@ from hoap2_mjx.plant import physics
 from hoap2_mjx.plant.physics import SOLVER_ITERATIONS
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.sim.metrics import FallCriteria
-from hoap2_mjx.sim.rollout import RolloutSpec
+from hoap2_mjx.sim.rollout import RolloutSpec, fused_solves_on
 from hoap2_mjx.plant.scenario import Scenario
 from hoap2_mjx.config.schema import plain
 
@@ -51,20 +51,26 @@ def stand_batch(eng: Engine, batch: int) -> jax.Array:
     return jnp.tile(jnp.asarray(eng.idx.stand_qpos, jnp.float32), (batch, 1))
 
 
-def bare_step(mx: mjx.Model, d: mjx.Data, solve_loop: str = "while") -> mjx.Data:
+def bare_step(mx: mjx.Model, d: mjx.Data, solve_loop: str = "while", fused_solves: bool = False) -> mjx.Data:
     """mjx.step (solve_loop "while", MJX's own) or the same stages with the constraint solve's
-    iterations in the closed loop's scan ("scan": physics.solve)."""
-    if solve_loop == "while":
+    iterations in the closed loop's scan ("scan": physics.solve). fused_solves: the closed loop's
+    physics with its SPD solves fused (physics module docstring), in either loop: the step the
+    closed loop runs, without the controller."""
+    if solve_loop == "while" and not fused_solves:
         return mjx.step(mx, d)
-    d = mjx.fwd_velocity(mx, mjx.fwd_position(mx, d))
-    d = mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, d))
-    return mjx.euler(mx, physics.solve(mx, d, solve_loop))
+    d = mjx.fwd_velocity(mx, physics.fwd_position(mx, d, fused_solves))
+    d = physics.fwd_acceleration(mx, mjx.fwd_actuation(mx, d), fused_solves) if fused_solves else \
+        mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, d))
+    return mjx.euler(mx, physics.solve(mx, d, solve_loop, fused_solves))
 
 
-def bare_step_fn(eng: Engine, steps: int, iterations: int = SOLVER_ITERATIONS, solve_loop: str = "while"):
+def bare_step_fn(eng: Engine, steps: int, iterations: int = SOLVER_ITERATIONS, solve_loop: str = "while",
+                 cholesky_kernel: str = "xla"):
     """Bare step under a joint PD hold, `iterations` Newton iterations (the closed loop's), the
-    solve's iterations in `solve_loop` (physics.SOLVE_LOOPS; "while" is mjx.step itself)."""
+    solve's iterations in `solve_loop` (physics.SOLVE_LOOPS; "while" is mjx.step itself), its SPD
+    solves as `cholesky_kernel` chooses (options.cholesky_kernel; "xla": MJX's own step)."""
     idx, mx = eng.idx, eng.mx
+    fused_solves = fused_solves_on(mx, ControllerOptions(cholesky_kernel=cholesky_kernel))
     mx = mx.replace(opt=mx.opt.replace(iterations=iterations))
     q0 = jnp.asarray(idx.stand_qpos[idx.joint_qadr], jnp.float32)
 
@@ -73,7 +79,7 @@ def bare_step_fn(eng: Engine, steps: int, iterations: int = SOLVER_ITERATIONS, s
 
         def body(d, _):
             ctrl = 100.0 * (q0 - d.qpos[idx.joint_qadr]) - 0.5 * d.qvel[idx.joint_dadr]
-            return bare_step(mx, d.replace(ctrl=ctrl), solve_loop), None
+            return bare_step(mx, d.replace(ctrl=ctrl), solve_loop, fused_solves), None
 
         d, _ = jax.lax.scan(body, d, None, length=steps)
         return d.qpos[2]
@@ -119,19 +125,21 @@ def time_after_compile(f, *args, repeats: int = 2) -> tuple[float, float]:
 def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
               opts: ControllerOptions = ControllerOptions(), outputs=("full",),
               joints: str = DEFAULT_RUN_JOINTS, iterations: int = SOLVER_ITERATIONS,
-              solve_loop: str = "while", bare_loop: str = "while") -> dict:
+              solve_loop: str = "while", bare_loop: str = "while", bare_cholesky_kernel: str = "xla") -> dict:
     """One row per (batch, outputs). Every call is compiled first; then the bare step and the
     closed loops are timed in turn, `repeats` rounds, best of each (`interleaved_best`). Both
     run `iterations` Newton iterations of the constraint solve (default: the rollouts'); the
     closed loop's solve in `solve_loop`, the bare step's in `bare_loop` (physics.SOLVE_LOOPS;
-    the defaults: a forward rollout's while loop, as sweeps run it, against mjx.step itself)."""
+    the defaults: a forward rollout's while loop, as sweeps run it, against mjx.step itself); the
+    bare step's SPD solves as `bare_cholesky_kernel` chooses ("xla": mjx.step's; "auto" / "fused":
+    the closed loop's physics without the controller)."""
     tasks.check_solver_backend(opts.solver)  # before the bare step's compile, not after it
     eng = Engine.get(joints)  # the run default's joint structure unless asked otherwise
     rows = []
     for B in batch_sizes:
         qpos = stand_batch(eng, B)
         params, scen = default_batch(B)
-        calls = {"bare": (bare_step_fn(eng, steps, iterations, bare_loop), (qpos,))}
+        calls = {"bare": (bare_step_fn(eng, steps, iterations, bare_loop, bare_cholesky_kernel), (qpos,))}
         calls |= {out: (closed_loop_fn(eng, steps, opts, out, iterations, solve_loop), (params, scen))
                   for out in outputs}
         first = {name: first_call_s(f, *args) for name, (f, args) in calls.items()}
@@ -139,7 +147,7 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
         compile_s = {name: first[name] - best[name] for name in calls}
         for out in outputs:
             row = {"batch": B, "steps": steps, "outputs": out, "repeats": repeats, "iterations": iterations,
-                   "solve_loop": solve_loop, "bare_loop": bare_loop,
+                   "solve_loop": solve_loop, "bare_loop": bare_loop, "bare_cholesky_kernel": bare_cholesky_kernel,
                    "bare_steps_per_s": B * steps / best["bare"],
                    "closed_loop_steps_per_s": B * steps / best[out],
                    "ratio_closed_over_bare": best["bare"] / best[out],
@@ -151,4 +159,4 @@ def run_bench(batch_sizes=(64,), steps=200, repeats=3, log=print,
                 f"compile {row['compile_closed_loop_s']:.1f}/{row['compile_bare_s']:.1f} s")
     return {"rows": rows, "options": plain(opts), "outputs": list(outputs), "joints": joints,
             "iterations": iterations, "solve_loop": solve_loop, "bare_loop": bare_loop,
-            "repeats": repeats, "nv": int(eng.mj_model.nv), "provenance": provenance()}
+            "bare_cholesky_kernel": bare_cholesky_kernel, "repeats": repeats, "nv": int(eng.mj_model.nv), "provenance": provenance()}
