@@ -365,6 +365,17 @@ def test_fused_spd_solve_matches_float64(mx, idx):
         fc.spd_solve(jnp.eye(33), jnp.ones(33), interpret=True)
 
 
+def test_fused_spd_solve_lowers_to_triton_for_cuda():
+    """The kernel's program lowers to Triton for a CUDA GPU (cross-platform lowering on this CPU):
+    an op Pallas's Triton backend cannot lower fails here, not on the first GPU run."""
+    from hoap2_mjx.plant import fused_cholesky as fc
+
+    f = jax.jit(jax.vmap(fc.spd_solve))
+    s = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
+    text = f.trace(s(8, 26, 26), s(8, 26)).lower(lowering_platforms=("cuda",)).as_text()
+    assert "xla.gpu.triton" in text and "grid_x = 8" in text  # one program per rollout
+
+
 def test_fused_solves_step_matches_mjx(mx, idx, monkeypatch):
     from hoap2_mjx.plant import physics
 
