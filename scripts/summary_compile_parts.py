@@ -87,7 +87,7 @@ def main() -> None:
                                        full=None, diag=None, margin=None, cost=None)
 
     def whole(q, v, e, p, s):
-        return dict(rollout.summarize(mx, idx, tables, carry(q, v, e), metrics.FallCriteria(), plan, p, s, "survival"))
+        return dict(rollout.summarize(mx, idx, carry(q, v, e), metrics.FallCriteria(), plan, p, s, "survival"))
 
     rows = []
     for name, f, args in (("kinematic pass", kin, (q, v)), ("+ centroidal", cent, (q, v)),

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fused_interpreted import interpreted_kernels
+from fused_interpreted import as_on_one_gpu, interpreted_kernels
 from paper_batch import FLAT, HORIZON, NO_DAMPING, PAPER, POISONED, WEAK
 
 from hoap2_mjx.sim import metrics as Mt
@@ -213,3 +213,28 @@ def test_auto_kernels_run_inside_the_batched_rollout_with_one_gpu(mx, idx, table
     for name in ("com", "com_vel"):
         np.testing.assert_allclose(getattr(fused.end, name), getattr(xla.end, name), rtol=0, atol=AUTO_ATOL[name],
                                    err_msg=name)
+
+
+def test_default_tick_on_one_gpu_lowers_to_triton_without_cusolver(mx, idx, tables, monkeypatch):
+    """With one GPU (emulated) the default rollout lowers for CUDA (cross-platform lowering on this
+    CPU): the four fused stages as Triton kernels, 7 per step (centroidal, mixed EoM, two priority
+    calls, the SPD solves of fwd_acceleration, the solve's start and its Newton iteration), and no
+    cuSOLVER factorisation or triangular solve left in the step; mjx.step lowered the same way has
+    them. A kernel op Triton cannot lower fails here, not on the first GPU run."""
+    import re
+
+    from mujoco import mjx
+
+    as_on_one_gpu(monkeypatch)
+    spec = R.RolloutSpec(horizon=2, joints=idx.joints, outputs="survival", solve_loop="while")
+    two = lambda t: jax.tree.map(lambda a: jnp.stack([a, a]), t)
+    f = jax.vmap(lambda p, s: R._simulate(mx, idx, tables, p, s, Mt.FallCriteria(), spec, None, spec.horizon,
+                                          read_end=True)[0].qpos)
+    lower = lambda f, *a: jax.jit(f).trace(*a).lower(lowering_platforms=("cuda",)).as_text()
+    calls = lambda text: re.findall(r"custom_call @([\w$.]+)", text)
+    tick = lower(f, two(P.ControllerParams()), two(S.Scenario()))
+    assert calls(tick).count("__gpu$xla.gpu.triton") == 7 and set(calls(tick)) == {"__gpu$xla.gpu.triton"}
+    assert "triangular_solve" not in tick
+    d = mjx.make_data(mx)
+    bare = lower(jax.vmap(lambda q: mjx.step(mx, d.replace(qpos=q)).qpos), jnp.stack([d.qpos] * 2))
+    assert "cusolver_potrf_ffi" in calls(bare) and "triangular_solve" in bare

@@ -215,7 +215,7 @@ def rollout(mx: mjx.Model, idx: ModelIndex, tables: dynamics.BodyTables,
     else:
         final, signals, plan = _simulate(mx, idx, tables, params, scenario, fall, spec, None, spec.horizon,
                                          read_end=True)
-    return summarize(mx, idx, tables, final, fall, plan, params, scenario, spec.outputs), signals
+    return summarize(mx, idx, final, fall, plan, params, scenario, spec.outputs), signals
 
 
 def stand_kinematics(mx: mjx.Model, idx: ModelIndex) -> mjx.Data:
@@ -537,7 +537,7 @@ def _simulate(mx, idx, tables, params, scenario, fall, spec: RolloutSpec, start:
     return final, {}, plan
 
 
-def summarize(mx, idx, tables, final: Carry, fall: metrics.FallCriteria, plan: wbc.Plan,
+def summarize(mx, idx, final: Carry, fall: metrics.FallCriteria, plan: wbc.Plan,
               params: ControllerParams, scenario: scen.Scenario, outputs: str = "full") -> metrics.Metrics:
     """Per-rollout metrics from the final carry (all scalars): `metrics.SURVIVAL_METRICS`, and
     with outputs = "full" every other metric too (a survival rollout's carry has none of them)."""
