@@ -134,7 +134,8 @@ class ControllerOptions:
       cho_solve: cuSOLVER and cuBLAS on a GPU) as one Pallas kernel per rollout
       (plant.fused_cholesky, plant.physics); the closed loop's physics only: `bench`'s bare
       `mjx.step` keeps MJX's. "auto" needs a dense Jacobian, the Newton solver and a pyramidal
-      cone (the default model's), else "xla".
+      cone (the default model's), else "xla". On one H200 at batch 32,768 the closed loop runs
+      at 0.80 of bare `mjx.step` with all four kernels, 0.73 without this one (docs/performance.md).
     controller_model: the body the controller's model has (centroidal inertia I_C, the mixed
       mass matrix, gravity and bias forces). "plant" (default): the simulated body, as in the
       authors' setup, where controller and simulator read one body file. "nominal": the default

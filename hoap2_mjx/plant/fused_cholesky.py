@@ -8,8 +8,9 @@ factor and two triangular solves (`jax.scipy.linalg.cho_factor` / `cho_solve`):
                                                       at the solve's start and in every iteration)
 
 On a GPU XLA calls cuSOLVER's batched `potrf` and cuBLAS's batched `trsm` for them: 0.71 ms of a
-4.0 ms closed-loop tick at batch 8,192 on an H200 for the three factorisations alone
-(docs/performance.md), for 26 × 26 matrices. Here one Triton program per rollout holds A (padded
+4.0 ms closed-loop tick at batch 8,192 on an H200 for the three factorisations alone, for
+26 × 26 matrices. With this kernel the closed loop at 32,768 runs 8 % faster on that card
+(docs/performance.md, "The physics step's SPD solves fused"). Here one Triton program per rollout holds A (padded
 to NP × NP), b and the factor in registers and runs the same algorithm, right-looking:
 
     for k < n:   l = A[:, k] / √A_kk (rows ≥ k),  A ← A − l lᵀ,  column k of A ← l   (A = L Lᵀ)
@@ -38,7 +39,8 @@ from hoap2_mjx.plant.fused import pad, triton_params, with_reference_derivative
 Array = jax.Array
 
 NP = 32  # unknowns, padded (n ≤ 32)
-NUM_WARPS = 2  # warps per program (one rollout), as the other kernels; not yet timed at others
+NUM_WARPS = 2  # warps per program (one rollout), as the other kernels; other counts not timed. At 2: 0.73 of
+# cuSOLVER + cuBLAS's time per solve at batch 32,768 on an H200, 0.77 at 8,192 (scripts/fused_solves_check.py)
 
 
 def fits(n: int) -> str | None:
