@@ -7,6 +7,7 @@ friction), shared with test_rollout_outputs.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 import jax
@@ -238,3 +239,23 @@ def test_default_tick_on_one_gpu_lowers_to_triton_without_cusolver(mx, idx, tabl
     d = mjx.make_data(mx)
     bare = lower(jax.vmap(lambda q: mjx.step(mx, d.replace(qpos=q)).qpos), jnp.stack([d.qpos] * 2))
     assert "cusolver_potrf_ffi" in calls(bare) and "triangular_solve" in bare
+
+
+def test_schedule_gradient_on_one_gpu_lowers_with_the_kernels_forward_only(mx, idx, tables, monkeypatch):
+    """A tuning gradient with the default options on one GPU (emulated, lowered for CUDA on this
+    CPU): the untaped prefix (grad_from) runs the fused kernels, 7 per step as a forward run; the
+    taped steps run XLA's stages (the kernels' custom JVP), so the program lowers, with every
+    kernel outside the differentiated part, and cuSOLVER returns for the taped solves."""
+    import re
+
+    as_on_one_gpu(monkeypatch)
+    spec = R.RolloutSpec(horizon=4, joints=idx.joints, grad_from=2, outputs="survival")
+
+    def loss(d_omega):
+        params = P.ControllerParams(schedule=dataclasses.replace(Sch.paper_obstacle(), D_omega=d_omega))
+        return R.rollout(mx, idx, tables, params, S.Scenario(obstacle_height=0.02), Mt.FallCriteria(), spec)[0]["peak_lC"]
+
+    text = jax.jit(jax.grad(loss)).trace(jnp.float32(100.0)).lower(lowering_platforms=("cuda",)).as_text()
+    calls = re.findall(r"custom_call @([\w$.]+)", text)
+    assert calls.count("__gpu$xla.gpu.triton") == 7, sorted(set(calls))
+    assert "cusolver_potrf_ffi" in calls
