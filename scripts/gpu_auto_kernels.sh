@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call, ready (docs/performance.md, "The fused kernels by default"): the default
-# kernels ("auto": the three fused kernels on one GPU) against the XLA ops in the same call:
+# kernels ("auto": the four fused kernels on one GPU) against the XLA ops in the same call:
 # the bench at 32,768 both ways, the bench at the map's chunk of 5,120, `sweep gpu_map_bodies`
 # cold and warm (its rate against that bench), then the R = 8 replica map at the device's
 # default chunk. Needs flatbuffers among the wheels.
@@ -8,7 +8,7 @@
 #   run(command="bash scripts/gpu_auto_kernels.sh", carry=[".whl"])
 set -uo pipefail
 B="bench --steps 100 --outputs survival"
-XLA="--priority-kernel xla --centroidal-kernel xla --mixed-kernel xla"
+XLA="--priority-kernel xla --centroidal-kernel xla --mixed-kernel xla --cholesky-kernel xla"
 LIMIT=${LIMIT:-580} bash scripts/perf_call.sh \
   "after|$B --batch 32768 --repeats 2 --out out/a_b32768_auto" \
   "after|$B --batch 32768 --repeats 2 $XLA --out out/a_b32768_xla" \
