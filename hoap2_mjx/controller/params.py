@@ -126,9 +126,9 @@ class ControllerOptions:
     mixed_kernel: the same three choices for the sole frames and the mixed-coordinate EoM (T,
       M_M = TᵀMT, the feet's J T and bias) as one Pallas kernel per rollout on a GPU
       (plant.fused_mixed).
-      On one H200 at batch 32,768 the three kernels together run the closed loop 7 % faster than
-      the XLA ops (docs/performance.md); a GPU map made with them differs from one made without
-      them at knife-edge cells (rounding), so compare maps made at the same setting.
+      On one H200 at batch 32,768 the three controller kernels together run the closed loop 7 %
+      faster than the XLA ops (docs/performance.md); a GPU map made with them differs from one
+      made without them at knife-edge cells (rounding), so compare maps made at the same setting.
     cholesky_kernel: the same three choices for the physics step's two dense SPD solves
       (qacc_smooth = M⁻¹ qfrc_smooth and the Newton solver's H⁻¹ grad, MJX's cho_factor /
       cho_solve: cuSOLVER and cuBLAS on a GPU) as one Pallas kernel per rollout

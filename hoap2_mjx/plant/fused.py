@@ -32,8 +32,8 @@ MEASURED_COMPUTE_CAPABILITY = 9.0  # "auto" runs the kernels from here up: Hoppe
 def chosen(choice: str, applicable: bool = True) -> bool:
     """Whether a stage runs its fused kernel (trace time): "fused" yes, "xla" no, "auto" where it
     is measured faster, a process with one NVIDIA GPU of compute capability ≥ 9.0
-    (docs/performance.md: at batch 32,768 on an H200 the three kernels run the closed loop 7 %
-    faster than XLA's ops; older cards and other vendors' were not timed). Not with several local
+    (docs/performance.md: at batch 32,768 on an H200 the four kernels run the closed loop at 0.80
+    of bare mjx.step, XLA's ops at 0.68; older cards and other vendors' were not timed). Not with several local
     devices: the sweeps shard the batch by jit's automatic partitioning, which has no rule for a
     Pallas custom call, so it could run every rollout on every device. Not where the stage's
     options do not apply (`applicable`) or Pallas's Triton backend is gone (JAX deprecates it).
