@@ -164,3 +164,23 @@ def test_a_bad_size_bound_is_a_one_line_error(value):
     assert res.exit_code == 2 and "HOAP2_MJX_PROGRAMS_MAX_MB" in res.output, res.output
     assert programs.max_bytes_from_env("") == programs.DEFAULT_MAX_BYTES
     assert programs.max_bytes_from_env("1.5") == 3 << 19
+
+
+def test_git_revision_says_when_the_tree_differs_from_its_commit(tmp_path):
+    """Provenance's git revision: the commit, "-dirty" once a tracked file differs from it (a
+    device copy whose history is older than its files), "unknown" outside a checkout."""
+    import subprocess
+
+    from hoap2_mjx.sim.engine import git_revision
+
+    assert git_revision(tmp_path) == "unknown"
+    git = lambda *a: subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *a], cwd=tmp_path,
+                                    check=True, capture_output=True, text=True).stdout.strip()
+    git("init", "-q")
+    (tmp_path / "f.py").write_text("a = 1\n")
+    git("add", "f.py")
+    git("commit", "-qm", "one")
+    head = git("rev-parse", "--short=7", "HEAD")
+    assert git_revision(tmp_path) == head
+    (tmp_path / "f.py").write_text("a = 2\n")
+    assert git_revision(tmp_path) == f"{head}-dirty"

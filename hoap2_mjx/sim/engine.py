@@ -115,6 +115,19 @@ def to_numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
 
+def git_revision(root: Path) -> str:
+    """The short commit of the checkout at `root`, "-dirty" appended where its tracked files
+    differ from that commit (a working tree that ran uncommitted code, or a copy of one whose
+    history is older); "unknown" without git (a wheel install)."""
+    git = lambda *args: subprocess.run(["git", *args], capture_output=True, text=True, cwd=root, timeout=5)
+    try:
+        rev = git("rev-parse", "--short=7", "HEAD").stdout.strip()
+        dirty = bool(rev) and git("diff", "--quiet", "HEAD").returncode == 1
+    except Exception:  # noqa: BLE001  (no git executable)
+        rev, dirty = "", False
+    return (rev + "-dirty" * dirty) or "unknown"
+
+
 def provenance() -> dict:
     """Versions, git revision and device: written next to every result. `auto_kernels`: what
     the controller options' "auto" kernels run in this process ("fused" or "xla",
@@ -124,11 +137,7 @@ def provenance() -> dict:
 
     from hoap2_mjx.plant import fused
 
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parents[1], timeout=5).stdout.strip() or "unknown"
-    except Exception:  # noqa: BLE001  (no git: a wheel install)
-        rev = "unknown"
+    rev = git_revision(Path(__file__).resolve().parents[1])
     from hoap2_mjx import __version__
 
     dev = jax.devices()[0]
