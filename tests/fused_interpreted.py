@@ -26,7 +26,7 @@ def interpreted_kernels(mp: pytest.MonkeyPatch, one_gpu: bool = False) -> list:
     also sees a process with one GPU (plant.fused.chosen). Returns the list the names of the
     kernels traced are appended to."""
     from hoap2_mjx.controller import fused_levels
-    from hoap2_mjx.plant import fused_centroidal, fused_cholesky, fused_mixed, physics
+    from hoap2_mjx.plant import fused_centroidal, fused_cholesky, fused_mixed
     calls = []
     if one_gpu:
         as_on_one_gpu(mp)
@@ -40,6 +40,6 @@ def interpreted_kernels(mp: pytest.MonkeyPatch, one_gpu: bool = False) -> list:
                       (fused_mixed, "_kernel_stage")):
         mp.setattr(mod, "on_gpu", lambda: True)
         mp.setattr(mod, name, interpreted(getattr(mod, name)))
-    mp.setattr(physics, "_INTERPRET", True)  # the physics step's SPD solves (chosen by the rollout)
+    # the physics step's SPD solves (chosen by the rollout, plant.physics)
     mp.setattr(fused_cholesky, "_kernel_solve", interpreted(fused_cholesky._kernel_solve))
     return calls

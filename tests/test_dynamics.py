@@ -365,6 +365,14 @@ def test_fused_spd_solve_matches_float64(mx, idx):
         fc.spd_solve(jnp.eye(33), jnp.ones(33), interpret=True)
 
 
+def interpret_spd_solve(mp):
+    """The fused SPD solve's program through Pallas's interpreter (Triton compiles it on a GPU)."""
+    from hoap2_mjx.plant import fused_cholesky as fc
+
+    kernel = fc._kernel_solve
+    mp.setattr(fc, "_kernel_solve", lambda A, b, interpret: kernel(A, b, interpret=True))
+
+
 def test_fused_spd_solve_lowers_to_triton_for_cuda():
     """The kernel's program lowers to Triton for a CUDA GPU (cross-platform lowering on this CPU):
     an op Pallas's Triton backend cannot lower fails here, not on the first GPU run."""
@@ -379,7 +387,7 @@ def test_fused_spd_solve_lowers_to_triton_for_cuda():
 def test_fused_solves_step_matches_mjx(mx, idx, monkeypatch):
     from hoap2_mjx.plant import physics
 
-    monkeypatch.setattr(physics, "_INTERPRET", True)
+    interpret_spd_solve(monkeypatch)
     assert physics.fused_solves_fit(mx) is None
     q, v = _contact_states(mx, idx)
 
@@ -414,7 +422,7 @@ def test_bench_bare_step_with_fused_solves_is_mjx_step(mx, idx, monkeypatch):
     from hoap2_mjx.jobs import bench
     from hoap2_mjx.plant import physics
 
-    monkeypatch.setattr(physics, "_INTERPRET", True)
+    interpret_spd_solve(monkeypatch)
     q, v = _contact_states(mx, idx, n=3)
     d = jax.vmap(lambda q, v: mjx.make_data(mx).replace(qpos=q, qvel=v))(q, v)
     ours = jax.jit(jax.vmap(lambda d: bench.bare_step(mx, d, "while", fused_solves=True)))(d)

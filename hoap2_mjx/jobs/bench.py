@@ -26,7 +26,7 @@ from hoap2_mjx.plant import physics
 from hoap2_mjx.plant.physics import SOLVER_ITERATIONS
 from hoap2_mjx.sim.engine import Engine, provenance
 from hoap2_mjx.sim.metrics import FallCriteria
-from hoap2_mjx.sim.rollout import RolloutSpec, fused_solves_on
+from hoap2_mjx.sim.rollout import RolloutSpec
 from hoap2_mjx.plant.scenario import Scenario
 from hoap2_mjx.config.schema import plain
 
@@ -70,7 +70,7 @@ def bare_step_fn(eng: Engine, steps: int, iterations: int = SOLVER_ITERATIONS, s
     solve's iterations in `solve_loop` (physics.SOLVE_LOOPS; "while" is mjx.step itself), its SPD
     solves as `cholesky_kernel` chooses (options.cholesky_kernel; "xla": MJX's own step)."""
     idx, mx = eng.idx, eng.mx
-    fused_solves = fused_solves_on(mx, ControllerOptions(cholesky_kernel=cholesky_kernel))
+    fused_solves = physics.fused_solves_on(mx, cholesky_kernel)
     mx = mx.replace(opt=mx.opt.replace(iterations=iterations))
     q0 = jnp.asarray(idx.stand_qpos[idx.joint_qadr], jnp.float32)
 

@@ -55,6 +55,12 @@ def compute_capability() -> float:
         return 0.0
 
 
+def auto_kernels() -> str:
+    """What the options' "auto" kernels run in this process: "fused" or "xla" (`chosen`); recorded
+    with every result (provenance) and part of the traced-program cache's key."""
+    return "fused" if chosen("auto") else "xla"
+
+
 @functools.cache
 def _triton_available() -> bool:
     try:

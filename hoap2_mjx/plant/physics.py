@@ -76,7 +76,7 @@ from mujoco.mjx._src.types import ConeType, DisableBit, JacobianType, SolverType
 from mujoco.mjx._src.smooth import solve_m  # private: see the module docstring
 from mujoco.mjx._src.support import local_to_global  # private: see the module docstring
 
-from hoap2_mjx.plant import fused_cholesky
+from hoap2_mjx.plant import fused, fused_cholesky
 
 
 # Newton iterations of the constraint solve in every rollout by default (the MJCF's, the run
@@ -108,12 +108,15 @@ def fused_solves_fit(m: mjx.Model) -> str | None:
     return fused_cholesky.fits(m.nv)
 
 
+def fused_solves_on(m: mjx.Model, choice: str) -> bool:
+    """Whether the step's SPD solves run the fused kernel (trace time; choice:
+    options.cholesky_kernel, plant.fused.chosen): where the model fits it and in float32."""
+    return fused.chosen(choice, fused_solves_fit(m) is None and not jax.config.jax_enable_x64)
+
+
 def _spd_solve(A: jax.Array, b: jax.Array) -> jax.Array:
     """A⁻¹ b by the fused kernel, one program per rollout (the caller has vmapped over the batch)."""
-    return fused_cholesky.spd_solve(A, b, interpret=_INTERPRET)
-
-
-_INTERPRET = False  # the tests run the fused solves through Pallas's interpreter on a CPU
+    return fused_cholesky.spd_solve(A, b)
 
 
 def fwd_position(m: mjx.Model, d: mjx.Data, fused_solves: bool = False) -> mjx.Data:

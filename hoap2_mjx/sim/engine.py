@@ -145,4 +145,4 @@ def provenance() -> dict:
             "mujoco": mujoco.__version__, "optax": optax.__version__, "numpy": np.__version__,
             "python": platform.python_version(), "device": f"{dev.platform}:{dev.device_kind}",
             "device_count": jax.device_count(), "process_count": jax.process_count(),
-            "xla_flags": xla_flags.in_force(), "auto_kernels": "fused" if fused.chosen("auto") else "xla"}
+            "xla_flags": xla_flags.in_force(), "auto_kernels": fused.auto_kernels()}

@@ -100,7 +100,7 @@ def _versions() -> str:
 
     return f"jax {jax.__version__} jaxlib {jaxlib.__version__} mujoco {mujoco.__version__} " \
            f"backend {jax.default_backend()} x64 {jax.config.jax_enable_x64} " \
-           f"auto_kernels {'fused' if fused.chosen('auto') else 'xla'}"
+           f"auto_kernels {fused.auto_kernels()}"
 
 
 def program_key(name: str, static: str, in_tree, avals) -> str:

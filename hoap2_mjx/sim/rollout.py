@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from hoap2_mjx.plant import contacts, dynamics, fused, physics
+from hoap2_mjx.plant import contacts, dynamics, physics
 from hoap2_mjx.sim import diagnostics, metrics, replicas, support, touchdown
 from hoap2_mjx.plant import scenario as scen
 from hoap2_mjx.controller import schedule, wbc
@@ -291,19 +291,12 @@ class _StepContext:
     masks: tuple
 
 
-def fused_solves_on(plant: mjx.Model, opts: ControllerOptions) -> bool:
-    """Whether the step's SPD solves run the fused kernel (trace time; opts.cholesky_kernel,
-    plant.fused.chosen): where the model fits it (physics.fused_solves_fit) and in float32."""
-    return fused.chosen(opts.cholesky_kernel, physics.fused_solves_fit(plant) is None
-                        and not jax.config.jax_enable_x64)
-
-
 def _physics_and_control(ctx: _StepContext, d: mjx.Data, det: Detector):
     """One physics pass with the controller inside (module docstring) -> (d, cmd, d1, d2): d the
     state through the velocity stage (what the controller and the fall check read), d1 through
     the constraint solve (the contact forces), d2 the next state (Euler)."""
     plant, spec = ctx.plant, ctx.spec
-    fused_solves = fused_solves_on(plant, spec.opts)
+    fused_solves = physics.fused_solves_on(plant, spec.opts.cholesky_kernel)
     d = physics.fwd_position(plant, d, fused_solves)  # mjx.fwd_position (without factor_m where the solves are fused)
     d = mjx.fwd_velocity(plant, d)
     # the controller, on its model (the plant's body, or the nominal body's inertial stages)
