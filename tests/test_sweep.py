@@ -333,7 +333,11 @@ def test_chunk_timing_counts_the_steps_of_the_chunks_after_the_first():
     t = sweep.chunk_timing([10.0, 12.0, 14.0], chunk_size=100, steps=50)
     assert t["first_chunk_s"] == 10.0
     assert t["steps_per_s_after_first"] == pytest.approx(2 * 100 * 50 / 4.0, rel=1e-12)
-    assert "steps_per_s_after_first" not in sweep.chunk_timing([3.0], 100, 50)
+    assert t["steps_per_s"] == pytest.approx(3 * 100 * 50 / 14.0, rel=1e-12)  # the whole process
+    assert t["chunk_intervals_s"] == [2.0, 2.0]
+    one = sweep.chunk_timing([3.0], 100, 50)
+    assert "steps_per_s_after_first" not in one and one["chunk_intervals_s"] == []
+    assert one["steps_per_s"] == pytest.approx(100 * 50 / 3.0, rel=1e-12)
 
 
 def test_default_chunk_size_is_the_devices_and_pads_little():

@@ -95,10 +95,16 @@ def chunk_function(sw: SweepSpec, eng: Engine, outputs: str = MAP_OUTPUTS):
 
 def chunk_timing(written: list[float], chunk_size: int, steps: int) -> dict:
     """timing.json of a sweep process: the wall seconds from its first dispatch to each chunk's
-    write, and the steps/s (rollouts × steps of the padded chunks) over the chunks after the
-    first, which is what runs once the compile (or the cache load) is paid."""
+    write and between writes; the steps/s (rollouts × steps of the padded chunks) of the whole
+    process so far (its compile or cache load included: what a user waits for) and over the
+    chunks after the first (once the compile is paid). On a GPU a chunk's dispatch returns only
+    when it has run, and the next chunk is dispatched before the last one is written, so the
+    last two writes come together: read the intervals before the first and the last."""
     out = {"chunk_size": chunk_size, "steps_per_rollout": steps, "chunk_written_s": written,
+           "chunk_intervals_s": [b - a for a, b in zip(written, written[1:])],
            "first_chunk_s": written[0] if written else None}
+    if written:
+        out["steps_per_s"] = len(written) * chunk_size * steps / written[-1]
     if len(written) > 1:
         out["steps_per_s_after_first"] = (len(written) - 1) * chunk_size * steps / (written[-1] - written[0])
     return out
