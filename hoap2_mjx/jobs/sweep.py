@@ -99,7 +99,7 @@ def chunk_timing(written: list[float], chunk_size: int, steps: int) -> dict:
     process so far (its compile or cache load included: what a user waits for) and over the
     chunks after the first (once the compile is paid). On a GPU a chunk's dispatch returns only
     when it has run, and the next chunk is dispatched before the last one is written, so the
-    last two writes come together: read the intervals before the first and the last."""
+    last two writes come together: every interval but the last is one chunk's run."""
     out = {"chunk_size": chunk_size, "steps_per_rollout": steps, "chunk_written_s": written,
            "chunk_intervals_s": [b - a for a, b in zip(written, written[1:])],
            "first_chunk_s": written[0] if written else None}

@@ -42,9 +42,9 @@ NP = 32  # unknowns, padded (n ≤ 32)
 # Warps per program (one rollout). The whole closed loop at batch 32,768 on one H100, one process,
 # each count traced and compiled anew (scripts/loop_variants.py): 0.869 of bare mjx.step at 1 warp,
 # 0.810 at 2, 0.705 at 4. At 2 the solve alone took 0.73 of cuSOLVER + cuBLAS's time at 32,768 on
-# an H200, 0.77 at 8,192 (scripts/fused_solves_check.py). The count changes no result: the kernel's
-# arithmetic is elementwise (its sums add exact zeros to one entry), so no order of it depends on
-# how the tile is spread over the threads.
+# an H200, 0.77 at 8,192 (scripts/fused_solves_check.py). The count should change no result: the
+# kernel's arithmetic is elementwise (its sums add exact zeros to one entry), so no order of it
+# depends on how the tile is spread over the threads (a reading of the kernel, not compared on a GPU).
 NUM_WARPS = 1
 
 
